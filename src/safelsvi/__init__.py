@@ -1,0 +1,23 @@
+"""safelsvi: reinforcement learning in linear MDPs that never breaks a hard safety constraint.
+
+Implements "Provably Efficient RL for Linear MDPs under Instantaneous Safety Constraints in
+Non-Convex Feature Spaces" (ICML 2025): the environments of its experiments, the
+safe linear-MDP protocol its algorithms need, and a checker for user environments.
+"""
+
+from safelsvi.envs import SixTupleView, make, register_envs
+from safelsvi.problem import ExactEvaluation, LinearConstraint, SafeLinearMDP
+
+__version__ = "0.1.0"
+
+register_envs()
+
+__all__ = [
+    "ExactEvaluation",
+    "LinearConstraint",
+    "SafeLinearMDP",
+    "SixTupleView",
+    "__version__",
+    "make",
+    "register_envs",
+]

@@ -1,0 +1,5 @@
+import sys
+
+from safelsvi.cli import main
+
+sys.exit(main())

@@ -1,0 +1,91 @@
+"""Environments of the paper, registered with Gymnasium under the ``safelsvi/`` namespace.
+
+=================================  ========================================================
+id                                 what it is
+=================================  ========================================================
+``safelsvi/Merge-v0``              merging scenario of Appendix A.1, Collav mask (non-star-convex)
+``safelsvi/MergeStarConvex-v0``    the same without Collav (Appendix A.2, star-convex)
+``safelsvi/LinearMDP-v0``          random exact linear MDPs, star-convex or Local Point geometry
+=================================  ========================================================
+
+``safelsvi.make(id, **kwargs)`` returns the environment itself (no Gymnasium wrappers), so
+that the :class:`safelsvi.problem.SafeLinearMDP` methods are directly reachable;
+``gymnasium.make("safelsvi/Merge-v0")`` works too (use ``.unwrapped`` for the protocol).
+"""
+
+from __future__ import annotations
+
+import difflib
+from typing import Any
+
+import gymnasium as gym
+
+from safelsvi.envs.base import SafeLinearEnv, SixTupleView
+
+NAMESPACE = "safelsvi"
+
+#: short id -> (entry point, default kwargs, one-line description)
+ENVIRONMENTS: dict[str, tuple[str, dict[str, Any], str]] = {
+    "Merge-v0": (
+        "safelsvi.envs.merge:MergeEnv",
+        {"collav": True},
+        "merging scenario (Appendix A.1): lane keeping learned, Collav mask at h=0, "
+        "non-star-convex",
+    ),
+    "MergeStarConvex-v0": (
+        "safelsvi.envs.merge:MergeEnv",
+        {"collav": False},
+        "merging scenario without Collav (Appendix A.2): star-convex",
+    ),
+    "LinearMDP-v0": (
+        "safelsvi.envs.linear_mdp:LinearMDPEnv",
+        {},
+        "random exact linear MDP (simplex features), star-convex or Local Point geometry",
+    ),
+}
+
+
+def register_envs() -> None:
+    """Register every environment with Gymnasium (idempotent)."""
+    for short, (entry_point, kwargs, _) in ENVIRONMENTS.items():
+        env_id = f"{NAMESPACE}/{short}"
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=entry_point, kwargs=dict(kwargs))
+
+
+def known_ids() -> list[str]:
+    return [f"{NAMESPACE}/{short}" for short in ENVIRONMENTS]
+
+
+def resolve_id(env_id: str) -> str:
+    """Full ``safelsvi/...`` id for a short or full id; ValueError with suggestions if unknown."""
+    if not isinstance(env_id, str):
+        raise ValueError(f"environment id must be a string, got {env_id!r}")
+    short = env_id.split("/", 1)[1] if env_id.startswith(NAMESPACE + "/") else env_id
+    if short in ENVIRONMENTS:
+        return f"{NAMESPACE}/{short}"
+    close = difflib.get_close_matches(short, list(ENVIRONMENTS), n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise ValueError(
+        f"unknown environment id {env_id!r}{hint}; known ids: {', '.join(ENVIRONMENTS)}"
+    )
+
+
+def make(env_id: str, **kwargs: Any) -> SafeLinearEnv:
+    """Construct a registered environment by id (``"Merge-v0"`` or ``"safelsvi/Merge-v0"``)."""
+    full = resolve_id(env_id)
+    register_envs()
+    env = gym.make(full, disable_env_checker=True, **kwargs).unwrapped
+    assert isinstance(env, SafeLinearEnv)
+    return env
+
+
+__all__ = [
+    "ENVIRONMENTS",
+    "SafeLinearEnv",
+    "SixTupleView",
+    "known_ids",
+    "make",
+    "register_envs",
+    "resolve_id",
+]

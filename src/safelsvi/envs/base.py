@@ -1,0 +1,212 @@
+"""Common Gymnasium plumbing of this package's safe linear-MDP environments.
+
+Every environment is a ``gymnasium.Env`` that also satisfies
+:class:`safelsvi.problem.SafeLinearMDP` and :class:`safelsvi.problem.ExactEvaluation`.
+``step`` returns the Gymnasium 5-tuple; the observed (noisy) constraint value is in
+``info["cost"]`` (the safety-gymnasium convention), beside the noise-free values:
+
+=================  ==========================================================================
+``info`` key       meaning
+=================  ==========================================================================
+``cost``           observed constraint value(s) c + zeta: a float for one constraint, else (m,)
+``true_cost``      noise-free <phi(s, a), gamma*_j>, same shape as ``cost``
+``margin``         min over constraints of the distance to the nearest bound (< 0: violated)
+``violation``      whether any true constraint value is outside its bounds
+``true_reward``    noise-free reward r_h(s, a)
+``h``              0-based step index of the action just taken
+=================  ==========================================================================
+
+The reward returned by ``step`` is the observed (noisy) one, r + eta (Section 2).
+"""
+
+from __future__ import annotations
+
+import math
+from abc import abstractmethod
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+from safelsvi.problem import LinearConstraint, Policy, constraint_margins
+
+__all__ = ["SafeLinearEnv", "SixTupleView", "check_finite_number", "check_positive_int"]
+
+
+def check_finite_number(name: str, value: Any, low: float = -math.inf, high: float = math.inf,
+                        low_open: bool = False, high_open: bool = False) -> float:
+    """Validate a real constructor argument; raise ValueError naming it and its range."""
+    lo_br, hi_br = ("(" if low_open else "["), (")" if high_open else "]")
+    allowed = f"{lo_br}{low}, {high}{hi_br}"
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a real number in {allowed}, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, in {allowed}; got {value}")
+    if value < low or value > high or (low_open and value == low) or (
+        high_open and value == high
+    ):
+        raise ValueError(f"{name} must be in {allowed}, got {value}")
+    return value
+
+
+def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
+    """Validate an integer constructor argument >= minimum."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value}")
+    return int(value)
+
+
+class SafeLinearEnv(gym.Env):
+    """Base class: a finite-horizon safe linear MDP with a fixed start state s1.
+
+    Subclasses set ``horizon``, ``feature_dim``, ``feature_bound``, ``constraints``,
+    ``exploration_radius``, ``reward_noise`` and ``cost_noise`` and implement the
+    protocol methods plus the model hooks ``_initial_state``, ``_mean_reward``,
+    ``_next_state`` and ``_validate_action``.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    horizon: int
+    feature_dim: int
+    feature_bound: float
+    constraints: tuple[LinearConstraint, ...]
+    exploration_radius: float | None
+    reward_noise: float
+    cost_noise: float
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._state: Any = None
+        self._h: int = 0
+
+    # ------------------------------------------------------------------ model hooks
+    @abstractmethod
+    def _initial_state(self) -> Any:
+        """The fixed start state s1 (a fresh copy)."""
+
+    @abstractmethod
+    def _mean_reward(self, state: Any, action: Any, h: int) -> float:
+        """Noise-free reward r_h(s, a) in [0, 1]."""
+
+    @abstractmethod
+    def _next_state(self, state: Any, action: Any, h: int) -> Any:
+        """Sample s' ~ P_h(. | s, a) using ``self.np_random`` (deterministic envs ignore it)."""
+
+    @abstractmethod
+    def _validate_action(self, state: Any, action: Any, h: int) -> Any:
+        """Return the action as the environment stores it, or raise ValueError."""
+
+    def _applied_action(self, state: Any, action: Any, h: int) -> tuple[Any, dict[str, Any]]:
+        """The action the system actually applies (a hook for supervisory masks)."""
+        return action, {}
+
+    # ------------------------------------------------------------------ protocol
+    @abstractmethod
+    def features(self, state: Any, actions: np.ndarray, h: int) -> np.ndarray: ...
+
+    @abstractmethod
+    def candidate_actions(self, state: Any, h: int) -> np.ndarray: ...
+
+    @abstractmethod
+    def safe_action(self, state: Any, h: int) -> Any: ...
+
+    @abstractmethod
+    def safe_action_constraint_values(self, state: Any, h: int) -> np.ndarray: ...
+
+    @abstractmethod
+    def sample_exploration_action(
+        self, state: Any, h: int, eps: float, rng: np.random.Generator
+    ) -> Any | None: ...
+
+    @abstractmethod
+    def true_constraint_values(self, state: Any, actions: np.ndarray, h: int) -> np.ndarray: ...
+
+    @abstractmethod
+    def optimal_value(self) -> float: ...
+
+    @abstractmethod
+    def policy_value(self, policy: Policy) -> float: ...
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def state(self) -> Any:
+        """The current state (a copy for array states)."""
+        return self._copy_state(self._state)
+
+    @property
+    def step_index(self) -> int:
+        """The 0-based step h of the next action."""
+        return self._h
+
+    @staticmethod
+    def _copy_state(state: Any) -> Any:
+        return state.copy() if isinstance(state, np.ndarray) else state
+
+    def is_safe(self, state: Any, actions: np.ndarray, h: int) -> np.ndarray:
+        """Boolean mask: which actions satisfy every true constraint at (s, h)."""
+        values = self.true_constraint_values(state, actions, h)
+        return np.all(constraint_margins(values, self.constraints) >= 0.0, axis=-1)
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._state = self._initial_state()
+        self._h = 0
+        return self._copy_state(self._state), {"h": 0}
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        if self._h >= self.horizon:
+            raise RuntimeError(
+                f"the episode ended after H={self.horizon} steps; call reset() to start another"
+            )
+        h, state = self._h, self._state
+        action = self._validate_action(state, action, h)
+        applied, extra = self._applied_action(state, action, h)
+        batch = self._as_batch(applied)
+        true_reward = float(self._mean_reward(state, applied, h))
+        true_costs = np.asarray(self.true_constraint_values(state, batch, h), dtype=float)[0]
+        rng = self.np_random
+        reward = true_reward + (rng.normal(0.0, self.reward_noise) if self.reward_noise else 0.0)
+        noise = rng.normal(0.0, self.cost_noise, size=true_costs.shape) if self.cost_noise else 0.0
+        costs = true_costs + noise
+        margins = constraint_margins(true_costs, self.constraints)
+        self._state = self._next_state(state, applied, h)
+        self._h = h + 1
+        terminated = self._h >= self.horizon
+        one = len(self.constraints) == 1
+        info = {
+            "cost": float(costs[0]) if one else costs,
+            "true_cost": float(true_costs[0]) if one else true_costs,
+            "margin": float(np.min(margins)),
+            "violation": bool(np.any(margins < 0.0)),
+            "true_reward": true_reward,
+            "h": h,
+            **extra,
+        }
+        return self._copy_state(self._state), float(reward), terminated, False, info
+
+    def _as_batch(self, action: Any) -> np.ndarray:
+        """A batch of one action, in the layout ``features`` expects."""
+        arr = np.asarray(action)
+        return arr[None, ...]
+
+
+class SixTupleView(gym.Wrapper):
+    """The safety-gymnasium view: ``step`` returns (obs, reward, cost, terminated, truncated, info).
+
+    ``cost`` is ``info["cost"]``, the observed constraint value (a float for one
+    constraint, an array for several).  The protocol methods of the wrapped environment
+    are reachable through ``view.unwrapped``.
+    """
+
+    def step(self, action: Any) -> tuple[Any, float, Any, bool, bool, dict[str, Any]]:  # type: ignore[override]
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, info["cost"], terminated, truncated, info
