@@ -28,7 +28,8 @@ def _demo(args: argparse.Namespace) -> int:
         total += info["true_reward"]
         safe &= not info["violation"]
         print(f"  h={h}  a0={np.array2string(action, precision=4)}  y={obs[1]:+.4f}  "
-              f"lane margin={info['margin']:.4f}  reward={reward:+.4f} (true {info['true_reward']:.4f})")
+              f"lane margin={info['margin']:.4f}  reward={reward:+.4f} "
+              f"(true {info['true_reward']:.4f})")
     v_star = env.optimal_value()
     print(f"safe policy: return {total:.4f}, {'no violation' if safe else 'VIOLATION'}")
     print(f"optimal safe value V*(s1) = {v_star:.4f}  (regret of the safe policy per episode "

@@ -182,10 +182,10 @@ def test_problem_is_as_hard_as_the_paper_describes():
 
 def test_safe_policy_keeps_the_car_in_its_lane_from_a_grid_of_start_states():
     checked = 0
-    for y0, vx0, vy0 in itertools.product(
-        np.linspace(-0.3 + 0.004, 1 / 3 - 0.004, 9), np.linspace(-1, 1, 5), np.linspace(-0.5, 0.5, 5)
-    ):
-        env = MergeEnv(collav=False, start_state=(0.0, y0, vx0, vy0), feature_scale=0.2)
+    ys = np.linspace(-0.3 + 0.004, 1 / 3 - 0.004, 9)
+    for y0, vx0, vy0 in itertools.product(ys, np.linspace(-1, 1, 5), np.linspace(-0.5, 0.5, 5)):
+        start = (0.0, y0, vx0, vy0)
+        env = MergeEnv(collav=False, start_state=start, feature_scale=0.2)
         traj = env.rollout(env.safe_action)
         assert np.all(traj["constraint_values"] <= 1 / 3)
         assert np.all(traj["constraint_values"] >= -0.3)
@@ -255,7 +255,7 @@ def test_step_info_and_noise():
     obs, info = env.reset(seed=3)
     assert np.array_equal(obs, np.zeros(4))
     u = np.array([1.0, 0.125])
-    obs, reward, terminated, truncated, info = env.step(u)
+    obs, _reward, terminated, truncated, info = env.step(u)
     assert set(info) >= {"cost", "true_cost", "margin", "violation", "true_reward", "h"}
     assert info["true_cost"] == pytest.approx(0.0625)
     assert info["margin"] == pytest.approx(min(1 / 3 - 0.0625, 0.0625 + 0.3))
@@ -292,8 +292,8 @@ def test_episode_return_matches_policy_value_and_terminates():
 
 def test_collav_override_replaces_masked_action_with_safe_action():
     env = MergeEnv(collav=True, reward_noise=0.0, cost_noise=0.0)
-    obs, _ = env.reset(seed=0)
-    obs, _, _, _, info = env.step(np.array([0.5, 0.0]))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([0.5, 0.0]))
     assert info["collav_override"] is True
     assert info["true_cost"] == pytest.approx(0.001)
 
@@ -311,7 +311,7 @@ def test_seeding_is_deterministic():
 def test_six_tuple_view_and_gymnasium_make():
     env = safelsvi.SixTupleView(gym.make("safelsvi/MergeStarConvex-v0"))
     env.reset(seed=0)
-    obs, reward, cost, terminated, truncated, info = env.step(np.array([0.0, 0.0]))
+    _obs, _reward, cost, _terminated, _truncated, info = env.step(np.array([0.0, 0.0]))
     assert cost == info["cost"]
     assert env.unwrapped.collav is False
 
