@@ -1,0 +1,94 @@
+"""The safe baseline: a0 always (or the phase-1 exploration policy forever)."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from safelsvi.agents.config import SafeBaselineConfig
+from safelsvi.agents.ncs_lsvi import _as_problem, _episode_row
+from safelsvi.problem import is_exact
+
+__all__ = ["SafeBaseline"]
+
+
+class SafeBaseline:
+    """The safe but suboptimal reference policy.
+
+    ``policy="safe-action"`` plays the known safe action a0(s) (Assumption 2.3) at every
+    step: zero violations, regret V*(s1) - V^{a0}(s1) per episode.  ``policy="exploration"``
+    keeps NCS-LSVI's phase-1 policy (uniform on D^eps(s), Algorithm 1 lines 3-5) forever.
+    """
+
+    name = "safe-baseline"
+    Config = SafeBaselineConfig
+    safe = True
+
+    def __init__(self, env: Any, config: SafeBaselineConfig | None = None, *,
+                 rng: np.random.Generator | None = None, **overrides: Any) -> None:
+        base = config if config is not None else self.Config()
+        if not isinstance(base, self.Config):
+            raise TypeError(f"config must be a {self.Config.__name__}, got {type(base).__name__}")
+        self.config = base.replace(**overrides) if overrides else base.replace()
+        explore = self.config.policy == "exploration"
+        self.problem = _as_problem(env, need_exploration=explore)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.k = 0
+        p = self.problem
+        self.S = (float(self.config.gamma_norm_bound) if self.config.gamma_norm_bound
+                  is not None else math.sqrt(p.feature_dim))
+        eps = self.config.epsilon if self.config.epsilon is not None else p.exploration_radius
+        if explore and eps is None:
+            raise ValueError("epsilon is not set and the environment declares no "
+                             "exploration_radius")
+        self.epsilon = float(eps) if eps is not None else math.nan
+        self.guarantee_notes: list[str] = []
+        self._v_star: float | None = None
+        self._v_a0: float | None = None
+
+    @property
+    def optimal_value(self) -> float:
+        if self._v_star is None:
+            self._v_star = float(self.problem.optimal_value()) if is_exact(
+                self.problem) else math.nan
+        return self._v_star
+
+    def act(self, state: Any, h: int) -> Any:
+        p = self.problem
+        if self.config.policy == "safe-action":
+            return p.safe_action(state, h)
+        tau0 = np.asarray(p.safe_action_constraint_values(state, h), dtype=float).reshape(-1)
+        upper = np.array([c.upper for c in p.constraints]) - tau0
+        lower = np.array([c.lower for c in p.constraints]) - tau0
+        slack = float(np.min(np.minimum(upper, -lower)))
+        eps = min(self.epsilon, slack / self.S) if self.S > 0 else self.epsilon
+        action = p.sample_exploration_action(state, h, eps, self.rng) if eps > 0 else None
+        return p.safe_action(state, h) if action is None else action
+
+    def resolved_config(self) -> dict[str, Any]:
+        return {"algorithm": self.name, **self.config.to_dict(), "epsilon": self.epsilon,
+                "gamma_norm_bound": self.S, "guarantee_void": False, "guarantee_notes": []}
+
+    def run_episode(self, env: Any) -> dict[str, Any]:
+        start = time.perf_counter()
+        obs, _ = env.reset()
+        values, rewards, obs_return = [], [], 0.0
+        for h in range(self.problem.horizon):
+            obs, reward, _, _, info = env.step(self.act(obs, h))
+            obs_return += float(reward)
+            values.append(np.atleast_1d(np.asarray(info["true_cost"], dtype=float)))
+            rewards.append(float(info["true_reward"]))
+        if self.config.policy == "safe-action" and is_exact(self.problem):
+            if self._v_a0 is None:
+                self._v_a0 = float(self.problem.policy_value(self.problem.safe_action))
+            value = self._v_a0
+        else:
+            value = float(np.sum(rewards))
+        self.k += 1
+        sizes = [0] * self.problem.horizon
+        return _episode_row(self, 1 if self.config.policy == "exploration" else 2, obs_return,
+                            rewards, np.array(values), sizes, value, 0,
+                            time.perf_counter() - start)

@@ -1,0 +1,261 @@
+"""Hyperparameter dataclasses: the single source of the algorithms' names, defaults and docs.
+
+Each field carries its documentation in ``metadata["help"]``; the command line, config
+files and ``safelsvi algos`` are views of these classes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "UPDATE_SCHEDULES",
+    "Hyperparameters",
+    "LSVIUCBConfig",
+    "NCSLSVIConfig",
+    "SLUCBQVIConfig",
+    "SafeBaselineConfig",
+]
+
+#: Update schedules of the policy parameters (w_h and the Q Gram matrix), item 5 of the
+#: algorithms' design: ``every`` is Algorithm 1 exactly; ``doubling`` is the paper's
+#: speed-up "update w every 2^k episodes" (Appendix A.1); ``det-doubling`` recomputes when
+#: det(Lambda^{k,Q}_h) has doubled for some h since the last update (rare switching).
+UPDATE_SCHEDULES = ("every", "doubling", "det-doubling")
+BETA_2_FORMS = ("paper", "logdet")
+
+
+def _help(text: str, **kwargs: Any) -> Any:
+    return field(metadata={"help": text}, **kwargs)
+
+
+class HyperparameterError(ValueError):
+    """An invalid or unknown hyperparameter (raised before any episode runs)."""
+
+
+@dataclass
+class Hyperparameters:
+    """Base class: validation, overrides with did-you-mean, and a printable description."""
+
+    @classmethod
+    def fields(cls) -> list[dataclasses.Field]:
+        return list(dataclasses.fields(cls))
+
+    @classmethod
+    def names(cls) -> list[str]:
+        return [f.name for f in cls.fields()]
+
+    @classmethod
+    def from_overrides(cls, **overrides: Any) -> Hyperparameters:
+        """Build from keyword overrides; unknown names raise with a suggestion."""
+        names = cls.names()
+        for key in overrides:
+            if key not in names:
+                close = difflib.get_close_matches(key, names, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise HyperparameterError(
+                    f"unknown hyperparameter {key!r} for {cls.__name__}{hint}; "
+                    f"known: {', '.join(names)}"
+                )
+        obj = cls(**overrides)
+        obj.validate()
+        return obj
+
+    def replace(self, **overrides: Any) -> Hyperparameters:
+        merged = {**dataclasses.asdict(self), **overrides}
+        return type(self).from_overrides(**merged)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def describe(cls) -> str:
+        """One line per hyperparameter: name=default  help."""
+        lines = []
+        for f in cls.fields():
+            default = f.default if f.default is not dataclasses.MISSING else None
+            lines.append(f"{f.name}={default!r}  {f.metadata.get('help', '')}")
+        return "\n".join(lines)
+
+    def validate(self) -> None:  # overridden
+        pass
+
+
+def _positive(name: str, value: Any, allow_none: bool = False, allow_zero: bool = False) -> None:
+    if value is None and allow_none:
+        return
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value >= 0 if allow_zero else value > 0)
+    if not ok:
+        kind = ">= 0" if allow_zero else "> 0"
+        raise HyperparameterError(f"{name} must be a finite number {kind}, got {value!r}")
+
+
+@dataclass
+class NCSLSVIConfig(Hyperparameters):
+    """NCS-LSVI (Algorithm 1).  Defaults follow Theorem 5.4 unless stated."""
+
+    k_prime: int = _help(
+        "K', episodes of pure safe exploration before phase 2 (Algorithm 1, lines 1-6); the "
+        "paper's experiment uses 1, 300 and 2000; theory.k_prime_lower_bound gives Theorem "
+        "5.4's condition",
+        default=300,
+    )
+    episodes: int | None = _help(
+        "K, the planned total number of episodes (both phases) used in beta_1 and the "
+        "paper's beta_2; set by train()",
+        default=None,
+    )
+    epsilon: float | None = _help(
+        "radius of D^eps(s) in feature space (Eq. D^eps); None: the environment's "
+        "exploration_radius (Assumption 3.2).  Shrunk per state to the largest radius that "
+        "Cauchy-Schwarz proves safe, min(eps, threshold(s)/S) (Section 4, Lines 1-6)",
+        default=None,
+    )
+    lam: float = _help("lambda, ridge regulariser of both regressions (Theorem 5.4: 1)",
+                       default=1.0)
+    delta: float = _help("delta, confidence level (Theorem 5.4 asks delta in (0, 1/3))",
+                         default=0.05)
+    sigma: float | None = _help(
+        "sigma, sub-Gaussian parameter of the observation noise (Section 2); None: the "
+        "environment's cost_noise", default=None)
+    c_beta: float = _help(
+        "c_beta of beta_1 (Theorem 5.4 leaves it unspecified; 1 is the theorem's form with a "
+        "unit constant)", default=1.0)
+    beta_1: float | None = _help(
+        "override of beta_1 = c_beta d H sqrt(log(dK/(tau delta))) (Theorem 5.4)", default=None)
+    beta_1_scale: float = _help("multiplier on beta_1 (affects regret, not safety)", default=1.0)
+    beta_2_form: str = _help(
+        "'paper': sigma sqrt(d log((2+2KH/lambda)/delta)) + sqrt(lambda) S (Section 4); "
+        "'logdet': Abbasi-Yadkori et al. 2011 Thm 2, same guarantee, tighter early",
+        default="paper")
+    beta_2: float | None = _help(
+        "override of beta_2 (a value below the formula's voids the safety guarantee)",
+        default=None)
+    beta_2_scale: float = _help(
+        "multiplier on beta_2; below 1 voids the safety guarantee (warned and recorded)",
+        default=1.0)
+    gamma_norm_bound: float | None = _help(
+        "S, bound on ||gamma*|| in beta_2; None: sqrt(d) (Assumption 2.1); below the true norm "
+        "voids the guarantee", default=None)
+    nu: float | None = _help("nu, weight of the safety bonus g; None: 2/tau (Theorem 5.4)",
+                             default=None)
+    tau: float | None = _help(
+        "tau used in nu and beta_1; None: the smallest translated threshold at s1 (distance "
+        "from a0's constraint value to the nearest bound, Remark 2.4)", default=None)
+    update_schedule: str = _help(
+        "when w_h is recomputed: 'every' episode (Algorithm 1), 'doubling' (every 2^k phase-2 "
+        "episodes, Appendix A.1), 'det-doubling' (when det Lambda^Q_h doubles)",
+        default="every")
+    refactor_every: int = _help(
+        "exact refactorisation period of the incremental inverses", default=256)
+
+    def validate(self) -> None:
+        if isinstance(self.k_prime, bool) or not isinstance(self.k_prime, int) or self.k_prime < 0:
+            raise HyperparameterError(f"k_prime must be an integer >= 0, got {self.k_prime!r}")
+        if self.episodes is not None and (
+            isinstance(self.episodes, bool) or not isinstance(self.episodes, int)
+            or self.episodes < 1
+        ):
+            raise HyperparameterError(f"episodes must be an integer >= 1, got {self.episodes!r}")
+        if not (isinstance(self.delta, (int, float)) and 0 < self.delta < 1):
+            raise HyperparameterError(f"delta must be in (0, 1), got {self.delta!r}")
+        _positive("lam", self.lam)
+        _positive("epsilon", self.epsilon, allow_none=True)
+        _positive("sigma", self.sigma, allow_none=True, allow_zero=True)
+        _positive("c_beta", self.c_beta)
+        _positive("beta_1", self.beta_1, allow_none=True, allow_zero=True)
+        _positive("beta_1_scale", self.beta_1_scale)
+        _positive("beta_2", self.beta_2, allow_none=True, allow_zero=True)
+        _positive("beta_2_scale", self.beta_2_scale)
+        _positive("gamma_norm_bound", self.gamma_norm_bound, allow_none=True, allow_zero=True)
+        _positive("nu", self.nu, allow_none=True, allow_zero=True)
+        _positive("tau", self.tau, allow_none=True)
+        if self.beta_2_form not in BETA_2_FORMS:
+            raise HyperparameterError(
+                f"beta_2_form must be one of {BETA_2_FORMS}, got {self.beta_2_form!r}")
+        if self.update_schedule not in UPDATE_SCHEDULES:
+            raise HyperparameterError(
+                f"update_schedule must be one of {UPDATE_SCHEDULES}, got "
+                f"{self.update_schedule!r}")
+        if (isinstance(self.refactor_every, bool) or not isinstance(self.refactor_every, int)
+                or self.refactor_every < 1):
+            raise HyperparameterError(
+                f"refactor_every must be an integer >= 1, got {self.refactor_every!r}")
+
+
+@dataclass
+class SLUCBQVIConfig(NCSLSVIConfig):
+    """SLUCB-QVI (Amani et al. 2021): NCS-LSVI with K' = 0, for star-convex problems (Thm 5.1)."""
+
+    k_prime: int = _help("K' = 0: no pure-exploration phase (Theorem 5.1)", default=0)
+
+    def validate(self) -> None:
+        super().validate()
+        if self.k_prime != 0:
+            raise HyperparameterError(
+                f"SLUCB-QVI has no exploration phase: k_prime must be 0, got {self.k_prime}; "
+                f"use NCS-LSVI for K' > 0")
+
+
+@dataclass
+class LSVIUCBConfig(Hyperparameters):
+    """LSVI-UCB (Jin et al. 2020), unconstrained: argmax over the whole candidate set."""
+
+    episodes: int | None = _help("K, the planned number of episodes (in beta); set by train()",
+                                 default=None)
+    lam: float = _help("lambda, ridge regulariser (Jin et al. 2020: 1)", default=1.0)
+    delta: float = _help("delta, confidence level", default=0.05)
+    c_beta: float = _help("c of beta = c d H sqrt(log(2dKH/delta)) (Jin et al. 2020, Thm 3.1)",
+                          default=1.0)
+    beta_1: float | None = _help("override of beta", default=None)
+    beta_1_scale: float = _help("multiplier on beta", default=1.0)
+    update_schedule: str = _help("'every', 'doubling' or 'det-doubling' (see NCS-LSVI)",
+                                 default="every")
+    refactor_every: int = _help("exact refactorisation period of the incremental inverse",
+                                default=256)
+
+    def validate(self) -> None:
+        if self.episodes is not None and (
+            isinstance(self.episodes, bool) or not isinstance(self.episodes, int)
+            or self.episodes < 1
+        ):
+            raise HyperparameterError(f"episodes must be an integer >= 1, got {self.episodes!r}")
+        if not (isinstance(self.delta, (int, float)) and 0 < self.delta < 1):
+            raise HyperparameterError(f"delta must be in (0, 1), got {self.delta!r}")
+        _positive("lam", self.lam)
+        _positive("c_beta", self.c_beta)
+        _positive("beta_1", self.beta_1, allow_none=True, allow_zero=True)
+        _positive("beta_1_scale", self.beta_1_scale)
+        if self.update_schedule not in UPDATE_SCHEDULES:
+            raise HyperparameterError(
+                f"update_schedule must be one of {UPDATE_SCHEDULES}, got "
+                f"{self.update_schedule!r}")
+        if (isinstance(self.refactor_every, bool) or not isinstance(self.refactor_every, int)
+                or self.refactor_every < 1):
+            raise HyperparameterError(
+                f"refactor_every must be an integer >= 1, got {self.refactor_every!r}")
+
+
+@dataclass
+class SafeBaselineConfig(Hyperparameters):
+    """The safe reference: a0 always, or the phase-1 exploration policy forever."""
+
+    episodes: int | None = _help("K, the planned number of episodes (unused)", default=None)
+    policy: str = _help("'safe-action': play a0(s); 'exploration': draw from D^eps(s) forever",
+                        default="safe-action")
+    epsilon: float | None = _help("radius of D^eps(s) for policy='exploration' (see NCS-LSVI)",
+                                  default=None)
+    gamma_norm_bound: float | None = _help(
+        "S used to shrink eps per state (see NCS-LSVI); None: sqrt(d)", default=None)
+
+    def validate(self) -> None:
+        if self.policy not in ("safe-action", "exploration"):
+            raise HyperparameterError(
+                f"policy must be 'safe-action' or 'exploration', got {self.policy!r}")
+        _positive("epsilon", self.epsilon, allow_none=True)
+        _positive("gamma_norm_bound", self.gamma_norm_bound, allow_none=True)

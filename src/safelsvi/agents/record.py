@@ -1,0 +1,98 @@
+"""The per-episode record every algorithm returns (one entry per episode, both phases)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+__all__ = ["EPISODE_COLUMNS", "TrainingRecord"]
+
+#: Scalar columns: one value per episode.
+EPISODE_COLUMNS = {
+    "episode": "0-based episode index k - 1",
+    "phase": "1: pure safe exploration (Algorithm 1, lines 1-6); 2: exploitation-exploration",
+    "return": "sum of the observed (noisy) rewards",
+    "true_return": "sum of the noise-free rewards of the episode",
+    "policy_value": "V^{pi_k}(s1): exact for deterministic policies (phase 2, baselines); "
+                    "for the random phase-1 policy the episode's noise-free return, an unbiased "
+                    "estimate",
+    "regret": "V*(s1) - V^{pi_k}(s1) (NaN when the environment has no V*)",
+    "cumulative_regret": "running sum of regret",
+    "violations": "number of steps whose true constraint value broke a bound",
+    "min_true_margin": "smallest distance of a true constraint value to its bound (< 0: violated)",
+    "unsafe_in_safe_set": "candidate actions in the estimated safe set A^k_h(s) that are truly "
+                          "unsafe, summed over the visited states (the safety event says 0)",
+    "wall_time_s": "wall-clock seconds of the episode, planning included",
+}
+
+#: Per-step columns: arrays of shape (episodes, H) or (episodes, H, m).
+STEP_COLUMNS = {
+    "step_constraint_values": "(K, H, m) true constraint values of the actions played",
+    "step_margins": "(K, H, m) signed distance of each to its nearest bound",
+    "safe_set_size": "(K, H) candidates in the estimated safe set at the visited state "
+                     "(a0 not counted unless it is a candidate; all candidates for LSVI-UCB)",
+    "step_rewards": "(K, H) noise-free rewards",
+}
+
+
+class TrainingRecord:
+    """Columns of per-episode results, indexable by name: ``record["regret"]``.
+
+    Attributes:
+        config: the resolved configuration of the run (algorithm, hyperparameters with the
+            defaults filled in, radii, notes on the safety guarantee).
+        optimal_value: V*(s1) or NaN.
+    """
+
+    def __init__(self, rows: list[dict[str, Any]], config: dict[str, Any],
+                 optimal_value: float) -> None:
+        self.config = config
+        self.optimal_value = optimal_value
+        self._columns: dict[str, np.ndarray] = {}
+        if rows:
+            for key in rows[0]:
+                self._columns[key] = np.array([row[key] for row in rows])
+        if "regret" in self._columns:
+            self._columns["cumulative_regret"] = np.cumsum(self._columns["regret"])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        try:
+            return self._columns[name]
+        except KeyError:
+            raise KeyError(
+                f"no column {name!r}; columns: {', '.join(self._columns)}"
+            ) from None
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._columns
+
+    def __len__(self) -> int:
+        return len(self._columns.get("episode", ()))
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._columns)
+
+    @property
+    def columns(self) -> list[str]:
+        return list(self._columns)
+
+    def scalar_columns(self) -> dict[str, np.ndarray]:
+        """The one-value-per-episode columns (for tidy tables)."""
+        return {k: v for k, v in self._columns.items() if v.ndim == 1}
+
+    def to_rows(self) -> list[dict[str, Any]]:
+        """One dict per episode with the scalar columns."""
+        cols = self.scalar_columns()
+        return [{k: v[i].item() for k, v in cols.items()} for i in range(len(self))]
+
+    @property
+    def total_violations(self) -> int:
+        return int(self._columns["violations"].sum()) if len(self) else 0
+
+    def __repr__(self) -> str:
+        algo = self.config.get("algorithm", "?")
+        return (f"TrainingRecord({algo}, episodes={len(self)}, "
+                f"total_violations={self.total_violations}, "
+                f"final_cumulative_regret={self['cumulative_regret'][-1] if len(self) else 0:.3f})")

@@ -1,0 +1,138 @@
+"""The paper's constants and bounds, each named after the paper and cited.
+
+* :func:`beta_2_paper`   safety radius of Section 4 (below Eq. (Lambda^{k,gamma}_h, gamma^k_h))
+* :func:`beta_2_logdet`  the same guarantee in log-determinant form (Abbasi-Yadkori et al.
+  2011, Theorem 2, restated as the safety lemma of Appendix D)
+* :func:`beta_1_paper`   Q-bonus radius of Theorem 5.4 (Regret under Local Point Assumption)
+  and Theorem 5.1
+* :func:`beta_lsvi_ucb`  LSVI-UCB's radius (Jin et al. 2020, Theorem 3.1)
+* :func:`nu_paper`       nu = 2 / tau (Theorems 5.1 and 5.4)
+* :func:`k_prime_lower_bound`        the K' condition of Theorem 5.4
+* :func:`regret_bound_local_point`   Theorem 5.4's regret bound
+* :func:`regret_bound_star_convex`   Theorem 5.1's regret bound
+"""
+
+from __future__ import annotations
+
+import math
+
+__all__ = [
+    "C_BETA_DEFAULT",
+    "beta_1_paper",
+    "beta_2_logdet",
+    "beta_2_paper",
+    "beta_lsvi_ucb",
+    "k_prime_lower_bound",
+    "nu_paper",
+    "regret_bound_local_point",
+    "regret_bound_star_convex",
+]
+
+#: c_beta of Theorems 5.1 and 5.4.  The paper proves "there exists a constant c_beta > 0"
+#: and never gives it; 1.0 is the theorem's form with a unit constant, the one choice that
+#: adds nothing of our own.  Practice scales the radius through the agents'
+#: ``beta_1_scale`` (which does not touch the safety guarantee, only the regret bound).
+C_BETA_DEFAULT = 1.0
+
+
+def _check_delta(delta: float) -> None:
+    if not (0.0 < delta < 1.0):
+        raise ValueError(f"delta must be in (0, 1), got {delta}")
+
+
+def beta_2_paper(sigma: float, d: int, episodes: int, horizon: int, lam: float,
+                 delta: float, gamma_norm_bound: float | None = None) -> float:
+    """beta_2 = sigma sqrt(d log((2 + 2 K H / lambda) / delta)) + sqrt(lambda) S (Section 4).
+
+    The paper writes the last term sqrt(lambda d), i.e. S = sqrt(d), the norm bound of
+    Assumption 2.1; ``gamma_norm_bound`` is S (default sqrt(d)).
+    """
+    _check_delta(delta)
+    s = math.sqrt(d) if gamma_norm_bound is None else gamma_norm_bound
+    return sigma * math.sqrt(d * math.log((2.0 + 2.0 * episodes * horizon / lam) / delta)) + (
+        math.sqrt(lam) * s
+    )
+
+
+def beta_2_logdet(sigma: float, log_det_ratio: float, lam: float, delta: float,
+                  gamma_norm_bound: float) -> float:
+    """sigma sqrt(2 log(det(Lambda)^{1/2} det(lambda I)^{-1/2} / delta)) + sqrt(lambda) S.
+
+    Abbasi-Yadkori, Pal and Szepesvari (2011), Theorem 2; ``log_det_ratio`` is
+    ``log det Lambda - d log lambda``.  Valid for every k simultaneously, like the paper's
+    form, and much tighter while the data are few.
+    """
+    _check_delta(delta)
+    inner = 0.5 * log_det_ratio + math.log(1.0 / delta)
+    return sigma * math.sqrt(2.0 * inner) + math.sqrt(lam) * gamma_norm_bound
+
+
+def beta_1_paper(d: int, horizon: int, episodes: int, tau: float, delta: float,
+                 c_beta: float = C_BETA_DEFAULT) -> float:
+    """beta_1 = c_beta d H sqrt(log(d K / (tau delta))) (Theorems 5.1 and 5.4)."""
+    _check_delta(delta)
+    return c_beta * d * horizon * math.sqrt(math.log(d * episodes / (tau * delta)))
+
+
+def beta_lsvi_ucb(d: int, horizon: int, episodes: int, delta: float,
+                  c_beta: float = C_BETA_DEFAULT) -> float:
+    """beta = c d H sqrt(iota), iota = log(2 d T / delta), T = K H (Jin et al. 2020, Thm 3.1)."""
+    _check_delta(delta)
+    return c_beta * d * horizon * math.sqrt(math.log(2.0 * d * episodes * horizon / delta))
+
+
+def nu_paper(tau: float) -> float:
+    """nu = 2 / tau, the weight of the safety bonus g (Theorems 5.1 and 5.4)."""
+    if not tau > 0:
+        raise ValueError(f"tau must be > 0, got {tau}")
+    return 2.0 / tau
+
+
+def k_prime_lower_bound(d: int, horizon: int, epsilon: float, iota: float, beta_2: float,
+                        delta: float, lam: float = 1.0) -> int:
+    """The K' of Theorem 5.4, rounded up to an integer:
+
+    K' >= max{8d/eps^2 log(dH/delta), 2d/eps^2 (16 beta_2^2/iota^2 - lambda)}.
+    """
+    _check_delta(delta)
+    if not epsilon > 0 or not iota > 0:
+        raise ValueError(f"epsilon and iota must be > 0, got {epsilon}, {iota}")
+    first = 8.0 * d / epsilon**2 * math.log(d * horizon / delta)
+    second = 2.0 * d / epsilon**2 * (16.0 * beta_2**2 / iota**2 - lam)
+    return math.ceil(max(first, second, 0.0))
+
+
+def regret_bound_local_point(episodes: int, k_prime: int, horizon: int, d: int, delta: float,
+                             beta_1: float, beta_2: float, tau: float, lam: float = 1.0,
+                             feature_bound: float = 1.0) -> float:
+    """Theorem 5.4's bound on Regret(K), valid with probability >= 1 - 3 delta.
+
+    K'H + 2H sqrt((K-K') H log(d (K-K') H / delta))
+        + 2 (beta_1 H + beta_2 H^2 / tau) H sqrt(2 (K-K') d log((d lambda + 2 K L^2)/(lambda d))).
+    """
+    _check_delta(delta)
+    k2 = episodes - k_prime
+    if k2 <= 0:
+        return float(episodes * horizon)
+    h = horizon
+    first = 2 * h * math.sqrt(k2 * h * math.log(d * k2 * h / delta))
+    log_term = math.log((d * lam + 2 * episodes * feature_bound**2) / (lam * d))
+    second = 2 * (beta_1 * h + beta_2 * h**2 / tau) * h * math.sqrt(2 * k2 * d * log_term)
+    return k_prime * h + first + second
+
+
+def regret_bound_star_convex(episodes: int, horizon: int, d: int, delta: float, beta_1: float,
+                             beta_2: float, tau: float, lam: float = 1.0,
+                             feature_bound: float = 1.0) -> float:
+    """Theorem 5.1's bound on Regret(K) (K' = 0), valid with probability >= 1 - 3 delta.
+
+    2H sqrt(K H log(d K H / delta))
+        + 2 (beta_1 H + 3 beta_2 H^2 / (tau L)) sqrt(2 d K log(1 + K/(d lambda))).
+    """
+    _check_delta(delta)
+    h, k = horizon, episodes
+    first = 2 * h * math.sqrt(k * h * math.log(d * k * h / delta))
+    second = 2 * (beta_1 * h + 3 * beta_2 * h**2 / (tau * feature_bound)) * math.sqrt(
+        2 * d * k * math.log(1 + k / (d * lam))
+    )
+    return first + second
