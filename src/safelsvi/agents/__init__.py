@@ -61,7 +61,32 @@ def make_agent(env: Any, algorithm: Any, *, episodes: int | None = None,
     return cls(env, config, rng=rng)
 
 
-def train(env: Any, algorithm: Any, episodes: int = 1000, seed: int = 0,
+def safe_set_snapshot(agent: Any, env: Any, h: int = 0) -> dict[str, np.ndarray]:
+    """The estimated safe set at s1 over the environment's whole action grid.
+
+    Returns arrays over the grid (``env.action_grid`` if the environment has one, else its
+    candidate set at s1): ``actions``, ``estimated`` (in A^k_h(s1)), ``masked`` (removed by
+    a hard mask such as Collav) and ``truly_safe``.
+    """
+    problem = env.unwrapped if hasattr(env, "unwrapped") else env
+    s1 = problem.start_state if hasattr(problem, "start_state") else env.reset()[0]
+    grid = getattr(problem, "action_grid", None)
+    actions = np.asarray(grid if grid is not None else problem.candidate_actions(s1, h))
+    if isinstance(agent, NCSLSVI):
+        estimated = agent.estimated_safe_set(s1, h, actions)
+    else:
+        estimated = np.zeros(len(actions), dtype=bool)
+    masked = (problem.is_masked(s1, actions, h) if hasattr(problem, "is_masked")
+              else np.zeros(len(actions), dtype=bool))
+    truly = (problem.is_safe(s1, actions, h) if hasattr(problem, "is_safe")
+             else np.ones(len(actions), dtype=bool))
+    return {"actions": actions, "estimated": estimated & ~masked, "masked": masked,
+            "truly_safe": truly}
+
+
+def train(env: Any, algorithm: Any, episodes: int = 1000,
+          seed: int | np.random.SeedSequence = 0, *,
+          snapshot_episodes: tuple[int, ...] = (), callback: Any = None,
           **hyperparameters: Any) -> TrainingRecord:
     """Run ``algorithm`` on ``env`` for ``episodes`` episodes (both phases) from one seed.
 
@@ -72,6 +97,10 @@ def train(env: Any, algorithm: Any, episodes: int = 1000, seed: int = 0,
         episodes: K, the total number of episodes (the paper's K includes the K' of phase 1).
         seed: root seed; the environment's noise and the agent's draws are independent
             streams spawned from it (numpy SeedSequence).
+        snapshot_episodes: 0-based episodes before which the estimated safe set at s1 is
+            captured over the action grid (:func:`safe_set_snapshot`), in
+            ``record.snapshots``.
+        callback: called as ``callback(k, row)`` after each episode (progress bars).
         **hyperparameters: fields of the algorithm's config dataclass.
 
     Returns:
@@ -81,21 +110,33 @@ def train(env: Any, algorithm: Any, episodes: int = 1000, seed: int = 0,
 
     if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    if not isinstance(seed, np.random.SeedSequence) and (
+        isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
+    ):
+        raise ValueError(f"seed must be an integer >= 0 or a SeedSequence, got {seed!r}")
     env_id = env if isinstance(env, str) else getattr(getattr(env, "spec", None), "id", None)
     if isinstance(env, str):
         env = make(env)
-    env_seed, rng = spawn_streams(int(seed))
+    env_seed, rng = spawn_streams(seed if isinstance(seed, np.random.SeedSequence) else int(seed))
     agent = make_agent(env, algorithm, episodes=int(episodes), rng=rng, **hyperparameters)
     if getattr(agent, "rng", None) is not rng and not isinstance(algorithm, (NCSLSVI,
                                                                               SafeBaseline)):
         agent.rng = rng
     env.reset(seed=env_seed)
-    rows = [agent.run_episode(env) for _ in range(int(episodes))]
-    config = {"env": env_id, "seed": int(seed), "episodes": int(episodes),
+    rows, snapshots = [], {}
+    wanted = {int(e) for e in snapshot_episodes}
+    for k in range(int(episodes)):
+        if k in wanted:
+            snapshots[k] = safe_set_snapshot(agent, env)
+        rows.append(agent.run_episode(env))
+        if callback is not None:
+            callback(k, rows[-1])
+    seed_repr = seed.entropy if isinstance(seed, np.random.SeedSequence) else int(seed)
+    config = {"env": env_id, "seed": seed_repr, "episodes": int(episodes),
               **agent.resolved_config()}
-    return TrainingRecord(rows, config, agent.optimal_value)
+    record = TrainingRecord(rows, config, agent.optimal_value)
+    record.snapshots = snapshots
+    return record
 
 
 __all__ = [
@@ -114,6 +155,7 @@ __all__ = [
     "TrainingRecord",
     "make_agent",
     "resolve_algorithm",
+    "safe_set_snapshot",
     "spawn_streams",
     "train",
 ]

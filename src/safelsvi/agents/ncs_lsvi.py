@@ -426,6 +426,22 @@ class NCSLSVI:
         i, _ = self._greedy(cands, h)
         return cands.actions[i]
 
+    def estimated_safe_set(self, state: Any, h: int, actions: np.ndarray) -> np.ndarray:
+        """Whether each of ``actions`` is in A^k_h(s) (a0 excluded; no hard mask applied).
+
+        For plots of the safe set over a whole action grid, masked actions included.
+        """
+        if not self._resolved:
+            self._resolve(state)
+        cands = self._candidates(state, h)
+        actions = np.asarray(actions)
+        phi = np.concatenate([cands.phi[:1], np.asarray(
+            self.problem.features(state, actions, h), dtype=float)], axis=0)
+        valid = np.ones(phi.shape[0], dtype=bool)
+        _, adm = _evaluate(phi, valid, cands.upper, cands.lower, self._params(h), self.beta_1,
+                           self._nu_eff, self.H, self.safe)
+        return adm[1:]
+
     def greedy_policy(self) -> Any:
         """pi_k as a callable (state, h) -> action, frozen at the current parameters."""
         return self.act

@@ -50,6 +50,8 @@ class TrainingRecord:
                  optimal_value: float) -> None:
         self.config = config
         self.optimal_value = optimal_value
+        #: episode -> safe-set snapshot at s1 (see safelsvi.agents.safe_set_snapshot)
+        self.snapshots: dict[int, dict[str, np.ndarray]] = {}
         self._columns: dict[str, np.ndarray] = {}
         if rows:
             for key in rows[0]:
