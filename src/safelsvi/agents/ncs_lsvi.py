@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi import theory
+from safelsvi import kernels, theory
 from safelsvi.agents.config import NCSLSVIConfig, SLUCBQVIConfig
 from safelsvi.estimators import RidgeRegression
 from safelsvi.problem import SafeLinearMDP, constraint_margins, is_exact
@@ -46,6 +46,8 @@ __all__ = ["NCSLSVI", "SLUCBQVI", "GuaranteeWarning", "SafetyInvariantError"]
 DEBUG_ENV_VAR = "SAFELSVI_DEBUG_SAFETY"
 
 _CHUNK_PAIRS = 1 << 18  # (transition, candidate) pairs evaluated per batch
+#: syncs of the cached quadratic forms between two exact recomputations (drift control)
+EXACT_EVERY = 32
 
 
 class GuaranteeWarning(UserWarning):
@@ -78,13 +80,13 @@ class _Grow:
         self.n += 1
 
     def widen(self, axis_len: int) -> None:
-        """Pad axis 1 (the candidate axis) to ``axis_len``."""
-        pad = axis_len - self.row_shape[0]
+        """Pad the last axis (the candidate axis) of the rows to ``axis_len``."""
+        pad = axis_len - self.row_shape[-1]
         if pad <= 0:
             return
-        widths = [(0, 0), (0, pad)] + [(0, 0)] * (len(self.row_shape) - 1)
+        widths = [(0, 0)] * len(self.row_shape) + [(0, pad)]
         self.data = np.pad(self.data, widths, constant_values=self.fill)
-        self.row_shape = (axis_len, *self.row_shape[1:])
+        self.row_shape = (*self.row_shape[:-1], axis_len)
 
     @property
     def view(self) -> np.ndarray:
@@ -107,6 +109,21 @@ class _Candidates:
         return self.phi.shape[0] - 1
 
 
+class _NormCache:
+    """Sync state of the cached quadratic forms of step h's stored next-state candidates.
+
+    The forms are taken under step h+1's Gram matrices; see :mod:`safelsvi.kernels`.
+    """
+
+    def __init__(self) -> None:
+        self.rows = 0  # stored rows whose cached forms are current as of the last sync
+        self.n_q = 0  # samples in Lambda^Q_{h+1} at the last sync
+        self.n_g = 0  # samples in Lambda^gamma_{h+1} at the last sync
+        self.inv_q: np.ndarray | None = None  # (Lambda^Q_{h+1})^-1 at the last sync
+        self.inv_g: np.ndarray | None = None
+        self.syncs = 0  # incremental syncs since the last exact recomputation
+
+
 class _StepData:
     """Everything stored for step h, from both phases (Algorithm 1: all data is used)."""
 
@@ -114,34 +131,43 @@ class _StepData:
         self.q_reg = RidgeRegression(d, lam, 0, refactor_every)  # Lambda^{k,Q}_h
         self.g_reg = RidgeRegression(d, lam, m, refactor_every)  # Lambda^{k,gamma}_h, gamma^k_h
         self.phi = _Grow((d,))
+        self.x = _Grow((d,))
         self.reward = _Grow(())
         self.store_next = store_next
         self.n_max = 1
-        self.next_phi = _Grow((1, d))  # candidate features at s'_tau (padded)
+        # candidate features at s'_tau, transposed (d, n) per row so that kernels run
+        # contiguously over the candidates; padded with zeros up to n_max candidates
+        self.next_phi = _Grow((d, 1))
         self.next_valid = _Grow((1,), dtype=bool, fill=False)
         self.next_upper = _Grow((m,))
         self.next_lower = _Grow((m,))
+        self.qq = _Grow((1,))  # cached ||phi'||^2 in (Lambda^Q_{h+1})^-1
+        self.qg = _Grow((1,))  # cached ||x'||^2 in (Lambda^gamma_{h+1})^-1
+        self.cache = _NormCache()
 
     def add(self, phi: np.ndarray, x: np.ndarray, reward: float, cost_target: np.ndarray,
             nxt: _Candidates | None) -> None:
         self.q_reg.update(phi)
         self.g_reg.update(x, cost_target)
         self.phi.append(phi)
+        self.x.append(x)
         self.reward.append(reward)
         if self.store_next and nxt is not None:
             n = nxt.phi.shape[0]
             if n > self.n_max:
-                self.next_phi.widen(n)
-                self.next_valid.widen(n)
+                for buf in (self.next_phi, self.next_valid, self.qq, self.qg):
+                    buf.widen(n)
                 self.n_max = n
-            row = np.zeros((self.n_max, nxt.phi.shape[1]))
-            row[:n] = nxt.phi
+            row = np.zeros((nxt.phi.shape[1], self.n_max))
+            row[:, :n] = nxt.phi.T
             valid = np.zeros(self.n_max, dtype=bool)
             valid[:n] = True
             self.next_phi.append(row)
             self.next_valid.append(valid)
             self.next_upper.append(nxt.upper)
             self.next_lower.append(nxt.lower)
+            self.qq.append(0.0)  # computed exactly at the next sync
+            self.qg.append(0.0)
 
 
 @dataclass
@@ -153,6 +179,12 @@ class _Params:
     gamma: np.ndarray  # gamma^k_h, (d, m)
     g_inverse: np.ndarray  # (Lambda^{k,gamma}_h)^-1
     beta_2: float
+
+
+def _woodbury_terms(inverse: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """V = L^-1 U^T and M = (I + U L^-1 U^T)^-1 for new samples U (j, d) (Woodbury)."""
+    v = inverse @ u.T
+    return v, np.linalg.inv(np.eye(u.shape[0]) + u @ v)
 
 
 def _quad(x: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -363,19 +395,46 @@ class NCSLSVI:
             self._planned_logdet[h] = data.q_reg.logdet
 
     def _next_values(self, h: int) -> np.ndarray:
-        """V^k_{h+1}(s'_tau) = min(max_{a in A^k_{h+1}(s') ∪ {a0}} Q^k_{h+1}(s', a), H)."""
-        data = self.steps[h]
-        p = self._params(h + 1)
-        n = data.phi.n
+        """V^k_{h+1}(s'_tau) = min(max_{a in A^k_{h+1}(s') ∪ {a0}} Q^k_{h+1}(s', a), H).
+
+        Batched over all (stored transition, candidate) pairs by
+        :func:`safelsvi.kernels.next_state_values`; the quadratic forms are cached per pair
+        and updated with the samples added to step h+1's regressions since the last sync.
+        """
+        data, step = self.steps[h], self.steps[h + 1]
+        reg_q, reg_g, cache = step.q_reg, step.g_reg, data.cache
+        n, d = data.phi.n, self.d
         phi, valid = data.next_phi.view, data.next_valid.view
         upper, lower = data.next_upper.view, data.next_lower.view
-        out = np.empty(n)
+        qq, qg = data.qq.view, data.qg.view
+        exact = (cache.inv_q is None or cache.syncs >= EXACT_EVERY
+                 or reg_q.n - cache.n_q > d or reg_g.n - cache.n_g > d)
+        old = 0 if exact else cache.rows
         rows = max(1, _CHUNK_PAIRS // max(1, data.n_max))
-        for lo in range(0, n, rows):
-            sl = slice(lo, lo + rows)
-            q, adm = _evaluate(phi[sl], valid[sl], upper[sl], lower[sl], p, self.beta_1,
-                               self._nu_eff, self.H, self.safe)
-            out[sl] = np.minimum(np.max(np.where(adm, q, -np.inf), axis=1), self.H)
+        for lo in range(old, n, rows):  # rows without a current cache: exact forms
+            sl = slice(lo, min(n, lo + rows))
+            qq[sl] = kernels.exact_quadratic_forms(phi[sl], reg_q.inverse, centred=False)
+            if self.safe:
+                qg[sl] = kernels.exact_quadratic_forms(phi[sl], reg_g.inverse, centred=True)
+        none_v, none_m = np.zeros((d, 0)), np.zeros((0, 0))
+        vq, mq, vg, mg = none_v, none_m, none_v, none_m
+        if old:  # Woodbury terms of the samples added since the last sync
+            vq, mq = _woodbury_terms(cache.inv_q, step.phi.view[cache.n_q:reg_q.n])
+            if self.safe:
+                vg, mg = _woodbury_terms(cache.inv_g, step.x.view[cache.n_g:reg_g.n])
+        p = self._params(h + 1)
+        out = np.empty(n)
+        # rows [0, old) apply the Woodbury terms, rows [old, n) are already exact
+        for start, stop, terms in ((0, old, (vq, mq, vg, mg)),
+                                   (old, n, (none_v, none_m, none_v, none_m))):
+            for lo in range(start, stop, rows):
+                sl = slice(lo, min(stop, lo + rows))
+                out[sl] = kernels.next_state_values(
+                    phi[sl], valid[sl], upper[sl], lower[sl], qq[sl], qg[sl], p.w, p.gamma,
+                    *terms, self.beta_1, p.beta_2, self._nu_eff, self.H, self.safe)
+        cache.rows, cache.n_q, cache.n_g = n, reg_q.n, reg_g.n
+        cache.inv_q, cache.inv_g = reg_q.inverse.copy(), reg_g.inverse.copy()
+        cache.syncs = 0 if exact else cache.syncs + 1
         return out
 
     @property

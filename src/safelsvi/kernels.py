@@ -1,0 +1,213 @@
+"""Fast kernels of the backward induction (Algorithm 1, lines 9-12), behind small functions.
+
+The backward induction evaluates, at every stored next state s'_tau and for every candidate
+action a (a0 first), the optimistic Q^k_{h+1}(s', a) and whether a lies in A^k_{h+1}(s'),
+and reduces to V^k_{h+1}(s') = min(max_{admissible} Q, H).  The expensive parts are the
+two quadratic forms per pair, ||phi||^2 in (Lambda^Q)^-1 and ||x||^2 in (Lambda^gamma)^-1.
+They are cached per pair and brought up to date with the samples added since the last
+sync by the Woodbury identity,
+
+    ||v||^2_{(L + U U^T)^-1} = ||v||^2_{L^-1} - z^T (I + U^T L^-1 U)^-1 z,  z = U^T L^-1 v,
+
+which costs d j flops per pair for j new samples (j = 1 with every-episode updates)
+instead of d^2; a periodic exact recomputation bounds the drift.
+
+:func:`next_state_values` has two implementations with the same contract: a NumPy one
+(always available) and a fused single-pass Numba one (used when numba is installed and
+``SAFELSVI_KERNEL`` is not ``numpy``).  The slow, obvious twin of both is
+``tests/agents/reference.py``.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+__all__ = ["KERNEL", "exact_quadratic_forms", "next_state_values"]
+
+try:  # pragma: no cover - exercised when numba is installed
+    import numba as _numba
+except ImportError:  # pragma: no cover
+    _numba = None
+
+
+def _choose_kernel() -> str:
+    wanted = os.environ.get("SAFELSVI_KERNEL", "auto").strip().lower()
+    if wanted not in ("auto", "numpy", "numba"):
+        raise ValueError(f"SAFELSVI_KERNEL must be auto, numpy or numba, got {wanted!r}")
+    if wanted == "numba" and _numba is None:
+        raise ImportError("SAFELSVI_KERNEL=numba but numba is not installed "
+                          "(pip install safelsvi[fast])")
+    if wanted == "auto":
+        return "numba" if _numba is not None else "numpy"
+    return wanted
+
+
+#: The kernel in use: "numba" or "numpy".
+KERNEL = _choose_kernel()
+
+
+def exact_quadratic_forms(phi: np.ndarray, a: np.ndarray, centred: bool) -> np.ndarray:
+    """x^T A x for every pair: x = phi (centred=False) or phi - phi(a0) (centred=True).
+
+    phi: (k, d, n), candidates on the last axis with a0 first; returns (k, n).
+    """
+    x = phi - phi[:, :, :1] if centred else phi
+    return np.maximum(np.sum(np.matmul(a, x) * x, axis=1), 0.0)
+
+
+def _project(phi: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """phi^T v per pair: (k, d, n) x (d, c) -> (k, n, c)."""
+    return np.einsum("kdn,dc->knc", phi, v, optimize=True)
+
+
+def _woodbury_numpy(q: np.ndarray, phi: np.ndarray, v: np.ndarray, m: np.ndarray,
+                    centred: bool) -> None:
+    """In place: q -= z^T M z with z = V^T x per pair (x = phi or phi - phi(a0))."""
+    z = _project(phi, v)  # (k, n, j)
+    if centred:
+        z = z - z[:, :1, :]
+    q -= np.einsum("knj,knj->kn", z @ m, z)
+    np.maximum(q, 0.0, out=q)
+
+
+def _values_numpy(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, beta_1, beta_2,
+                  nu, horizon, safe):
+    if vq.shape[1]:
+        _woodbury_numpy(qq, phi, vq, mq, centred=False)
+    if safe and vg.shape[1]:
+        _woodbury_numpy(qg, phi, vg, mg, centred=True)
+    q = _project(phi, w[:, None])[..., 0] + beta_1 * np.sqrt(qq)
+    if safe:
+        width = beta_2 * np.sqrt(qg)
+        q += nu * horizon * width
+        pred = _project(phi, gamma)
+        pred -= pred[:, :1, :]
+        wd = width[..., None]
+        ok = (pred + wd <= upper[:, None, :]) & (pred - wd >= lower[:, None, :])
+        admissible = valid & np.all(ok, axis=-1)
+        admissible[:, 0] = True
+    else:
+        admissible = valid
+    return np.minimum(np.max(np.where(admissible, q, -np.inf), axis=1), horizon)
+
+
+if _numba is not None:  # pragma: no branch
+
+    @_numba.njit(cache=True, fastmath=True, nogil=True)
+    def _values_numba(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, beta_1,
+                      beta_2, nu, horizon, safe):  # pragma: no cover - compiled
+        # One pass per stored next state; the rows are stored transposed (d, n), so the
+        # inner loops run contiguously over the candidates and vectorise.
+        k, d, n = phi.shape
+        m = gamma.shape[1]
+        jq, jg = vq.shape[1], vg.shape[1]
+        out = np.empty(k)
+        lin = np.empty(n)
+        acc = np.empty(n)
+        width = np.empty(n)
+        zq = np.empty((jq, n))
+        zg = np.empty((jg, n))
+        pred = np.empty((m, n))
+        for r in range(k):
+            pt = phi[r]
+            # lin = phi . w, z = phi . V, pred = phi . gamma   (vectorised over a)
+            lin[:] = 0.0
+            for i in range(d):
+                wi = w[i]
+                for a in range(n):
+                    lin[a] += pt[i, a] * wi
+            if jq > 0:
+                zq[:, :] = 0.0
+                for j in range(jq):
+                    for i in range(d):
+                        vij = vq[i, j]
+                        for a in range(n):
+                            zq[j, a] += pt[i, a] * vij
+                acc[:] = 0.0
+                for j in range(jq):
+                    for l in range(jq):
+                        mjl = mq[j, l]
+                        for a in range(n):
+                            acc[a] += zq[j, a] * mjl * zq[l, a]
+                for a in range(n):
+                    v = qq[r, a] - acc[a]
+                    qq[r, a] = v if v > 0.0 else 0.0
+            if safe:
+                if jg > 0:
+                    zg[:, :] = 0.0
+                    for j in range(jg):
+                        for i in range(d):
+                            vij = vg[i, j]
+                            for a in range(n):
+                                zg[j, a] += pt[i, a] * vij
+                    for j in range(jg):
+                        z0 = zg[j, 0]
+                        for a in range(n):
+                            zg[j, a] -= z0
+                    acc[:] = 0.0
+                    for j in range(jg):
+                        for l in range(jg):
+                            mjl = mg[j, l]
+                            for a in range(n):
+                                acc[a] += zg[j, a] * mjl * zg[l, a]
+                    for a in range(n):
+                        v = qg[r, a] - acc[a]
+                        qg[r, a] = v if v > 0.0 else 0.0
+                pred[:, :] = 0.0
+                for c in range(m):
+                    for i in range(d):
+                        gic = gamma[i, c]
+                        for a in range(n):
+                            pred[c, a] += pt[i, a] * gic
+                    p0 = pred[c, 0]
+                    for a in range(n):
+                        pred[c, a] -= p0
+                for a in range(n):
+                    width[a] = beta_2 * np.sqrt(qg[r, a])
+            best = -np.inf
+            for a in range(n):
+                q = lin[a] + beta_1 * np.sqrt(qq[r, a])
+                ok = valid[r, a]
+                if safe:
+                    q += nu * horizon * width[a]
+                    for c in range(m):
+                        ok = ok and (pred[c, a] + width[a] <= upper[r, c]) and (
+                            pred[c, a] - width[a] >= lower[r, c])
+                if a == 0:
+                    ok = True  # a0 is always admissible
+                if ok and q > best:
+                    best = q
+            out[r] = best if best < horizon else horizon
+        return out
+
+
+def next_state_values(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray,
+                      lower: np.ndarray, qq: np.ndarray, qg: np.ndarray, w: np.ndarray,
+                      gamma: np.ndarray, vq: np.ndarray, mq: np.ndarray, vg: np.ndarray,
+                      mg: np.ndarray, beta_1: float, beta_2: float, nu: float, horizon: float,
+                      safe: bool, kernel: str | None = None) -> np.ndarray:
+    """V^k_{h+1}(s'_tau) for every stored next state, updating the cached norms in place.
+
+    Args:
+        phi: (k, d, n) candidate features at the next states (transposed), a0 in column 0.
+        valid: (k, n) real candidates (False on padding).
+        upper, lower: (k, m) translated thresholds at the next states (Remark 2.4).
+        qq, qg: (k, n) cached ||phi||^2_{(Lambda^Q)^-1} and ||x||^2_{(Lambda^gamma)^-1},
+            brought up to date in place by the Woodbury terms (vq, mq), (vg, mg).
+        w: (d,) w^k_{h+1};  gamma: (d, m) gamma^k_{h+1}.
+        vq, mq: (d, j) = L^-1 U and (j, j) = (I + U^T L^-1 U)^-1 for the Q Gram matrix
+            (j = 0: no update); vg, mg the same for the safety Gram matrix.
+        beta_1, beta_2, nu, horizon: the radii, nu and H.
+        safe: False for LSVI-UCB (no safe set, no g bonus).
+
+    Returns:
+        (k,) values min(max over A^k_{h+1}(s') ∪ {a0} of Q^k_{h+1}(s', a), H).
+    """
+    use = kernel or KERNEL
+    args = (phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, float(beta_1),
+            float(beta_2), float(nu), float(horizon), bool(safe))
+    if use == "numba":
+        return _values_numba(*args)
+    return _values_numpy(*args)
