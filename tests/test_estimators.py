@@ -1,0 +1,110 @@
+"""Ridge regression with an incremental inverse (Section 4) and the theory's constants."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from safelsvi import theory
+from safelsvi.estimators import RidgeRegression
+
+
+def _direct(xs, ys, lam):
+    gram = lam * np.eye(xs.shape[1]) + xs.T @ xs
+    return gram, np.linalg.inv(gram), np.linalg.solve(gram, xs.T @ ys)
+
+
+@pytest.mark.parametrize("refactor_every", [1, 7, 256, 10**9])
+def test_incremental_inverse_matches_direct(refactor_every):
+    rng = np.random.default_rng(0)
+    d, n, lam = 6, 500, 0.3
+    xs, ys = rng.normal(size=(n, d)) * 0.4, rng.normal(size=(n, 2))
+    reg = RidgeRegression(d, lam, n_targets=2, refactor_every=refactor_every)
+    for x, y in zip(xs, ys, strict=True):
+        reg.update(x, y)
+    gram, inv, est = _direct(xs, ys, lam)
+    assert np.allclose(reg.gram, gram, rtol=1e-13, atol=1e-13)
+    assert np.linalg.norm(reg.inverse - inv) / np.linalg.norm(inv) < 1e-9
+    assert np.allclose(reg.estimate(), est, atol=1e-10)
+    assert reg.logdet == pytest.approx(np.linalg.slogdet(gram)[1], abs=1e-9)
+    assert reg.log_det_ratio() == pytest.approx(np.linalg.slogdet(gram)[1] - d * math.log(lam))
+    x = rng.normal(size=(4, d))
+    assert np.allclose(reg.norms(x), np.sqrt(np.einsum("ij,jk,ik->i", x, inv, x)))
+
+
+def test_one_hot_features_give_count_norms():
+    reg = RidgeRegression(3, 2.0)
+    counts = [4, 0, 9]
+    for i, c in enumerate(counts):
+        for _ in range(c):
+            reg.update(np.eye(3)[i])
+    assert np.allclose(reg.norms(np.eye(3)), 1 / np.sqrt(np.array(counts) + 2.0))
+
+
+def test_1e5_rank_one_updates_with_norms_from_1e6_to_1_stay_within_1e9():
+    rng = np.random.default_rng(1)
+    d, lam = 6, 1.0
+    reg = RidgeRegression(d, lam, refactor_every=256)
+    scales = 10.0 ** rng.uniform(-6, 0, size=100_000)
+    xs = rng.normal(size=(100_000, d))
+    xs *= (scales / np.linalg.norm(xs, axis=1))[:, None]
+    for x in xs:
+        reg.update(x)
+    _, inv, _ = _direct(xs, np.zeros((len(xs), 0)), lam)
+    assert np.linalg.norm(reg.inverse - inv) / np.linalg.norm(inv) < 1e-9
+    assert np.all(np.isfinite(reg.inverse))
+
+
+def test_repeated_identical_features_keep_lambda_positive_definite():
+    reg = RidgeRegression(4, 1e-6, n_targets=1)
+    x = np.array([1.0, 0.0, 0.0, 0.0])
+    for _ in range(10_000):
+        reg.update(x, 0.5)
+    assert np.all(np.isfinite(reg.inverse))
+    assert np.all(np.linalg.eigvalsh(reg.gram) > 0)
+    assert reg.estimate()[0, 0] == pytest.approx(0.5, rel=1e-9)
+    assert reg.norms(np.eye(4))[1] == pytest.approx(1 / math.sqrt(1e-6))
+
+
+@pytest.mark.parametrize(("dim", "lam", "every"), [(0, 1.0, 1), (2, 0.0, 1), (2, float("nan"), 1),
+                                                   (2, 1.0, 0)])
+def test_bad_arguments(dim, lam, every):
+    with pytest.raises(ValueError):
+        RidgeRegression(dim, lam, refactor_every=every)
+
+
+def test_radii_closed_forms():
+    sigma, d, K, H, lam, delta = 0.05, 6, 1000, 3, 1.0, 0.05
+    assert theory.beta_2_paper(sigma, d, K, H, lam, delta) == pytest.approx(
+        sigma * math.sqrt(d * math.log((2 + 2 * K * H / lam) / delta)) + math.sqrt(lam * d))
+    assert theory.beta_2_paper(sigma, d, K, H, 0.25, delta, gamma_norm_bound=2.0) == (
+        pytest.approx(sigma * math.sqrt(d * math.log((2 + 8 * K * H) / delta)) + 0.5 * 2.0))
+    # log-det form with no data: sigma sqrt(2 log(1/delta)) + sqrt(lambda) S
+    assert theory.beta_2_logdet(sigma, 0.0, lam, delta, 2.0) == pytest.approx(
+        sigma * math.sqrt(2 * math.log(1 / delta)) + 2.0)
+    # the log-det radius is below the paper's while det(Lambda)/det(lambda I) < (1+KH/(d lam))^d
+    small = theory.beta_2_logdet(sigma, 5.0, lam, delta, math.sqrt(d))
+    assert small < theory.beta_2_paper(sigma, d, K, H, lam, delta)
+    assert theory.beta_1_paper(d, H, K, 0.3, delta, c_beta=2.0) == pytest.approx(
+        2.0 * d * H * math.sqrt(math.log(d * K / (0.3 * delta))))
+    assert theory.nu_paper(0.25) == 8.0
+    for bad in (0.0, 1.0, -0.1):
+        with pytest.raises(ValueError, match="delta"):
+            theory.beta_2_paper(sigma, d, K, H, lam, bad)
+
+
+def test_regret_bounds_closed_forms_and_shape():
+    kw = dict(horizon=3, d=6, delta=0.05, beta_1=2.0, beta_2=1.0, tau=0.3)
+    b = theory.regret_bound_local_point(episodes=1000, k_prime=100, **kw)
+    k2 = 900
+    first = 2 * 3 * math.sqrt(k2 * 3 * math.log(6 * k2 * 3 / 0.05))
+    second = 2 * (2.0 * 3 + 1.0 * 9 / 0.3) * 3 * math.sqrt(
+        2 * k2 * 6 * math.log((6 + 2 * 1000) / 6))
+    assert b == pytest.approx(100 * 3 + first + second)
+    # sqrt(K) growth up to logs: quadrupling K roughly doubles the bound
+    b1 = theory.regret_bound_star_convex(episodes=10_000, **kw)
+    b4 = theory.regret_bound_star_convex(episodes=40_000, **kw)
+    assert 1.9 < b4 / b1 < 2.4
+    assert theory.regret_bound_local_point(episodes=10, k_prime=10, **kw) == 30.0
