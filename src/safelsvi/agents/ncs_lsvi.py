@@ -431,15 +431,11 @@ class NCSLSVI:
                 sl = slice(lo, min(stop, lo + rows))
                 out[sl] = kernels.next_state_values(
                     phi[sl], valid[sl], upper[sl], lower[sl], qq[sl], qg[sl], p.w, p.gamma,
-                    *terms, self.beta_1, p.beta_2, self._nu_eff, self.H, self.safe)
+                    *terms, self.beta_1, p.beta_2, self.nu, self.H, self.safe)
         cache.rows, cache.n_q, cache.n_g = n, reg_q.n, reg_g.n
         cache.inv_q, cache.inv_g = reg_q.inverse.copy(), reg_g.inverse.copy()
         cache.syncs = 0 if exact else cache.syncs + 1
         return out
-
-    @property
-    def _nu_eff(self) -> float:
-        return self.nu
 
     def _should_plan(self) -> bool:
         """The update schedule (item 5): every episode, every 2^k, or determinant doubling."""
@@ -456,7 +452,7 @@ class NCSLSVI:
         """Q^k_h(s, .) and the membership of A^k_h(s) ∪ {a0} over the candidates (a0 first)."""
         valid = np.ones(cands.phi.shape[0], dtype=bool)
         return _evaluate(cands.phi, valid, cands.upper, cands.lower, self._params(h),
-                         self.beta_1, self._nu_eff, self.H, self.safe)
+                         self.beta_1, self.nu, self.H, self.safe)
 
     def _greedy(self, cands: _Candidates, h: int) -> tuple[int, np.ndarray]:
         """Line 13: a^k_h = argmax over A^k_h(s) ∪ {a0} of Q^k_h(s, a)."""
@@ -498,7 +494,7 @@ class NCSLSVI:
             self.problem.features(state, actions, h), dtype=float)], axis=0)
         valid = np.ones(phi.shape[0], dtype=bool)
         _, adm = _evaluate(phi, valid, cands.upper, cands.lower, self._params(h), self.beta_1,
-                           self._nu_eff, self.H, self.safe)
+                           self.nu, self.H, self.safe)
         return adm[1:]
 
     def greedy_policy(self) -> Any:
