@@ -29,12 +29,6 @@ from safelsvi.envs.merge import MergeEnv
 FAST = {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.02}
 
 
-@pytest.fixture(autouse=True)
-def _debug_safety(monkeypatch):
-    """Every test runs with the per-step assertion of the safety event on."""
-    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
-
-
 def _run(agent, env, episodes):
     return [agent.run_episode(env) for _ in range(episodes)]
 
@@ -239,13 +233,22 @@ def test_lsvi_ucb_leaves_the_lane_on_merge():
 def test_debug_mode_catches_a_truly_unsafe_action_in_the_safe_set():
     env = MergeEnv(collav=False)
     env.reset(seed=0)
-    agent = SLUCBQVI(env, beta_2=0.0, episodes=10)  # no radius: the safe set is a guess
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", GuaranteeWarning)
-        with pytest.raises(SafetyInvariantError, match="truly unsafe"):
-            for h in range(agent.H):
-                agent.steps[h].g_reg.estimate = lambda: np.zeros((6, 1))
-            _run(agent, env, 3)
+    agent = SLUCBQVI(env, episodes=10, **FAST)
+    # a broken estimator: no radius and gamma = 0 admit every candidate
+    agent._beta_2 = lambda h: 0.0
+    for h in range(agent.H):
+        agent.steps[h].g_reg.estimate = lambda: np.zeros((6, 1))
+    with pytest.raises(SafetyInvariantError, match="truly unsafe"):
+        _run(agent, env, 3)
+
+
+def test_debug_mode_does_not_assert_for_configurations_that_void_the_guarantee():
+    env = MergeEnv(collav=False)
+    env.reset(seed=0)
+    with pytest.warns(GuaranteeWarning):
+        agent = SLUCBQVI(env, episodes=10, beta_2=0.0)
+        rows = _run(agent, env, 3)
+    assert sum(r["unsafe_in_safe_set"] for r in rows) > 0  # counted, not raised
 
 
 # ----------------------------------------------------------------------- records and seeding

@@ -14,7 +14,7 @@ KERNELS = ["numpy"] + (["numba"] if kernels._numba is not None else [])
 
 def _direct_values(phi, valid, upper, lower, inv_q, inv_g, w, gamma, beta_1, beta_2, nu, H):
     """One pair at a time, with the exact inverses (the obvious computation)."""
-    k, d, n = phi.shape
+    k, _, n = phi.shape
     out = np.empty(k)
     for r in range(k):
         best = -np.inf

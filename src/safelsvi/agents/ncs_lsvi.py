@@ -511,7 +511,8 @@ class NCSLSVI:
         if phase == 2 and self._should_plan():
             self._plan()
         p, exact, H = self.problem, is_exact(self.problem), self.H
-        debug = debug_safety_enabled() and self.safe
+        # debug mode asserts the safety event of configurations that claim the guarantee
+        debug = debug_safety_enabled() and self.safe and not self.guarantee_void
         transitions, step_values, step_rewards, sizes = [], [], [], []
         unsafe_in_set, total_obs_reward = 0, 0.0
         cands = self._candidates(obs, 0)
