@@ -417,3 +417,19 @@ def test_environment_lacking_protocol_is_refused():
 
         make_agent(NoSampler(), "ncs-lsvi")
     assert isinstance(make_agent(MergeEnv(), "safe-baseline"), SafeBaseline)
+
+
+def test_near_singular_gram_matrices_give_no_nan_and_no_loss_of_safety():
+    env = MergeEnv(collav=True)
+    obs, _ = env.reset(seed=0)
+    agent = NCSLSVI(env, k_prime=0, episodes=10_000, lam=1e-6, beta_2_form="logdet")
+    agent._resolve(obs)
+    cands = agent._candidates(obs, 0)
+    nxt = agent._candidates(env._transition_batch(obs, cands.actions[0]), 1)
+    for _ in range(5000):  # the same transition again and again: x = 0, phi fixed
+        agent._store(0, cands, cands.actions[0], 0.0, 0.001, nxt)
+    agent._plan()
+    q, adm = agent._greedy_arrays(cands, 0)
+    assert np.all(np.isfinite(q))
+    assert np.all(np.isfinite(agent._w[0]))
+    assert not np.any(adm[1:] & ~env.is_safe(obs, cands.actions[1:], 0))
