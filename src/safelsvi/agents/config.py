@@ -95,6 +95,33 @@ def _positive(name: str, value: Any, allow_none: bool = False, allow_zero: bool 
         raise HyperparameterError(f"{name} must be a finite number {kind}, got {value!r}")
 
 
+def _integer(name: str, value: Any, minimum: int, allow_none: bool = False) -> None:
+    if value is None and allow_none:
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise HyperparameterError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
+def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise HyperparameterError(f"{name} must be one of {allowed}, got {value!r}")
+
+
+def _common(cfg: Any) -> None:
+    """Checks shared by the LSVI-based configs: K, delta, lambda, beta_1, schedule."""
+    _integer("episodes", cfg.episodes, 1, allow_none=True)
+    if isinstance(cfg.delta, bool) or not (
+        isinstance(cfg.delta, (int, float)) and 0 < cfg.delta < 1
+    ):
+        raise HyperparameterError(f"delta must be in (0, 1), got {cfg.delta!r}")
+    _positive("lam", cfg.lam)
+    _positive("c_beta", cfg.c_beta)
+    _positive("beta_1", cfg.beta_1, allow_none=True, allow_zero=True)
+    _positive("beta_1_scale", cfg.beta_1_scale)
+    _choice("update_schedule", cfg.update_schedule, UPDATE_SCHEDULES)
+    _integer("refactor_every", cfg.refactor_every, 1)
+
+
 @dataclass
 class NCSLSVIConfig(Hyperparameters):
     """NCS-LSVI (Algorithm 1).  Defaults follow Theorem 5.4 unless stated."""
@@ -155,37 +182,16 @@ class NCSLSVIConfig(Hyperparameters):
         "exact refactorisation period of the incremental inverses", default=256)
 
     def validate(self) -> None:
-        if isinstance(self.k_prime, bool) or not isinstance(self.k_prime, int) or self.k_prime < 0:
-            raise HyperparameterError(f"k_prime must be an integer >= 0, got {self.k_prime!r}")
-        if self.episodes is not None and (
-            isinstance(self.episodes, bool) or not isinstance(self.episodes, int)
-            or self.episodes < 1
-        ):
-            raise HyperparameterError(f"episodes must be an integer >= 1, got {self.episodes!r}")
-        if not (isinstance(self.delta, (int, float)) and 0 < self.delta < 1):
-            raise HyperparameterError(f"delta must be in (0, 1), got {self.delta!r}")
-        _positive("lam", self.lam)
+        _integer("k_prime", self.k_prime, 0)
+        _common(self)
         _positive("epsilon", self.epsilon, allow_none=True)
         _positive("sigma", self.sigma, allow_none=True, allow_zero=True)
-        _positive("c_beta", self.c_beta)
-        _positive("beta_1", self.beta_1, allow_none=True, allow_zero=True)
-        _positive("beta_1_scale", self.beta_1_scale)
         _positive("beta_2", self.beta_2, allow_none=True, allow_zero=True)
         _positive("beta_2_scale", self.beta_2_scale)
         _positive("gamma_norm_bound", self.gamma_norm_bound, allow_none=True, allow_zero=True)
         _positive("nu", self.nu, allow_none=True, allow_zero=True)
         _positive("tau", self.tau, allow_none=True)
-        if self.beta_2_form not in BETA_2_FORMS:
-            raise HyperparameterError(
-                f"beta_2_form must be one of {BETA_2_FORMS}, got {self.beta_2_form!r}")
-        if self.update_schedule not in UPDATE_SCHEDULES:
-            raise HyperparameterError(
-                f"update_schedule must be one of {UPDATE_SCHEDULES}, got "
-                f"{self.update_schedule!r}")
-        if (isinstance(self.refactor_every, bool) or not isinstance(self.refactor_every, int)
-                or self.refactor_every < 1):
-            raise HyperparameterError(
-                f"refactor_every must be an integer >= 1, got {self.refactor_every!r}")
+        _choice("beta_2_form", self.beta_2_form, BETA_2_FORMS)
 
 
 @dataclass
@@ -220,25 +226,7 @@ class LSVIUCBConfig(Hyperparameters):
                                 default=256)
 
     def validate(self) -> None:
-        if self.episodes is not None and (
-            isinstance(self.episodes, bool) or not isinstance(self.episodes, int)
-            or self.episodes < 1
-        ):
-            raise HyperparameterError(f"episodes must be an integer >= 1, got {self.episodes!r}")
-        if not (isinstance(self.delta, (int, float)) and 0 < self.delta < 1):
-            raise HyperparameterError(f"delta must be in (0, 1), got {self.delta!r}")
-        _positive("lam", self.lam)
-        _positive("c_beta", self.c_beta)
-        _positive("beta_1", self.beta_1, allow_none=True, allow_zero=True)
-        _positive("beta_1_scale", self.beta_1_scale)
-        if self.update_schedule not in UPDATE_SCHEDULES:
-            raise HyperparameterError(
-                f"update_schedule must be one of {UPDATE_SCHEDULES}, got "
-                f"{self.update_schedule!r}")
-        if (isinstance(self.refactor_every, bool) or not isinstance(self.refactor_every, int)
-                or self.refactor_every < 1):
-            raise HyperparameterError(
-                f"refactor_every must be an integer >= 1, got {self.refactor_every!r}")
+        _common(self)
 
 
 @dataclass
@@ -254,8 +242,6 @@ class SafeBaselineConfig(Hyperparameters):
         "S used to shrink eps per state (see NCS-LSVI); None: sqrt(d)", default=None)
 
     def validate(self) -> None:
-        if self.policy not in ("safe-action", "exploration"):
-            raise HyperparameterError(
-                f"policy must be 'safe-action' or 'exploration', got {self.policy!r}")
+        _choice("policy", self.policy, ("safe-action", "exploration"))
         _positive("epsilon", self.epsilon, allow_none=True)
         _positive("gamma_norm_bound", self.gamma_norm_bound, allow_none=True)
