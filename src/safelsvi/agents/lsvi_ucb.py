@@ -47,6 +47,8 @@ class LSVIUCB(NCSLSVI):
         out: dict[str, Any] = {"algorithm": self.name, **self.config.to_dict()}
         if self._resolved:
             out.update(episodes=self.episodes, beta_1=self.beta_1)
+        out.update(feature_dim=self.d, horizon=self.H,
+                   feature_bound=float(self.problem.feature_bound))
         out["guarantee_void"] = True
         out["guarantee_notes"] = ["unconstrained: LSVI-UCB has no safety guarantee"]
         return out

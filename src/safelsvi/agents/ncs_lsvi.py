@@ -302,6 +302,7 @@ class NCSLSVI:
         self.epsilon = float(eps) if eps is not None else float("nan")
         self._check_guarantee()
         self._resolved = True
+        self._beta_2_start = self._beta_2(0)  # before any data (log-det form: smallest)
 
     def _check_guarantee(self) -> None:
         """Record (and warn about) any setting that voids the safety guarantee."""
@@ -355,9 +356,12 @@ class NCSLSVI:
         if self._resolved:
             out.update(
                 episodes=self.episodes, tau=self.tau, nu=self.nu, beta_1=self.beta_1,
-                beta_2_paper_formula=self._beta_2_formula, beta_2_initial=self._beta_2(0),
+                beta_2_paper_formula=self._beta_2_formula, beta_2_initial=self._beta_2_start,
+                beta_2_final=[self._beta_2(h) for h in range(self.H)],
                 sigma=self.sigma, gamma_norm_bound=self.S, epsilon=self.epsilon,
             )
+        out.update(feature_dim=self.d, horizon=self.H,
+                   feature_bound=float(self.problem.feature_bound))
         out["guarantee_void"] = self.guarantee_void
         out["guarantee_notes"] = list(self.guarantee_notes)
         return out
