@@ -1,0 +1,197 @@
+"""Execution backends: ``serial``, ``local`` (a process pool) and ``ray``.
+
+Each backend is a function ``backend(tasks, *, workers, ray_address, progress)`` that
+executes every task with :func:`safelsvi.experiments.runner.execute_run` (which writes the
+run's files) and reports each finished run to ``progress``.  Results are bit-identical
+across backends (apart from wall-clock times): a run's randomness comes from its own
+SeedSequence, and every worker runs BLAS single-threaded.
+
+* ``serial``: in this process, one run after the other (with a per-episode progress bar).
+* ``local``: ``concurrent.futures.ProcessPoolExecutor`` with ``workers`` processes
+  (default ``os.cpu_count()``), started with the ``spawn`` method and with
+  ``OMP_NUM_THREADS=1`` etc. in their environment, so that BLAS never over-subscribes the
+  cores.  As with any ``spawn`` pool, a script that calls :func:`run_experiment` with
+  this backend must do so under ``if __name__ == "__main__":`` (the command line does).
+* ``ray``: ``ray.init(address=ray_address)`` if an address is given (e.g. ``"auto"``), else
+  a local Ray with ``num_cpus=workers or 2``; the same environment variables go to the
+  workers through ``runtime_env``.  A Ray that is already initialised is used as it is
+  (and not shut down).  Workers also return the files' bytes, and the driver writes any
+  run file that is not visible on its own file system (a cluster without shared storage).
+  Needs ``pip install safelsvi[ray]``.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+__all__ = ["BACKENDS", "THREAD_ENV", "BackendError", "get_backend", "run_local", "run_ray",
+           "run_serial"]
+
+#: Environment of every worker: single-threaded BLAS / OpenMP.
+THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "VECLIB_MAXIMUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+}
+
+
+class BackendError(ValueError):
+    """An unknown or unavailable backend, or bad backend options."""
+
+
+def _failed(task: Mapping[str, Any], exc: BaseException) -> Exception:
+    from safelsvi.experiments.runner import RunFailedError
+
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return RunFailedError(f"run {task['run_id']} failed: {type(exc).__name__}: {text}")
+
+
+# ------------------------------------------------------------------------------ serial
+def run_serial(tasks: Sequence[Mapping[str, Any]], *, workers: int | None = None,
+               ray_address: str | None = None, progress: Any) -> None:
+    from safelsvi.experiments.runner import execute_run
+
+    for task in tasks:
+        callback = progress.run_started(task, per_episode=True)
+        try:
+            result = execute_run(task, callback=callback)
+        except Exception as exc:
+            raise _failed(task, exc) from exc
+        progress.run_finished(task, result)
+
+
+# ------------------------------------------------------------------------------- local
+def _init_worker() -> None:
+    """Pool initializer: single-threaded BLAS for anything loaded from now on, and exit
+    when the driver dies (a killed driver leaves no orphaned workers; run files are
+    written atomically, so an abandoned run leaves nothing partial)."""
+    os.environ.update(THREAD_ENV)
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="safelsvi-parent-watch", daemon=True).start()
+
+
+@contextmanager
+def _thread_env() -> Iterator[None]:
+    """THREAD_ENV in this process's environment while worker processes start."""
+    saved = {k: os.environ.get(k) for k in THREAD_ENV}
+    os.environ.update(THREAD_ENV)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def run_local(tasks: Sequence[Mapping[str, Any]], *, workers: int | None = None,
+              ray_address: str | None = None, progress: Any) -> None:
+    from safelsvi.experiments.runner import execute_run
+
+    n = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
+    context = multiprocessing.get_context("spawn")
+    with _thread_env(), concurrent.futures.ProcessPoolExecutor(
+            max_workers=n, mp_context=context, initializer=_init_worker) as pool:
+        futures = {pool.submit(execute_run, task): task for task in tasks}
+        try:
+            for future in concurrent.futures.as_completed(futures):
+                task = futures[future]
+                try:
+                    result = future.result()
+                except Exception as exc:
+                    raise _failed(task, exc) from exc
+                progress.run_finished(task, result)
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+
+# --------------------------------------------------------------------------------- ray
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ModuleNotFoundError:
+        raise BackendError("the ray backend needs Ray, which is not installed: "
+                           "pip install safelsvi[ray]") from None
+    return ray
+
+
+def run_ray(tasks: Sequence[Mapping[str, Any]], *, workers: int | None = None,
+            ray_address: str | None = None, progress: Any) -> None:
+    from safelsvi.experiments.runner import execute_run, run_status, write_payload
+
+    ray = _import_ray()
+    started = False
+    if not ray.is_initialized():
+        common = {"runtime_env": {"env_vars": dict(THREAD_ENV)}, "log_to_driver": False,
+                  "logging_level": "ERROR"}
+        if ray_address:
+            ray.init(address=ray_address, **common)
+        else:
+            ray.init(num_cpus=workers or 2, include_dashboard=False, **common)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(execute_run)
+        if not started:  # a Ray initialised elsewhere: the thread limits go per task
+            remote = remote.options(runtime_env={"env_vars": dict(THREAD_ENV)})
+        refs = {}
+        for task in tasks:
+            refs[remote.remote({**task, "return_payload": True})] = task
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            task = refs[done[0]]
+            try:
+                result = ray.get(done[0])
+            except Exception as exc:
+                for ref in pending:
+                    ray.cancel(ref, force=True)
+                cause = getattr(exc, "cause", None) or exc
+                raise _failed(task, cause) from exc
+            payload = result.pop("payload", {})
+            runs_dir = Path(task["runs_dir"])
+            if run_status(runs_dir, task) != "complete":
+                write_payload(runs_dir, payload)
+            progress.run_finished(task, result)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+BACKENDS: dict[str, Callable[..., None]] = {
+    "serial": run_serial,
+    "local": run_local,
+    "ray": run_ray,
+}
+
+
+def get_backend(name: str) -> Callable[..., None]:
+    """The backend function of a name; :class:`BackendError` if unknown or unavailable."""
+    if name not in BACKENDS:
+        import difflib
+
+        close = difflib.get_close_matches(str(name), list(BACKENDS), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise BackendError(f"unknown backend {name!r}{hint}; known: {', '.join(BACKENDS)}")
+    if name == "ray":
+        _import_ray()
+    return BACKENDS[name]

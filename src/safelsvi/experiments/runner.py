@@ -1,0 +1,302 @@
+"""Run an experiment into a results directory, resumably, on any backend.
+
+:func:`run_experiment` checks the spec and the output directory before anything is
+written, writes ``config.json``, runs every run whose files are not complete yet (on the
+``serial``, ``local`` or ``ray`` backend, :mod:`safelsvi.experiments.backends`), then
+merges the run tables into ``episodes.parquet`` and writes ``summary.json``
+(layout: :mod:`safelsvi.experiments.schema`; files: :mod:`safelsvi.experiments.results`).
+
+Resuming: running the same spec into the same directory again skips the runs whose
+parquet is readable (with the right run id, rows and columns) and whose JSON (and
+snapshot file, if requested) is readable; a truncated or corrupt run is deleted and run
+again, with a message.  Every run draws its randomness from
+``SeedSequence(root_seed, spawn_key=(seed,))`` only, so the merged table of an
+interrupted and resumed experiment equals that of an uninterrupted one in every column
+but :data:`~safelsvi.experiments.schema.NONDETERMINISTIC_COLUMNS`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+import warnings
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safelsvi.experiments import results
+from safelsvi.experiments.schema import CONFIG_FILE, RUNS_DIR, TABLE_FILE
+from safelsvi.experiments.spec import ExperimentSpec, RunSpec, SpecError, _to_python
+
+__all__ = [
+    "ResultsDirError",
+    "RunFailedError",
+    "check_out_dir",
+    "execute_run",
+    "make_tasks",
+    "run_experiment",
+]
+
+#: format version of config.json (not part of the fingerprint)
+CONFIG_FORMAT = 1
+SEEDING = "numpy.random.SeedSequence(root_seed, spawn_key=(seed,))"
+
+
+class ResultsDirError(ValueError):
+    """The output directory cannot take this experiment's results (nothing was written)."""
+
+
+class RunFailedError(RuntimeError):
+    """A run raised; the runs finished before it keep their files (re-run to resume)."""
+
+
+# ------------------------------------------------------------------------ worker side
+def execute_run(task: Mapping[str, Any], callback: Callable[[int, Any], None] | None = None
+                ) -> dict[str, Any]:
+    """Execute one run (a task of :func:`make_tasks`) and write its run files.
+
+    Module-level so that process pools and Ray workers can import it.  With
+    ``task["write"]`` false the files are not written; with ``task["return_payload"]``
+    their bytes are returned under ``"payload"`` (a driver on another machine writes them).
+    """
+    from safelsvi.agents import train
+    from safelsvi.envs import make
+
+    run = RunSpec.from_dict(task["run"])
+    root_seed = int(task["root_seed"])
+    env = make(run.env, **_to_python(run.env_kwargs))
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        # guarantee warnings are recorded in the config (guarantee_notes)
+        warnings.simplefilter("ignore")
+        record = train(env, run.algorithm, run.episodes, seed=run.seed_sequence(root_seed),
+                       snapshot_episodes=run.snapshot_episodes, callback=callback,
+                       **run.hyperparameters)
+    seconds = time.perf_counter() - start
+    run_id = task["run_id"]
+    config = {**record.config, "env": run.env, "run_id": run_id, "run_seed": run.seed,
+              "root_seed": root_seed, "spawn_key": [run.seed],
+              "env_kwargs": run.env_kwargs, "setting": task["setting"],
+              "optimal_value": float(record.optimal_value)}
+    table = results.run_table(record, env=run.env, algorithm=run.algorithm,
+                              setting=task["setting"], seed=run.seed,
+                              swept=[tuple(s) for s in task["swept"]],
+                              metadata={"safelsvi.run_id": run_id})
+    payload = {f"{run_id}.json": results.json_bytes(config),
+               f"{run_id}.parquet": results.table_bytes(table)}
+    if run.snapshot_episodes:
+        payload[f"{run_id}.npz"] = results.npz_bytes(results.snapshot_arrays(record.snapshots))
+    if task.get("write", True) and (not task.get("return_payload", False)
+                                    or Path(task["runs_dir"]).is_dir()):
+        write_payload(task["runs_dir"], payload)
+    regret = record["cumulative_regret"]
+    out = {"run_id": run_id, "episodes": len(record),
+           "final_cumulative_regret": float(regret[-1]) if len(record) else 0.0,
+           "total_violations": record.total_violations, "seconds": seconds}
+    if task.get("return_payload", False):
+        out["payload"] = payload
+    return out
+
+
+def write_payload(runs_dir: str | Path, payload: Mapping[str, bytes]) -> None:
+    """Write a run's files atomically, the parquet (the completion marker) last."""
+    runs_dir = Path(runs_dir)
+    for name in sorted(payload, key=lambda n: n.endswith(".parquet")):
+        results.atomic_write_bytes(runs_dir / name, payload[name])
+
+
+# ------------------------------------------------------------------------ driver side
+def _probe_writable(directory: Path, target: Path | None = None) -> None:
+    try:
+        fd, name = tempfile.mkstemp(prefix=".safelsvi-probe-", dir=directory)
+    except OSError as exc:
+        what = (f"cannot create {str(target)!r}: {str(directory)!r} is not writable"
+                if target is not None else f"cannot write to {str(directory)!r}")
+        raise ResultsDirError(f"{what} ({exc.strerror or exc})") from None
+    os.close(fd)
+    os.unlink(name)
+
+
+def check_out_dir(out_dir: str | Path, spec: ExperimentSpec) -> bool:
+    """Refuse an unusable output directory before anything is written.
+
+    Returns True if the directory already holds this experiment (a resume).  Raises
+    :class:`ResultsDirError` if it holds another experiment (another fingerprint), is
+    not empty without a config.json, is not a directory, or is not writable.
+    """
+    out = Path(out_dir)
+    if out.exists() or out.is_symlink():
+        if not out.is_dir():
+            raise ResultsDirError(f"output {str(out)!r} exists and is not a directory")
+        config = out / CONFIG_FILE
+        if config.exists():
+            try:
+                existing = json.loads(config.read_text())
+                fingerprint = existing["fingerprint"]
+            except (OSError, ValueError, KeyError, TypeError):
+                raise ResultsDirError(f"{str(config)!r} is not a readable experiment "
+                                      f"config; refusing to write into {str(out)!r}") from None
+            if fingerprint != spec.fingerprint:
+                raise ResultsDirError(
+                    f"{str(out)!r} holds the results of another experiment "
+                    f"({existing.get('name')!r}, fingerprint {str(fingerprint)[:12]}, this one "
+                    f"{spec.fingerprint[:12]}); choose another output directory")
+            _probe_writable(out)
+            runs = out / RUNS_DIR
+            if runs.exists():
+                if not runs.is_dir():
+                    raise ResultsDirError(f"{str(runs)!r} is not a directory")
+                _probe_writable(runs)
+            return True
+        try:
+            nonempty = any(out.iterdir())
+        except OSError as exc:
+            raise ResultsDirError(f"cannot read {str(out)!r}: {exc.strerror or exc}") from None
+        if nonempty:
+            raise ResultsDirError(f"{str(out)!r} is not empty and holds no {CONFIG_FILE}; "
+                                  f"refusing to write into it")
+        _probe_writable(out)
+        return False
+    parent = out.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ResultsDirError(f"cannot create {str(out)!r}: {str(parent)!r} is not a "
+                              f"directory")
+    _probe_writable(parent, out)
+    return False
+
+
+def config_document(spec: ExperimentSpec) -> dict[str, Any]:
+    """The content of config.json: the canonical spec, derived views, the fingerprint."""
+    import safelsvi
+
+    return {**spec.to_dict(), "run_ids": spec.run_ids, "settings": spec.settings,
+            "swept_hyperparameters": spec.swept_hyperparameters,
+            "swept_env_kwargs": spec.swept_env_kwargs, "seeding": SEEDING,
+            "format": CONFIG_FORMAT, "safelsvi_version": safelsvi.__version__,
+            "fingerprint": spec.fingerprint}
+
+
+def make_tasks(spec: ExperimentSpec, runs_dir: str | Path) -> list[dict[str, Any]]:
+    """One picklable task per run, in run order (the input of :func:`execute_run`)."""
+    swept = spec.swept_hyperparameters
+    values = [spec.swept_values(i) for i in range(len(spec.runs))]
+    kinds = {name: results.swept_column_types(v[name] for v in values) for name in swept}
+    return [{"run": run.to_dict(), "run_id": run.run_id, "setting": spec.setting(i),
+             "root_seed": spec.root_seed, "runs_dir": str(runs_dir),
+             "swept": [[name, kinds[name], values[i][name]] for name in swept],
+             "write": True, "return_payload": False}
+            for i, run in enumerate(spec.runs)]
+
+
+def _remove_run(runs_dir: Path, run_id: str) -> None:
+    for ext in (".parquet", ".json", ".npz"):
+        (runs_dir / f"{run_id}{ext}").unlink(missing_ok=True)
+
+
+def run_status(runs_dir: Path, task: Mapping[str, Any]) -> str:
+    """``"complete"``, ``"missing"`` or a reason why the run's files are corrupt."""
+    run_id = task["run_id"]
+    parquet = runs_dir / f"{run_id}.parquet"
+    json_file = runs_dir / f"{run_id}.json"
+    npz = runs_dir / f"{run_id}.npz"
+    wants_npz = bool(task["run"]["snapshot_episodes"])
+    present = [p for p in (parquet, json_file, npz) if p.exists()]
+    if not parquet.exists():
+        return "missing" if not present else "incomplete (no parquet)"
+    try:
+        table = results.read_table(parquet)
+        meta = table.schema.metadata or {}
+        if meta.get(b"safelsvi.run_id", b"").decode() != run_id:
+            return "unreadable parquet (wrong run id)"
+        if table.num_rows != task["run"]["episodes"]:
+            return f"unreadable parquet ({table.num_rows} rows)"
+        names = table.column_names
+        from safelsvi.experiments.schema import BASE_COLUMNS
+
+        swept = [s[0] for s in task["swept"]]
+        if tuple(names[:len(BASE_COLUMNS)]) != BASE_COLUMNS or (
+                swept and names[-len(swept):] != swept):
+            return "unreadable parquet (columns)"
+    except Exception as exc:  # any read failure means a corrupt file
+        return f"unreadable parquet ({type(exc).__name__})"
+    try:
+        config = json.loads(json_file.read_text())
+        if config.get("run_id") != run_id:
+            return "wrong run JSON"
+    except (OSError, ValueError):
+        return "missing or unreadable run JSON"
+    if wants_npz:
+        try:
+            with np.load(npz) as data:
+                data["episodes"]
+        except Exception:
+            return "missing or unreadable snapshot file"
+    return "complete"
+
+
+def run_experiment(spec: ExperimentSpec, out_dir: str | Path, backend: str = "local",
+                   workers: int | None = None, ray_address: str | None = None,
+                   quiet: bool = False) -> Path:
+    """Run ``spec`` into ``out_dir`` and return the directory.
+
+    Args:
+        spec: the experiment (validated on construction).
+        out_dir: the results directory: new, empty, or holding this same experiment
+            (then finished runs are kept: a resume).
+        backend: ``"serial"``, ``"local"`` (a process pool) or ``"ray"``.
+        workers: processes of the pool / CPUs of a local Ray; default ``os.cpu_count()``
+            (a local Ray: 2).
+        ray_address: address of an existing Ray cluster (e.g. ``"auto"``).
+        quiet: no progress output.
+
+    Raises:
+        SpecError: an invalid spec; ResultsDirError: an unusable directory (both before
+        anything is written); BackendError: an unknown or unavailable backend;
+        RunFailedError: a run raised.
+    """
+    from safelsvi.experiments import backends
+    from safelsvi.experiments.progress import make_progress
+
+    if not isinstance(spec, ExperimentSpec):
+        raise SpecError(f"spec must be an ExperimentSpec, got {type(spec).__name__}")
+    runner = backends.get_backend(backend)
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                or workers < 1):
+        raise backends.BackendError(f"workers must be an integer >= 1, got {workers!r}")
+    out = Path(out_dir)
+    resume = check_out_dir(out, spec)
+    runs_dir = out / RUNS_DIR
+    if not resume:  # config.json first: a directory killed after this point is resumable
+        out.mkdir(parents=True, exist_ok=True)
+        results.atomic_write_bytes(out / CONFIG_FILE, results.json_bytes(config_document(spec)))
+    runs_dir.mkdir(exist_ok=True)
+    for stale in runs_dir.glob(".*.tmp"):  # leftovers of killed writers
+        stale.unlink(missing_ok=True)
+    tasks = make_tasks(spec, runs_dir)
+    pending, messages = [], []
+    for task in tasks:
+        status = run_status(runs_dir, task)
+        if status == "complete":
+            continue
+        if status != "missing":
+            messages.append(f"run {task['run_id']}: {status}; deleted, running it again")
+            _remove_run(runs_dir, task["run_id"])
+        pending.append(task)
+    with make_progress(len(tasks), len(tasks) - len(pending), quiet) as progress:
+        for text in messages:
+            progress.message(text)
+        if resume and len(pending) < len(tasks):
+            progress.message(f"{out}: resuming, {len(tasks) - len(pending)} of {len(tasks)} "
+                             f"runs already complete")
+        if pending:
+            runner(pending, workers=workers, ray_address=ray_address, progress=progress)
+        configs = [json.loads((runs_dir / f"{t['run_id']}.json").read_text()) for t in tasks]
+        results.write_merged(out, spec.run_ids, spec.swept_hyperparameters, configs)
+        progress.message(f"wrote {out / TABLE_FILE} ({len(tasks)} runs)")
+    return out

@@ -1,0 +1,682 @@
+"""Experiment specifications: runs, sweeps, canonical JSON, fingerprints and settings.
+
+A **run** (:class:`RunSpec`) is one training run: an environment (with constructor
+arguments), an algorithm, its hyperparameters, a seed index and a number of episodes.
+An **experiment** (:class:`ExperimentSpec`) is a named, ordered list of runs and a root
+seed.  Run ``i`` draws all its randomness from
+``numpy.random.SeedSequence(root_seed, spawn_key=(seed,))``: a run's results depend on
+its own spec and the root seed only, never on the number of workers or the run order,
+and runs of different algorithms with the same seed index share the environment noise
+(common random numbers).
+
+Every spec is validated when it is constructed (:class:`SpecError`, a ``ValueError`` with a
+one-line message): unknown environment, algorithm, hyperparameter or environment-argument
+names (with a did-you-mean), values of the wrong type or out of range (each algorithm's
+config is built with ``Config.from_overrides`` and each environment and agent is
+constructed once), duplicate runs and runs the results table could not tell apart.
+
+Canonical form and fingerprint
+------------------------------
+:meth:`ExperimentSpec.canonical_json` is ``{"name", "root_seed", "runs": [...]}`` dumped
+with sorted keys and no whitespace; :attr:`ExperimentSpec.fingerprint` is its SHA-256.
+Each run also has a canonical JSON and a ``run_id``,
+``<env>_<algorithm>_seed<seed>_<first 10 hex digits of its SHA-256>``.
+
+Settings
+--------
+The ``setting`` label of a run names its value of every *swept* hyperparameter:
+a hyperparameter is swept when its effective value (the given one, else the default of
+the algorithm's config dataclass) differs between two runs of the experiment whose
+algorithms have that hyperparameter.  The label is ``"k=v,k2=v2"`` over the swept
+hyperparameters the run's algorithm has, sorted by name (strings bare, other values as
+JSON), or ``"default"`` when there are none.  Environment arguments that differ between
+runs of the same environment enter the label the same way, prefixed ``env.`` (e.g.
+``"env.cost_noise=0.1,k_prime=30"``).  So ``k_prime = [1, 30]`` over NCS-LSVI and a
+SLUCB-QVI run give ``"k_prime=1"``, ``"k_prime=30"`` and ``"k_prime=0"``; an LSVI-UCB run
+(no ``k_prime``) is ``"default"``.  Two runs with the same (env, algorithm, setting, seed)
+are refused, as are runs of one (env, algorithm, setting) with different episode counts.
+
+Sweep files (TOML)
+------------------
+::
+
+    name = "merge-kprime"       # required
+    root_seed = 0               # default 0
+    episodes = 300              # K per run (both phases), or ...
+    # phase2_episodes = 1000    # ... K = k_prime + this (k_prime: 0 without phase 1)
+    seeds = "0-4"               # "0-4" (inclusive), "0,3,5", 3, or [0, 3, 5]; default "0"
+    snapshot_episodes = [0, 10] # optional: safe-set snapshots before these episodes
+
+    [[grid]]                    # one or more; the runs of all grids are concatenated
+    env = ["Merge-v0"]          # a string or a list
+    algorithm = ["ncs-lsvi"]    # a string or a list
+    # episodes / phase2_episodes / seeds / snapshot_episodes: per-grid overrides
+    [grid.hyperparameters]      # each value a list to sweep (or a single value)
+    k_prime = [1, 30]
+    beta_2_form = ["logdet"]
+    lam = [0.05]
+    [grid.env_kwargs]           # optional: fixed constructor arguments (not swept; use
+    cost_noise = 0.05           # several grids to vary them)
+
+A grid expands to the cartesian product env x algorithm x each hyperparameter list x
+seeds, in that order (seeds innermost).  ``examples/sweeps/`` has complete files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import functools
+import hashlib
+import importlib
+import inspect
+import itertools
+import json
+import math
+import re
+import warnings
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "ExperimentSpec",
+    "RunSpec",
+    "SpecError",
+    "canonical_json",
+    "load_sweep",
+    "parse_seeds",
+    "spec_from_dict",
+]
+
+
+class SpecError(ValueError):
+    """An invalid experiment specification (one-line message, raised before any run)."""
+
+
+# ----------------------------------------------------------------------------- helpers
+def canonical_json(obj: Any) -> str:
+    """Sorted keys, no whitespace, no NaN: the form that is hashed."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                      allow_nan=False)
+
+
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _one_line(text: Any) -> str:
+    return " ".join(str(text).split())
+
+
+def _suggest(name: str, known: Iterable[str]) -> str:
+    close = difflib.get_close_matches(str(name), list(known), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _jsonable(value: Any, where: str) -> Any:
+    """A JSON value (None, bool, int, finite float, str, lists, string-keyed tables)."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        if not math.isfinite(float(value)):
+            raise SpecError(f"{where}: value must be finite, got {float(value)!r}")
+        return float(value)
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v, where) for v in value]
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise SpecError(f"{where}: table keys must be strings, got {k!r}")
+            out[k] = _jsonable(v, f"{where}.{k}")
+        return out
+    raise SpecError(f"{where}: unsupported value {value!r} of type {type(value).__name__} "
+                    f"(expected a number, string, boolean or list)")
+
+
+def _to_python(value: Any) -> Any:
+    """JSON lists back to tuples (environment arguments such as ``goal=(3.0, 1.0)``)."""
+    if isinstance(value, list):
+        return tuple(_to_python(v) for v in value)
+    if isinstance(value, dict):
+        return {k: _to_python(v) for k, v in value.items()}
+    return value
+
+
+def _check_int(value: Any, where: str, minimum: int = 0) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise SpecError(f"{where} must be an integer >= {minimum}, got {value!r}")
+    if int(value) < minimum:
+        raise SpecError(f"{where} must be an integer >= {minimum}, got {int(value)}")
+    return int(value)
+
+
+def _label_value(value: Any) -> str:
+    return value if isinstance(value, str) else canonical_json(value)
+
+
+_SEED_RANGE = re.compile(r"^\s*(\d+)\s*-\s*(\d+)\s*$")
+
+
+def parse_seeds(value: Any, where: str = "seeds") -> tuple[int, ...]:
+    """Seed indices from ``"0-4"`` (inclusive), ``"0,3,5"``, ``3`` or ``[0, 3, 5]``."""
+    if isinstance(value, str):
+        text = value.strip()
+        m = _SEED_RANGE.match(text)
+        if m:
+            lo, hi = int(m.group(1)), int(m.group(2))
+            if lo > hi:
+                raise SpecError(f"malformed {where} {value!r}: range start {lo} > end {hi}")
+            seeds: list[Any] = list(range(lo, hi + 1))
+        else:
+            parts = [p.strip() for p in text.split(",")]
+            if not text or not all(p.isdigit() for p in parts):
+                raise SpecError(f"malformed {where} {value!r}: expected e.g. '0-4' or "
+                                f"'0,3,5' (non-negative integers)")
+            seeds = [int(p) for p in parts]
+    elif isinstance(value, (list, tuple)):
+        seeds = list(value)
+    else:
+        seeds = [value]
+    if not seeds:
+        raise SpecError(f"malformed {where} {value!r}: no seeds")
+    out = tuple(_check_int(s, f"each of {where}") for s in seeds)
+    if len(set(out)) != len(out):
+        raise SpecError(f"malformed {where} {value!r}: repeated seed")
+    return out
+
+
+# ------------------------------------------------------------------ envs and algorithms
+def _resolve_env(name: Any) -> str:
+    from safelsvi.envs import resolve_id
+
+    try:
+        return resolve_id(name).split("/", 1)[1]
+    except ValueError as exc:
+        raise SpecError(_one_line(exc)) from None
+
+
+def _resolve_algorithm(name: Any) -> str:
+    from safelsvi.agents import ALGORITHMS, resolve_algorithm
+
+    try:
+        cls = resolve_algorithm(name)
+    except ValueError as exc:
+        raise SpecError(_one_line(exc)) from None
+    return next(k for k, v in ALGORITHMS.items() if v is cls)
+
+
+def config_class(algorithm: str) -> type:
+    """The hyperparameter dataclass of an algorithm name."""
+    from safelsvi.agents import resolve_algorithm
+
+    return resolve_algorithm(algorithm).Config
+
+
+def hyperparameter_defaults(algorithm: str) -> dict[str, Any]:
+    """Defaults of an algorithm's hyperparameters (``episodes`` excluded: set per run)."""
+    return dict(_hyperparameter_defaults(algorithm))
+
+
+@functools.cache
+def _hyperparameter_defaults(algorithm: str) -> dict[str, Any]:
+    out = {}
+    for f in dataclasses.fields(config_class(algorithm)):
+        if f.name == "episodes":
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else None
+        out[f.name] = _jsonable(default, f.name)
+    return out
+
+
+def env_defaults(env: str) -> dict[str, Any]:
+    """Constructor defaults of an environment, with its registration's kwargs applied."""
+    return dict(_env_defaults(env))
+
+
+@functools.cache
+def _env_defaults(env: str) -> dict[str, Any]:
+    from safelsvi.envs import ENVIRONMENTS
+
+    entry_point, kwargs, _ = ENVIRONMENTS[env]
+    module, _, qualname = entry_point.partition(":")
+    cls = getattr(importlib.import_module(module), qualname)
+    out: dict[str, Any] = {}
+    for name, param in inspect.signature(cls.__init__).parameters.items():
+        if name == "self" or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
+            continue
+        default = None if param.default is inspect.Parameter.empty else param.default
+        try:
+            out[name] = _jsonable(default, name)
+        except SpecError:
+            out[name] = repr(default)
+    for name, value in kwargs.items():
+        out[name] = _jsonable(value, name)
+    return out
+
+
+def _env_accepts_any(env: str) -> bool:
+    from safelsvi.envs import ENVIRONMENTS
+
+    module, _, qualname = ENVIRONMENTS[env][0].partition(":")
+    cls = getattr(importlib.import_module(module), qualname)
+    return any(p.kind == p.VAR_KEYWORD
+               for p in inspect.signature(cls.__init__).parameters.values())
+
+
+# ---------------------------------------------------------------------------- RunSpec
+@dataclass(frozen=True)
+class RunSpec:
+    """One run: ``train(make(env, **env_kwargs), algorithm, episodes, seed=SeedSequence(
+    root_seed, spawn_key=(seed,)), snapshot_episodes=..., **hyperparameters)``.
+
+    Normalised on construction: ``env`` becomes the short id (``"Merge-v0"``),
+    ``algorithm`` the command-line name, values JSON values, ``snapshot_episodes`` a
+    sorted tuple.  Structural errors raise :class:`SpecError`; the hyperparameter values
+    are checked by :class:`ExperimentSpec`.
+    """
+
+    env: str
+    env_kwargs: dict[str, Any]
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    seed: int
+    episodes: int
+    snapshot_episodes: tuple[int, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        env = _resolve_env(self.env)
+        algorithm = _resolve_algorithm(self.algorithm)
+        if not isinstance(self.env_kwargs, Mapping):
+            raise SpecError(f"env_kwargs must be a table, got {self.env_kwargs!r}")
+        if not isinstance(self.hyperparameters, Mapping):
+            raise SpecError(f"hyperparameters must be a table, got {self.hyperparameters!r}")
+        env_kwargs = _jsonable(dict(self.env_kwargs), f"{env} env_kwargs")
+        hyper = _jsonable(dict(self.hyperparameters), f"{algorithm} hyperparameters")
+        if "episodes" in hyper:
+            raise SpecError("'episodes' is set per run (the spec's episodes), not as a "
+                            "hyperparameter")
+        seed = _check_int(self.seed, "seed")
+        episodes = _check_int(self.episodes, "episodes", 1)
+        snaps = self.snapshot_episodes
+        if snaps is None:
+            snaps = ()
+        if not isinstance(snaps, (list, tuple)):
+            raise SpecError(f"snapshot_episodes must be a list of episode indices, got "
+                            f"{snaps!r}")
+        snaps = tuple(sorted({_check_int(e, "each snapshot episode") for e in snaps}))
+        if snaps and snaps[-1] >= episodes:
+            raise SpecError(f"snapshot episode {snaps[-1]} is not below episodes={episodes} "
+                            f"(0-based)")
+        for name, value in (("env", env), ("algorithm", algorithm), ("env_kwargs", env_kwargs),
+                            ("hyperparameters", hyper), ("seed", seed),
+                            ("episodes", episodes), ("snapshot_episodes", snaps)):
+            object.__setattr__(self, name, value)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"env": self.env, "env_kwargs": dict(self.env_kwargs),
+                "algorithm": self.algorithm, "hyperparameters": dict(self.hyperparameters),
+                "seed": self.seed, "episodes": self.episodes,
+                "snapshot_episodes": list(self.snapshot_episodes)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> RunSpec:
+        known = ("env", "env_kwargs", "algorithm", "hyperparameters", "seed", "episodes",
+                 "snapshot_episodes")
+        for key in data:
+            if key not in known:
+                raise SpecError(f"unknown run key {key!r}{_suggest(key, known)}")
+        try:
+            return cls(data["env"], data.get("env_kwargs", {}), data["algorithm"],
+                       data.get("hyperparameters", {}), data["seed"], data["episodes"],
+                       tuple(data.get("snapshot_episodes", ())))
+        except KeyError as exc:
+            raise SpecError(f"run is missing {exc.args[0]!r}") from None
+
+    def canonical_json(self) -> str:
+        return canonical_json(self.to_dict())
+
+    @property
+    def fingerprint(self) -> str:
+        return _sha256(self.canonical_json())
+
+    @property
+    def run_id(self) -> str:
+        """``<env>_<algorithm>_seed<seed>_<hash>``: unique, deterministic, filesystem-safe."""
+        return f"{self.env}_{self.algorithm}_seed{self.seed}_{self.fingerprint[:10]}"
+
+    def seed_sequence(self, root_seed: int) -> np.random.SeedSequence:
+        return np.random.SeedSequence(root_seed, spawn_key=(self.seed,))
+
+    def effective_hyperparameters(self) -> dict[str, Any]:
+        return {**hyperparameter_defaults(self.algorithm), **self.hyperparameters}
+
+    def effective_env_kwargs(self) -> dict[str, Any]:
+        return {**env_defaults(self.env), **self.env_kwargs}
+
+
+# --------------------------------------------------------------------- ExperimentSpec
+@dataclass(frozen=True)
+class ExperimentSpec:
+    """A named, ordered list of runs and the root seed; validated on construction."""
+
+    name: str
+    runs: list[RunSpec]
+    root_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise SpecError(f"name must be a non-empty string, got {self.name!r}")
+        object.__setattr__(self, "root_seed", _check_int(self.root_seed, "root_seed"))
+        runs = []
+        for run in self.runs:
+            runs.append(run if isinstance(run, RunSpec) else RunSpec.from_dict(run))
+        if not runs:
+            raise SpecError("the experiment has no runs")
+        object.__setattr__(self, "runs", runs)
+        _validate_values(runs)
+        swept, env_swept = _swept(runs)
+        object.__setattr__(self, "_swept", swept)
+        object.__setattr__(self, "_env_swept", env_swept)
+        labels = [_setting(run, swept, env_swept) for run in runs]
+        object.__setattr__(self, "_settings", labels)
+        _check_distinct(runs, labels)
+
+    # ---------------------------------------------------------------- derived views
+    @property
+    def swept_hyperparameters(self) -> list[str]:
+        """Names of the hyperparameters that vary across runs (the table's extra columns)."""
+        return list(self._swept)  # type: ignore[attr-defined]
+
+    @property
+    def swept_env_kwargs(self) -> dict[str, list[str]]:
+        """env -> names of its constructor arguments that vary across its runs."""
+        return {k: list(v) for k, v in self._env_swept.items()}  # type: ignore[attr-defined]
+
+    @property
+    def settings(self) -> list[str]:
+        """The setting label of each run, in run order."""
+        return list(self._settings)  # type: ignore[attr-defined]
+
+    def setting(self, index: int) -> str:
+        return self._settings[index]  # type: ignore[attr-defined]
+
+    @property
+    def run_ids(self) -> list[str]:
+        return [run.run_id for run in self.runs]
+
+    def swept_values(self, index: int) -> dict[str, Any]:
+        """Run ``index``'s value of each swept hyperparameter (None: not applicable)."""
+        run = self.runs[index]
+        effective = run.effective_hyperparameters()
+        return {name: effective.get(name) for name in self._swept}  # type: ignore[attr-defined]
+
+    # -------------------------------------------------------------- canonical forms
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "root_seed": self.root_seed,
+                "runs": [run.to_dict() for run in self.runs]}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ExperimentSpec:
+        """Inverse of :meth:`to_dict` (extra keys of a config.json are ignored)."""
+        try:
+            return cls(data["name"], [RunSpec.from_dict(r) for r in data["runs"]],
+                       data.get("root_seed", 0))
+        except (KeyError, TypeError) as exc:
+            raise SpecError(f"malformed experiment: {_one_line(exc)}") from None
+
+    def canonical_json(self) -> str:
+        return canonical_json(self.to_dict())
+
+    @property
+    def fingerprint(self) -> str:
+        """SHA-256 of the canonical JSON: identifies the experiment's results directory."""
+        return _sha256(self.canonical_json())
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> ExperimentSpec:
+        return load_sweep(path)
+
+
+# ------------------------------------------------------------------------- validation
+def _validate_values(runs: Sequence[RunSpec]) -> None:
+    """Every environment and agent is constructible (config dataclasses validate)."""
+    from safelsvi.agents import make_agent
+    from safelsvi.agents.config import HyperparameterError
+    from safelsvi.envs import make
+
+    envs: dict[str, Any] = {}
+    agents: set[str] = set()
+    for run in runs:
+        env_key = canonical_json([run.env, run.env_kwargs])
+        if env_key not in envs:
+            if not _env_accepts_any(run.env):
+                known = [k for k in env_defaults(run.env)]
+                for key in run.env_kwargs:
+                    if key not in known:
+                        raise SpecError(f"unknown argument {key!r} of environment "
+                                        f"{run.env}{_suggest(key, known)}; known: "
+                                        f"{', '.join(known)}")
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    envs[env_key] = make(run.env, **_to_python(run.env_kwargs))
+            except Exception as exc:  # any failure to construct is a bad argument
+                raise SpecError(f"{run.env} env_kwargs: {_one_line(exc) or type(exc).__name__}"
+                                ) from None
+        agent_key = canonical_json([env_key, run.algorithm, run.hyperparameters,
+                                    run.episodes])
+        if agent_key in agents:
+            continue
+        cls = config_class(run.algorithm)
+        try:
+            cls.from_overrides(**{**run.hyperparameters, "episodes": run.episodes})
+        except HyperparameterError as exc:
+            raise SpecError(f"{run.algorithm}: {_one_line(exc)}") from None
+        except TypeError as exc:
+            raise SpecError(f"{run.algorithm}: wrong hyperparameter value: "
+                            f"{_one_line(exc)}") from None
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                make_agent(envs[env_key], run.algorithm, episodes=run.episodes,
+                           rng=np.random.default_rng(0), **run.hyperparameters)
+        except Exception as exc:  # the agent cannot be built from this configuration
+            raise SpecError(f"{run.algorithm} on {run.env}: "
+                            f"{_one_line(exc) or type(exc).__name__}") from None
+        agents.add(agent_key)
+
+
+def _swept(runs: Sequence[RunSpec]) -> tuple[list[str], dict[str, list[str]]]:
+    values: dict[str, set[str]] = {}
+    for run in runs:
+        for name, value in run.effective_hyperparameters().items():
+            values.setdefault(name, set()).add(canonical_json(value))
+    swept = sorted(name for name, seen in values.items() if len(seen) > 1)
+    env_values: dict[str, dict[str, set[str]]] = {}
+    for run in runs:
+        per_env = env_values.setdefault(run.env, {})
+        for name, value in run.effective_env_kwargs().items():
+            per_env.setdefault(name, set()).add(canonical_json(value))
+    env_swept = {env: sorted(n for n, seen in names.items() if len(seen) > 1)
+                 for env, names in env_values.items()}
+    return swept, {env: names for env, names in env_swept.items() if names}
+
+
+def _setting(run: RunSpec, swept: Sequence[str], env_swept: Mapping[str, Sequence[str]]) -> str:
+    effective = run.effective_hyperparameters()
+    parts = [(name, effective[name]) for name in swept if name in effective]
+    env_effective = run.effective_env_kwargs()
+    parts += [(f"env.{name}", env_effective[name]) for name in env_swept.get(run.env, ())]
+    parts.sort(key=lambda kv: kv[0])
+    if not parts:
+        return "default"
+    return ",".join(f"{k}={_label_value(v)}" for k, v in parts)
+
+
+def _check_distinct(runs: Sequence[RunSpec], labels: Sequence[str]) -> None:
+    seen_ids: dict[str, int] = {}
+    keys: dict[tuple[str, str, str, int], int] = {}
+    episodes: dict[tuple[str, str, str], tuple[int, int]] = {}
+    for i, (run, label) in enumerate(zip(runs, labels, strict=True)):
+        if run.run_id in seen_ids:
+            raise SpecError(f"runs {seen_ids[run.run_id]} and {i} are identical "
+                            f"({run.env} {run.algorithm} {label} seed {run.seed})")
+        seen_ids[run.run_id] = i
+        key = (run.env, run.algorithm, label, run.seed)
+        if key in keys:
+            raise SpecError(f"runs {keys[key]} and {i} have the same env, algorithm, setting "
+                            f"and seed ({run.env} {run.algorithm} {label} seed {run.seed}): the "
+                            f"table cannot tell them apart (they differ only in episodes, "
+                            f"snapshot_episodes or values equal to the defaults)")
+        keys[key] = i
+        group = key[:3]
+        if group in episodes and episodes[group][0] != run.episodes:
+            raise SpecError(f"runs {episodes[group][1]} and {i} ({run.env} {run.algorithm} "
+                            f"{label}) have different episodes ({episodes[group][0]} and "
+                            f"{run.episodes}); give them different hyperparameters or "
+                            f"make the episodes equal")
+        episodes.setdefault(group, (run.episodes, i))
+
+
+# ---------------------------------------------------------------------- sweep files
+_TOP_KEYS = ("name", "root_seed", "episodes", "phase2_episodes", "seeds",
+             "snapshot_episodes", "grid")
+_GRID_KEYS = ("env", "algorithm", "hyperparameters", "env_kwargs", "episodes",
+              "phase2_episodes", "seeds", "snapshot_episodes")
+
+
+def _check_keys(table: Mapping[str, Any], known: Sequence[str], where: str) -> None:
+    for key in table:
+        if key not in known:
+            raise SpecError(f"{where}: unknown key {key!r}{_suggest(key, known)}; known: "
+                            f"{', '.join(known)}")
+
+
+def _names(value: Any, what: str, where: str) -> list[str]:
+    values = value if isinstance(value, list) else [value]
+    if not values or not all(isinstance(v, str) for v in values):
+        raise SpecError(f"{where}: {what} must be a string or a non-empty list of strings, "
+                        f"got {value!r}")
+    return values
+
+
+def _episodes(table: Mapping[str, Any], where: str) -> tuple[int | None, int | None]:
+    ep, p2 = table.get("episodes"), table.get("phase2_episodes")
+    if ep is not None and p2 is not None:
+        raise SpecError(f"{where}: give either episodes or phase2_episodes, not both")
+    return (None if ep is None else _check_int(ep, f"{where}: episodes", 1),
+            None if p2 is None else _check_int(p2, f"{where}: phase2_episodes", 0))
+
+
+def spec_from_dict(data: Mapping[str, Any], source: str = "sweep") -> ExperimentSpec:
+    """An :class:`ExperimentSpec` from a parsed sweep file (see the module docstring)."""
+    if not isinstance(data, Mapping):
+        raise SpecError(f"{source}: expected a table at the top level")
+    _check_keys(data, _TOP_KEYS, source)
+    name = data.get("name")
+    if not isinstance(name, str) or not name.strip():
+        raise SpecError(f"{source}: name must be a non-empty string, got {name!r}")
+    root_seed = _check_int(data.get("root_seed", 0), f"{source}: root_seed")
+    top_episodes = _episodes(data, source)
+    top_seeds = parse_seeds(data.get("seeds", "0"), f"{source}: seeds")
+    top_snaps = data.get("snapshot_episodes", [])
+    grids = data.get("grid")
+    if isinstance(grids, Mapping):
+        grids = [grids]
+    if not isinstance(grids, list) or not grids:
+        raise SpecError(f"{source}: needs at least one [[grid]] table")
+    runs: list[RunSpec] = []
+    for g, grid in enumerate(grids, start=1):
+        where = f"{source}: grid {g}"
+        if not isinstance(grid, Mapping):
+            raise SpecError(f"{where}: expected a table, got {grid!r}")
+        _check_keys(grid, _GRID_KEYS, where)
+        for key in ("env", "algorithm"):
+            if key not in grid:
+                raise SpecError(f"{where}: missing {key!r}")
+        envs = _names(grid["env"], "env", where)
+        algorithms = _names(grid["algorithm"], "algorithm", where)
+        hyper = grid.get("hyperparameters", {})
+        env_kwargs = grid.get("env_kwargs", {})
+        for key, table in (("hyperparameters", hyper), ("env_kwargs", env_kwargs)):
+            if not isinstance(table, Mapping):
+                raise SpecError(f"{where}: {key} must be a table, got {table!r}")
+        episodes, phase2 = _episodes(grid, where)
+        if episodes is None and phase2 is None:
+            episodes, phase2 = top_episodes
+        if episodes is None and phase2 is None:
+            raise SpecError(f"{where}: episodes (or phase2_episodes) is not given")
+        seeds = (parse_seeds(grid["seeds"], f"{where}: seeds") if "seeds" in grid
+                 else top_seeds)
+        snaps = grid.get("snapshot_episodes", top_snaps)
+        if not isinstance(snaps, list):
+            raise SpecError(f"{where}: snapshot_episodes must be a list, got {snaps!r}")
+        names = list(hyper)
+        lists = []
+        for hp_name in names:
+            values = hyper[hp_name]
+            values = values if isinstance(values, list) else [values]
+            if not values:
+                raise SpecError(f"{where}: hyperparameter {hp_name!r} has an empty list")
+            lists.append(values)
+        for env in envs:
+            env = _resolve_env(env)
+            for algorithm in algorithms:
+                algorithm = _resolve_algorithm(algorithm)
+                for combo in itertools.product(*lists):
+                    hp = dict(zip(names, combo, strict=True))
+                    k = episodes
+                    if k is None:
+                        k_prime = {**hyperparameter_defaults(algorithm), **hp}.get("k_prime", 0)
+                        k_prime = k_prime if isinstance(k_prime, int) else 0
+                        k = k_prime + int(phase2 or 0)
+                        if k < 1:
+                            raise SpecError(f"{where}: phase2_episodes gives {k} episodes "
+                                            f"for {algorithm} {hp}")
+                    for seed in seeds:
+                        try:
+                            runs.append(RunSpec(env, env_kwargs, algorithm, hp, seed, k,
+                                                tuple(snaps)))
+                        except SpecError as exc:
+                            raise SpecError(f"{where}: {exc}") from None
+    try:
+        return ExperimentSpec(name, runs, root_seed)
+    except SpecError as exc:
+        raise SpecError(f"{source}: {exc}") from None
+
+
+def _tomllib() -> Any:
+    try:
+        import tomllib  # Python >= 3.11
+    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+        try:
+            import tomli as tomllib
+        except ModuleNotFoundError:
+            raise SpecError("reading TOML on Python 3.10 needs tomli: pip install tomli"
+                            ) from None
+    return tomllib
+
+
+def load_sweep(path: str | Path) -> ExperimentSpec:
+    """Read and validate a sweep file (format in the module docstring)."""
+    path = Path(path)
+    tomllib = _tomllib()
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecError(f"cannot read sweep file {str(path)!r}: "
+                        f"{_one_line(getattr(exc, 'strerror', None) or exc)}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{path.name}: malformed TOML: {_one_line(exc)}") from None
+    return spec_from_dict(data, path.name)
