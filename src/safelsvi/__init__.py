@@ -19,7 +19,7 @@ from safelsvi.agents import (
 )
 from safelsvi.checks import EnvCheckError, check_env
 from safelsvi.envs import SixTupleView, make, register_envs
-from safelsvi.problem import ExactEvaluation, LinearConstraint, SafeLinearMDP
+from safelsvi.problem import ExactEvaluation, LinearConstraint, ProblemError, SafeLinearMDP
 
 __version__ = "0.1.0"
 
@@ -34,6 +34,7 @@ __all__ = [
     "LSVIUCBConfig",
     "LinearConstraint",
     "NCSLSVIConfig",
+    "ProblemError",
     "SLUCBQVIConfig",
     "SafeBaseline",
     "SafeBaselineConfig",

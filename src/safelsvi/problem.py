@@ -41,10 +41,19 @@ __all__ = [
     "ExactEvaluation",
     "LinearConstraint",
     "Policy",
+    "ProblemError",
     "SafeLinearMDP",
     "constraint_margins",
     "is_exact",
 ]
+
+class ProblemError(ValueError, TypeError):
+    """A problem that does not meet the protocol or the paper's assumptions.
+
+    Raised before any episode runs (missing members, features of the wrong shape or not
+    finite, a safe action that is not safe at s1) or at the step where it shows.
+    """
+
 
 #: A deterministic policy ``pi(state, h) -> action`` (the paper's pi(s, h), Section 2).
 Policy = Callable[[Any, int], Any]

@@ -38,7 +38,7 @@ import numpy as np
 from safelsvi import kernels, theory
 from safelsvi.agents.config import NCSLSVIConfig, SLUCBQVIConfig
 from safelsvi.estimators import RidgeRegression
-from safelsvi.problem import SafeLinearMDP, constraint_margins, is_exact
+from safelsvi.problem import ProblemError, SafeLinearMDP, constraint_margins, is_exact
 
 __all__ = ["NCSLSVI", "SLUCBQVI", "GuaranteeWarning", "SafetyInvariantError"]
 
@@ -278,8 +278,12 @@ class NCSLSVI:
         self.episodes = int(cfg.episodes) if cfg.episodes is not None else max(self.k + 1, 1000)
         cands = self._candidates(s1, 0)
         tau_s1 = float(np.min(np.minimum(cands.upper, -cands.lower)))
+        if tau_s1 < 0:
+            raise ProblemError(
+                f"the safe action a0(s1) is not safe: its known constraint values "
+                f"{cands.tau0.tolist()} break a bound by {-tau_s1:.3g} (Assumption 2.3)")
         if cfg.tau is None and not tau_s1 > 0:
-            raise ValueError(
+            raise ProblemError(
                 f"the safe action at s1 has no slack (translated threshold {tau_s1:.3g} <= 0); "
                 f"set tau explicitly")
         self.tau = float(cfg.tau) if cfg.tau is not None else tau_s1
@@ -289,7 +293,7 @@ class NCSLSVI:
         self.beta_1 = (cfg.beta_1 if cfg.beta_1 is not None else formula_1) * cfg.beta_1_scale
         sigma = cfg.sigma if cfg.sigma is not None else getattr(p, "cost_noise", None)
         if sigma is None:
-            raise ValueError("sigma is not set and the environment declares no cost_noise")
+            raise ProblemError("sigma is not set and the environment declares no cost_noise")
         self.sigma = float(sigma)
         self.S = float(cfg.gamma_norm_bound) if cfg.gamma_norm_bound is not None else math.sqrt(
             self.d)
@@ -297,7 +301,7 @@ class NCSLSVI:
                                                    self._lam, cfg.delta, self.S)
         eps = cfg.epsilon if cfg.epsilon is not None else p.exploration_radius
         if eps is None and self.k_prime > 0:
-            raise ValueError("epsilon is not set and the environment declares no "
+            raise ProblemError("epsilon is not set and the environment declares no "
                              "exploration_radius (Assumption 3.2)")
         self.epsilon = float(eps) if eps is not None else float("nan")
         self._check_guarantee()
@@ -374,9 +378,15 @@ class NCSLSVI:
         actions = np.concatenate([np.asarray(a0)[None, ...], cands], axis=0)
         phi = np.asarray(p.features(state, actions, h), dtype=float)
         if phi.shape != (actions.shape[0], self.d):
-            raise ValueError(f"features(state, actions, h={h}) returned shape {phi.shape}, "
-                             f"expected {(actions.shape[0], self.d)}")
+            raise ProblemError(f"features(state, actions, h={h}) returned shape {phi.shape}, "
+                               f"expected {(actions.shape[0], self.d)}")
+        if not np.all(np.isfinite(phi)):
+            raise ProblemError(f"features(state, actions, h={h}) returned non-finite values "
+                               f"at state {state!r}")
         tau0 = np.asarray(p.safe_action_constraint_values(state, h), dtype=float).reshape(-1)
+        if tau0.shape != (self.m,) or not np.all(np.isfinite(tau0)):
+            raise ProblemError(f"safe_action_constraint_values(state, h={h}) must be {self.m} "
+                               f"finite numbers, got {tau0.tolist()}")
         upper = np.array([c.upper for c in p.constraints]) - tau0  # Remark 2.4
         lower = np.array([c.lower for c in p.constraints]) - tau0
         return _Candidates(state, actions, phi, tau0, upper, lower)
@@ -620,9 +630,9 @@ def _as_problem(env: Any, need_exploration: bool) -> SafeLinearMDP:
         required.append("sample_exploration_action")
     missing = [name for name in required if not hasattr(problem, name)]
     if missing:
-        raise TypeError(
+        raise ProblemError(
             f"{type(problem).__name__} lacks what the algorithm needs from a SafeLinearMDP: "
             f"{', '.join(missing)} (see safelsvi.problem.SafeLinearMDP)")
     if not problem.constraints:
-        raise TypeError(f"{type(problem).__name__}.constraints is empty")
+        raise ProblemError(f"{type(problem).__name__}.constraints is empty")
     return problem
