@@ -359,3 +359,17 @@ def test_bad_actions(action, match):
 def test_unknown_id_lists_known_ones():
     with pytest.raises(ValueError, match=r"did you mean 'Merge-v0'.*known ids"):
         safelsvi.make("Merge-v1")
+
+
+def test_collav_cuts_the_papers_exploration_circle_at_s1():
+    env = MergeEnv(collav=True)
+    s1 = env.start_state
+    a0 = env.safe_action(s1, 0)
+    theta = np.linspace(0, 2 * np.pi, 20000, endpoint=False)
+    circle = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    masked_01 = env.is_masked(s1, a0 + 0.1 * circle, 0).mean()
+    assert 0.30 < masked_01 < 0.32
+    # the largest radius whose circle the band leaves whole: (1/8 - u^y_0) / sqrt(2)
+    r_max = (1 / 8 - a0.sum()) / math.sqrt(2)
+    assert not env.is_masked(s1, a0 + 0.999 * r_max * circle, 0).any()
+    assert env.is_masked(s1, a0 + 1.001 * r_max * circle, 0).any()

@@ -49,6 +49,12 @@ Left open by the paper, chosen here (each a constructor argument)
 * an action inside the Collav band is overridden by the Collav module with the safe action
   (``info["collav_override"] = True``); the algorithms only pick unmasked actions.
 
+A finding, not a choice: with the paper's epsilon = 0.1 the exploration circle around a0(s1)
+reaches |u^x + u^y| = 0.1 sqrt(2) + 0.002, i.e. a resulting |v^x + v^y| = 0.0717 >= 1/16, so
+Collav removes 31% of D^eps(s1) and the ball condition of the Local Point Assumption
+(Assumption 3.2) holds at s1 only for epsilon <= 0.0869.  The sampler draws from what the
+mask leaves, as Algorithm 1 requires; Merge-v0 therefore does not declare Assumption 3.2.
+
 The dynamics are deterministic; noise enters only the observations.  V*(s1) over the
 candidate set is computed exactly by enumerating the H = 3 tree (vectorised, with states
 merged), V^pi(s1) by an exact noise-free rollout.
