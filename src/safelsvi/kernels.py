@@ -24,7 +24,7 @@ import os
 
 import numpy as np
 
-__all__ = ["KERNEL", "exact_quadratic_forms", "next_state_values"]
+__all__ = ["KERNEL", "exact_quadratic_forms", "next_state_values", "set_num_threads"]
 
 try:  # pragma: no cover - exercised when numba is installed
     import numba as _numba
@@ -93,38 +93,52 @@ def _values_numpy(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, be
     return np.minimum(np.max(np.where(admissible, q, -np.inf), axis=1), horizon)
 
 
+_ROW_BLOCK = 64  # stored next states per parallel task
+
+
 if _numba is not None:  # pragma: no branch
 
     @_numba.njit(cache=True, fastmath=True, nogil=True)
-    def _values_numba(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, beta_1,
-                      beta_2, nu, horizon, safe):  # pragma: no cover - compiled
-        # One pass per stored next state; the rows are stored transposed (d, n), so the
-        # inner loops run contiguously over the candidates and vectorise.
-        k, d, n = phi.shape
+    def _values_rows(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, beta_1,
+                     beta_2, nu, horizon, safe, lo, hi, out):  # pragma: no cover - compiled
+        """Rows [lo, hi): projections of each row's (d, n) features, then a branch-free max."""
+        d, n = phi.shape[1], phi.shape[2]
         m = gamma.shape[1]
         jq, jg = vq.shape[1], vg.shape[1]
-        out = np.empty(k)
         lin = np.empty(n)
-        acc = np.empty(n)
-        width = np.empty(n)
         zq = np.empty((jq, n))
         zg = np.empty((jg, n))
         pred = np.empty((m, n))
-        for r in range(k):
-            pt = phi[r]
-            # lin = phi . w, z = phi . V, pred = phi . gamma   (vectorised over a)
+        acc = np.empty(n)
+        q = np.empty(n)
+        width = np.empty(n)
+        ok = np.empty(n, dtype=np.bool_)
+        for r in range(lo, hi):
             lin[:] = 0.0
+            zq[:, :] = 0.0
+            zg[:, :] = 0.0
+            pred[:, :] = 0.0
+            # lin = phi.w, z = phi.V, pred = phi.gamma: the inner loops run contiguously
+            # over the candidates and vectorise
             for i in range(d):
                 wi = w[i]
                 for a in range(n):
-                    lin[a] += pt[i, a] * wi
-            if jq > 0:
-                zq[:, :] = 0.0
+                    lin[a] += phi[r, i, a] * wi
                 for j in range(jq):
-                    for i in range(d):
-                        vij = vq[i, j]
+                    vij = vq[i, j]
+                    for a in range(n):
+                        zq[j, a] += phi[r, i, a] * vij
+                if safe:
+                    for j in range(jg):
+                        vij = vg[i, j]
                         for a in range(n):
-                            zq[j, a] += pt[i, a] * vij
+                            zg[j, a] += phi[r, i, a] * vij
+                    for c in range(m):
+                        gic = gamma[i, c]
+                        for a in range(n):
+                            pred[c, a] += phi[r, i, a] * gic
+            # Woodbury updates of the cached squared norms (x = phi - phi(a0) for qg)
+            if jq > 0:
                 acc[:] = 0.0
                 for j in range(jq):
                     for l in range(jq):
@@ -132,55 +146,58 @@ if _numba is not None:  # pragma: no branch
                         for a in range(n):
                             acc[a] += zq[j, a] * mjl * zq[l, a]
                 for a in range(n):
-                    v = qq[r, a] - acc[a]
-                    qq[r, a] = v if v > 0.0 else 0.0
+                    qq[r, a] = max(qq[r, a] - acc[a], 0.0)
+            if safe and jg > 0:
+                for j in range(jg):
+                    z0 = zg[j, 0]
+                    for a in range(n):
+                        zg[j, a] -= z0
+                acc[:] = 0.0
+                for j in range(jg):
+                    for l in range(jg):
+                        mjl = mg[j, l]
+                        for a in range(n):
+                            acc[a] += zg[j, a] * mjl * zg[l, a]
+                for a in range(n):
+                    qg[r, a] = max(qg[r, a] - acc[a], 0.0)
+            for a in range(n):
+                q[a] = lin[a] + beta_1 * np.sqrt(qq[r, a])
+                ok[a] = valid[r, a]
             if safe:
-                if jg > 0:
-                    zg[:, :] = 0.0
-                    for j in range(jg):
-                        for i in range(d):
-                            vij = vg[i, j]
-                            for a in range(n):
-                                zg[j, a] += pt[i, a] * vij
-                    for j in range(jg):
-                        z0 = zg[j, 0]
-                        for a in range(n):
-                            zg[j, a] -= z0
-                    acc[:] = 0.0
-                    for j in range(jg):
-                        for l in range(jg):
-                            mjl = mg[j, l]
-                            for a in range(n):
-                                acc[a] += zg[j, a] * mjl * zg[l, a]
-                    for a in range(n):
-                        v = qg[r, a] - acc[a]
-                        qg[r, a] = v if v > 0.0 else 0.0
-                pred[:, :] = 0.0
-                for c in range(m):
-                    for i in range(d):
-                        gic = gamma[i, c]
-                        for a in range(n):
-                            pred[c, a] += pt[i, a] * gic
-                    p0 = pred[c, 0]
-                    for a in range(n):
-                        pred[c, a] -= p0
                 for a in range(n):
                     width[a] = beta_2 * np.sqrt(qg[r, a])
+                    q[a] += nu * horizon * width[a]
+                for c in range(m):
+                    p0, up, low = pred[c, 0], upper[r, c], lower[r, c]
+                    for a in range(n):
+                        x = pred[c, a] - p0
+                        ok[a] = ok[a] & (x + width[a] <= up) & (x - width[a] >= low)
+            ok[0] = True  # a0 is always admissible
             best = -np.inf
             for a in range(n):
-                q = lin[a] + beta_1 * np.sqrt(qq[r, a])
-                ok = valid[r, a]
-                if safe:
-                    q += nu * horizon * width[a]
-                    for c in range(m):
-                        ok = ok and (pred[c, a] + width[a] <= upper[r, c]) and (
-                            pred[c, a] - width[a] >= lower[r, c])
-                if a == 0:
-                    ok = True  # a0 is always admissible
-                if ok and q > best:
-                    best = q
+                v = q[a] if ok[a] else -np.inf
+                best = v if v > best else best
             out[r] = best if best < horizon else horizon
+
+    @_numba.njit(cache=True, parallel=True, nogil=True)
+    def _values_numba(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, beta_1,
+                      beta_2, nu, horizon, safe):  # pragma: no cover - compiled
+        # Rows are independent, so the result does not depend on the number of threads.
+        k = phi.shape[0]
+        out = np.empty(k)
+        blocks = (k + _ROW_BLOCK - 1) // _ROW_BLOCK
+        for b in _numba.prange(blocks):
+            lo = b * _ROW_BLOCK
+            hi = min(k, lo + _ROW_BLOCK)
+            _values_rows(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, beta_1,
+                         beta_2, nu, horizon, safe, lo, hi, out)
         return out
+
+
+def set_num_threads(n: int) -> None:
+    """Threads of the Numba kernel (worker processes of a pool use 1)."""
+    if _numba is not None:
+        _numba.set_num_threads(max(1, min(int(n), _numba.config.NUMBA_NUM_THREADS)))
 
 
 def next_state_values(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray,

@@ -100,10 +100,13 @@ def test_example_sweeps():
         ("Merge-v0", "safe-baseline", "default"): 1000,
     }
     assert {r.seed for r in paper.runs} == set(range(5))
+    # the example is the "guaranteed" configuration of `safelsvi reproduce`
+    from safelsvi.experiments.paper import CONFIGURATIONS
+
+    guaranteed = {k: v for k, v in CONFIGURATIONS["guaranteed"].items() if k != "beta_2_scale"}
     for r in paper.runs:
         if r.algorithm in ("ncs-lsvi", "slucb-qvi"):
-            assert r.hyperparameters | {"k_prime": 0} == {
-                "beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.02, "k_prime": 0}
+            assert r.hyperparameters | {"k_prime": 0} == {**guaranteed, "k_prime": 0}
 
 
 @pytest.mark.parametrize("change, match", [

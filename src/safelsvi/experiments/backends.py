@@ -35,13 +35,15 @@ from typing import Any
 __all__ = ["BACKENDS", "THREAD_ENV", "BackendError", "get_backend", "run_local", "run_ray",
            "run_serial"]
 
-#: Environment of every worker: single-threaded BLAS / OpenMP.
+#: Environment of every worker: single-threaded BLAS / OpenMP / Numba (the workers are the
+#: parallelism; the serial backend lets the kernel use every core).
 THREAD_ENV = {
     "OMP_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",
     "VECLIB_MAXIMUM_THREADS": "1",
     "NUMEXPR_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",  # the backward-induction kernel: one thread per worker
 }
 
 
@@ -76,6 +78,9 @@ def _init_worker() -> None:
     when the driver dies (a killed driver leaves no orphaned workers; run files are
     written atomically, so an abandoned run leaves nothing partial)."""
     os.environ.update(THREAD_ENV)
+    from safelsvi import kernels
+
+    kernels.set_num_threads(1)
     parent = os.getppid()
 
     def watch() -> None:

@@ -1,0 +1,86 @@
+"""`python -m benchmarks --smoke` runs and writes the JSON it promises (no time thresholds)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _positive(value) -> bool:
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value) and value > 0)
+
+
+def _check_positive(row: dict, keys: list[str], where: str) -> None:
+    for key in keys:
+        assert key in row, f"{where}: missing {key!r}"
+        assert _positive(row[key]), f"{where}: {key} = {row[key]!r} is not a finite number > 0"
+
+
+def test_smoke_benchmark_writes_expected_json(tmp_path):
+    out = tmp_path / "results.json"
+    env = {k: v for k, v in os.environ.items() if k != "SAFELSVI_KERNEL"}
+    proc = subprocess.run([sys.executable, "-m", "benchmarks", "--smoke", "--out", str(out)],
+                          cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = json.loads(out.read_text())
+
+    for key in ("meta", "bandwidth", "plan", "plan_table", "reference_ratios", "rlberry",
+                "rlberry_ratios", "training", "scaling", "memory", "throughput", "targets"):
+        assert key in data, f"missing section {key!r}"
+    assert data["meta"]["smoke"] is True
+    for key in ("python", "numpy", "cpu_count"):
+        assert key in data["meta"]["machine"]
+    _check_positive(data["bandwidth"], ["read_gb_per_s", "array_bytes"], "bandwidth")
+
+    for block in data["plan"]:
+        assert "error" not in block, block.get("error")
+    rows = data["plan_table"]
+    assert "numpy" in {r["kernel"] for r in rows} <= {"numba", "numpy"}
+    assert {r["algorithm"] for r in rows} == {"ncs-lsvi", "lsvi-ucb"}
+    for r in rows:
+        _check_positive(r, ["k", "pairs", "n_candidates", "ns_per_pair", "exact_ns_per_pair",
+                            "amortized_ns_per_pair", "floor_ns_per_pair", "x_floor"], "plan")
+    assert data["reference_ratios"]
+    for q in data["reference_ratios"]:
+        _check_positive(q, ["reference_ns_per_pair", "ours_ns_per_pair_same_data",
+                            "speedup_same_data"], "reference")
+        assert q["max_abs_w_difference"] < 1e-8  # the reference computes the same w
+        assert q["max_relative_cached_norm_error"] < 1e-8  # and the same per-pair norms
+
+    assert data["rlberry"]["status"] in ("ok", "skipped", "failed")
+
+    assert data["training"]
+    for t in data["training"]:
+        assert "error" not in t, t.get("error")
+        _check_positive(t, ["wall_seconds", "maxrss_bytes", "episodes"], "training")
+    scaling = data["scaling"]
+    assert len(scaling["points"]) >= 2
+    for p in scaling["points"]:
+        _check_positive(p, ["K", "wall_seconds"], "scaling")
+    assert math.isfinite(scaling["wall_exponent"])
+
+    for mem in data["memory"]:
+        assert "error" not in mem, mem.get("error")
+        _check_positive(mem, ["bytes_per_stored_pair", "r2"], "memory")
+        for p in mem["points"]:
+            _check_positive(p, ["stored_pairs", "bytes_after_plan"], "memory point")
+
+    backends = data["throughput"]["backends"]
+    assert [b.get("backend") for b in backends] == ["serial", "local", "local", "ray"]
+    for b in backends:
+        if b.get("backend") == "ray" and "error" in b and "Ray" in b["error"]:
+            continue  # Ray not installed
+        assert "error" not in b, b.get("error")
+        _check_positive(b, ["wall_seconds", "runs_per_minute", "speedup_vs_serial"],
+                        "throughput")
+
+    assert data["targets"]
+    for t in data["targets"]:
+        assert {"target", "measured", "met"} <= set(t)
