@@ -102,14 +102,7 @@ class Claim:
 
 
 # ------------------------------------------------------------------------------ numbers
-def _num(x: Any) -> float | None:
-    if isinstance(x, bool) or x is None:
-        return None
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
+_num = plots._finite  # a finite float, else None (bools and non-numbers included)
 
 
 def _fmt(x: Any, digits: int = 2) -> str:
