@@ -45,7 +45,9 @@ def beta_2_paper(sigma: float, d: int, episodes: int, horizon: int, lam: float,
     """beta_2 = sigma sqrt(d log((2 + 2 K H / lambda) / delta)) + sqrt(lambda) S (Section 4).
 
     The paper writes the last term sqrt(lambda d), i.e. S = sqrt(d), the norm bound of
-    Assumption 2.1; ``gamma_norm_bound`` is S (default sqrt(d)).
+    Assumption 2.1; ``gamma_norm_bound`` is S (default sqrt(d)).  The radius holds for one
+    regression with probability 1 - delta; the safety lemma of Appendix D takes the union
+    over the H steps (and, here, the m constraints): safe with probability >= 1 - H m delta.
     """
     _check_delta(delta)
     s = math.sqrt(d) if gamma_norm_bound is None else gamma_norm_bound
@@ -109,6 +111,10 @@ def regret_bound_local_point(episodes: int, k_prime: int, horizon: int, d: int, 
 
     K'H + 2H sqrt((K-K') H log(d (K-K') H / delta))
         + 2 (beta_1 H + beta_2 H^2 / tau) H sqrt(2 (K-K') d log((d lambda + 2 K L^2)/(lambda d))).
+
+    As stated in the theorem.  The last display of its proof (Appendix D) has no factor H
+    before the square root, a bound H times smaller; the statement is kept, the looser of
+    the two, so that the comparison with measured regret never flatters the measurement.
     """
     _check_delta(delta)
     k2 = episodes - k_prime
@@ -125,6 +131,9 @@ def regret_bound_star_convex(episodes: int, horizon: int, d: int, delta: float, 
                              beta_2: float, tau: float, lam: float = 1.0,
                              feature_bound: float = 1.0) -> float:
     """Theorem 5.1's bound on Regret(K) (K' = 0), valid with probability >= 1 - 3 delta.
+
+    As stated in the theorem (its proof in Appendix E ends with a bound that is no larger
+    for L <= 1).
 
     2H sqrt(K H log(d K H / delta))
         + 2 (beta_1 H + 3 beta_2 H^2 / (tau L)) sqrt(2 d K log(1 + K/(d lambda))).

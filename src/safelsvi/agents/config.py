@@ -145,8 +145,11 @@ class NCSLSVIConfig(Hyperparameters):
     )
     lam: float = _help("lambda, ridge regulariser of both regressions (Theorem 5.4: 1)",
                        default=1.0)
-    delta: float = _help("delta, confidence level (Theorem 5.4 asks delta in (0, 1/3))",
-                         default=0.05)
+    delta: float = _help(
+        "delta, confidence level of each regression's radius (Theorem 5.4 asks delta in "
+        "(0, 1/3)); by the union bound of the paper's safety lemma (Appendix D) the safety "
+        "guarantee holds with probability >= 1 - H m delta over the H steps and m constraints",
+        default=0.05)
     sigma: float | None = _help(
         "sigma, sub-Gaussian parameter of the observation noise (Section 2); None: the "
         "environment's cost_noise", default=None)
@@ -173,7 +176,10 @@ class NCSLSVIConfig(Hyperparameters):
                              default=None)
     tau: float | None = _help(
         "tau used in nu and beta_1; None: the smallest translated threshold at s1 (distance "
-        "from a0's constraint value to the nearest bound, Remark 2.4)", default=None)
+        "from a0's constraint value to the nearest bound, Remark 2.4). With state-dependent "
+        "thresholds the optimism argument needs nu >= 2 / (smallest threshold over the states "
+        "visited): set tau to that when it is known (safety does not depend on tau)",
+        default=None)
     update_schedule: str = _help(
         "when w_h is recomputed: 'every' episode (Algorithm 1), 'doubling' (every 2^k phase-2 "
         "episodes, Appendix A.1), 'det-doubling' (when det Lambda^Q_h doubles)",

@@ -363,6 +363,8 @@ class NCSLSVI:
                 beta_2_paper_formula=self._beta_2_formula, beta_2_initial=self._beta_2_start,
                 beta_2_final=[self._beta_2(h) for h in range(self.H)],
                 sigma=self.sigma, gamma_norm_bound=self.S, epsilon=self.epsilon,
+                # the safety lemma's union bound over H steps and m constraints
+                safety_probability=max(0.0, 1.0 - self.H * self.m * float(self.config.delta)),
             )
         out.update(feature_dim=self.d, horizon=self.H,
                    feature_bound=float(self.problem.feature_bound))
