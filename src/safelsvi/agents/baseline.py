@@ -9,7 +9,13 @@ from typing import Any
 import numpy as np
 
 from safelsvi.agents.config import SafeBaselineConfig
-from safelsvi.agents.ncs_lsvi import _as_problem, _episode_row
+from safelsvi.agents.ncs_lsvi import (
+    _as_problem,
+    _episode_row,
+    configure,
+    explore_action,
+    translated_thresholds,
+)
 from safelsvi.problem import is_exact
 
 __all__ = ["SafeBaseline"]
@@ -29,10 +35,7 @@ class SafeBaseline:
 
     def __init__(self, env: Any, config: SafeBaselineConfig | None = None, *,
                  rng: np.random.Generator | None = None, **overrides: Any) -> None:
-        base = config if config is not None else self.Config()
-        if not isinstance(base, self.Config):
-            raise TypeError(f"config must be a {self.Config.__name__}, got {type(base).__name__}")
-        self.config = base.replace(**overrides) if overrides else base.replace()
+        self.config = configure(type(self), config, overrides)
         explore = self.config.policy == "exploration"
         self.problem = _as_problem(env, need_exploration=explore)
         self.rng = rng if rng is not None else np.random.default_rng(0)
@@ -60,13 +63,9 @@ class SafeBaseline:
         p = self.problem
         if self.config.policy == "safe-action":
             return p.safe_action(state, h)
-        tau0 = np.asarray(p.safe_action_constraint_values(state, h), dtype=float).reshape(-1)
-        upper = np.array([c.upper for c in p.constraints]) - tau0
-        lower = np.array([c.lower for c in p.constraints]) - tau0
-        slack = float(np.min(np.minimum(upper, -lower)))
-        eps = min(self.epsilon, slack / self.S) if self.S > 0 else self.epsilon
-        action = p.sample_exploration_action(state, h, eps, self.rng) if eps > 0 else None
-        return p.safe_action(state, h) if action is None else action
+        _, upper, lower = translated_thresholds(p, state, h)
+        return explore_action(p, state, h, self.epsilon, self.S, upper, lower,
+                              p.safe_action(state, h), self.rng)
 
     def resolved_config(self) -> dict[str, Any]:
         return {"algorithm": self.name, **self.config.to_dict(), "epsilon": self.epsilon,

@@ -221,6 +221,45 @@ def _evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.n
     return q, admissible
 
 
+# ----------------------------------------------------------------------------- shared steps
+def configure(cls: Any, config: Any, overrides: dict[str, Any]) -> Any:
+    """The validated config of an agent class from a config instance and keyword overrides."""
+    base = config if config is not None else cls.Config()
+    if not isinstance(base, cls.Config):
+        raise TypeError(f"config must be a {cls.Config.__name__}, got {type(base).__name__}")
+    return base.replace(**overrides) if overrides else base.replace()
+
+
+def translated_thresholds(problem: Any, state: Any, h: int
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """tau0(s) and the translated bounds ``upper - tau0``, ``lower - tau0`` (Remark 2.4)."""
+    m = len(problem.constraints)
+    tau0 = np.asarray(problem.safe_action_constraint_values(state, h), dtype=float).reshape(-1)
+    if tau0.shape != (m,) or not np.all(np.isfinite(tau0)):
+        raise ProblemError(f"safe_action_constraint_values(state, h={h}) must be {m} "
+                           f"finite numbers, got {tau0.tolist()}")
+    upper = np.array([c.upper for c in problem.constraints]) - tau0
+    lower = np.array([c.lower for c in problem.constraints]) - tau0
+    return tau0, upper, lower
+
+
+def explore_action(problem: Any, state: Any, h: int, eps: float, norm_bound: float,
+                   upper: np.ndarray, lower: np.ndarray, a0: Any,
+                   rng: np.random.Generator) -> Any:
+    """Lines 3-5 of Algorithm 1: an action drawn uniformly from D^eps(s), else a0.
+
+    The radius is min(eps, threshold(s) / S): by Cauchy-Schwarz |<x, gamma*>| <= eps S,
+    so D^eps(s) is safe when eps S <= tau - tau0(s) (Section 4, below Eq. D^eps; the
+    paper's eps < tau / sqrt(d) with a state-dependent threshold).
+    """
+    slack = float(np.min(np.minimum(upper, -lower)))
+    radius = min(eps, slack / norm_bound) if norm_bound > 0 else eps
+    if not radius > 0:
+        return a0
+    action = problem.sample_exploration_action(state, h, radius, rng)
+    return a0 if action is None else action
+
+
 # ----------------------------------------------------------------------------- agent
 class NCSLSVI:
     """Non-Convex Safe Least-Squares Value Iteration (Algorithm 1).
@@ -238,10 +277,7 @@ class NCSLSVI:
 
     def __init__(self, env: Any, config: NCSLSVIConfig | None = None, *,
                  rng: np.random.Generator | None = None, **overrides: Any) -> None:
-        base = config if config is not None else self.Config()
-        if not isinstance(base, self.Config):
-            raise TypeError(f"config must be a {self.Config.__name__}, got {type(base).__name__}")
-        self.config = base.replace(**overrides) if overrides else base.replace()
+        self.config = configure(type(self), config, overrides)
         self.problem: SafeLinearMDP = _as_problem(env, need_exploration=self._needs_exploration)
         self.rng = rng if rng is not None else np.random.default_rng(0)
         p = self.problem
@@ -385,12 +421,7 @@ class NCSLSVI:
         if not np.all(np.isfinite(phi)):
             raise ProblemError(f"features(state, actions, h={h}) returned non-finite values "
                                f"at state {state!r}")
-        tau0 = np.asarray(p.safe_action_constraint_values(state, h), dtype=float).reshape(-1)
-        if tau0.shape != (self.m,) or not np.all(np.isfinite(tau0)):
-            raise ProblemError(f"safe_action_constraint_values(state, h={h}) must be {self.m} "
-                               f"finite numbers, got {tau0.tolist()}")
-        upper = np.array([c.upper for c in p.constraints]) - tau0  # Remark 2.4
-        lower = np.array([c.lower for c in p.constraints]) - tau0
+        tau0, upper, lower = translated_thresholds(p, state, h)  # Remark 2.4
         return _Candidates(state, actions, phi, tau0, upper, lower)
 
     def _params(self, h: int) -> _Params:
@@ -476,18 +507,9 @@ class NCSLSVI:
         return int(np.argmax(np.where(adm, q, -np.inf))), adm
 
     def _explore(self, state: Any, cands: _Candidates, h: int) -> Any:
-        """Lines 3-5: an action drawn uniformly from D^eps(s).
-
-        The radius is min(eps, threshold(s) / S): by Cauchy-Schwarz |<x, gamma*>| <= eps S,
-        so D^eps(s) is safe when eps S <= tau - tau0(s) (Section 4, below Eq. D^eps; the
-        paper's eps < tau / sqrt(d) with a state-dependent threshold).
-        """
-        slack = float(np.min(np.minimum(cands.upper, -cands.lower)))
-        eps = min(self.epsilon, slack / self.S) if self.S > 0 else self.epsilon
-        if not eps > 0:
-            return cands.actions[0]
-        action = self.problem.sample_exploration_action(state, h, eps, self.rng)
-        return cands.actions[0] if action is None else action
+        """Lines 3-5: an action drawn uniformly from D^eps(s) (see :func:`explore_action`)."""
+        return explore_action(self.problem, state, h, self.epsilon, self.S, cands.upper,
+                              cands.lower, cands.actions[0], self.rng)
 
     def act(self, state: Any, h: int) -> Any:
         """The current greedy action at (s, h) (phase-2 policy), without learning."""
