@@ -98,6 +98,19 @@ _ROW_BLOCK = 64  # stored next states per parallel task
 
 if _numba is not None:  # pragma: no branch
 
+    @_numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+    def _downdate(q, z, m, acc):  # pragma: no cover - compiled
+        """In place, per candidate a: q[a] = max(q[a] - z[:, a]^T M z[:, a], 0)."""
+        n = q.shape[0]
+        acc[:] = 0.0
+        for j in range(z.shape[0]):
+            for l in range(z.shape[0]):
+                mjl = m[j, l]
+                for a in range(n):
+                    acc[a] += z[j, a] * mjl * z[l, a]
+        for a in range(n):
+            q[a] = max(q[a] - acc[a], 0.0)
+
     @_numba.njit(cache=True, fastmath=True, nogil=True)
     def _values_rows(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, beta_1,
                      beta_2, nu, horizon, safe, lo, hi, out):  # pragma: no cover - compiled
@@ -139,27 +152,13 @@ if _numba is not None:  # pragma: no branch
                             pred[c, a] += phi[r, i, a] * gic
             # Woodbury updates of the cached squared norms (x = phi - phi(a0) for qg)
             if jq > 0:
-                acc[:] = 0.0
-                for j in range(jq):
-                    for l in range(jq):
-                        mjl = mq[j, l]
-                        for a in range(n):
-                            acc[a] += zq[j, a] * mjl * zq[l, a]
-                for a in range(n):
-                    qq[r, a] = max(qq[r, a] - acc[a], 0.0)
+                _downdate(qq[r], zq, mq, acc)
             if safe and jg > 0:
                 for j in range(jg):
                     z0 = zg[j, 0]
                     for a in range(n):
                         zg[j, a] -= z0
-                acc[:] = 0.0
-                for j in range(jg):
-                    for l in range(jg):
-                        mjl = mg[j, l]
-                        for a in range(n):
-                            acc[a] += zg[j, a] * mjl * zg[l, a]
-                for a in range(n):
-                    qg[r, a] = max(qg[r, a] - acc[a], 0.0)
+                _downdate(qg[r], zg, mg, acc)
             for a in range(n):
                 q[a] = lin[a] + beta_1 * np.sqrt(qq[r, a])
                 ok[a] = valid[r, a]
