@@ -4,6 +4,7 @@ Commands:
     demo       roll out the safe policy on Merge-v0 and print the optimal safe value V*(s1)
     run        train one algorithm on one environment over seeds into a results directory
     sweep      run a sweep file (TOML, see safelsvi.experiments.spec) into a directory
+    tune       a study of the optimism constants (safe: they never touch the safe set)
     reproduce  run the paper's experiment (--quick: a small version), then plot and report
     plot       make the figures and the report of a results directory
     envs       list the environments and their constructor arguments with defaults
@@ -114,11 +115,44 @@ def _run_spec(args: argparse.Namespace) -> Any:
         if "k_prime" in hyper and hyper["k_prime"] != args.k_prime:
             raise _UsageError("--k-prime and --set k_prime= disagree")
         hyper["k_prime"] = args.k_prime
+    _apply_preset(hyper, args.preset, args.algorithm)
     env_kwargs = _parse_assignments(args.env_set, "--env-set")
     seeds = parse_seeds(args.seeds, "--seeds")
     runs = [RunSpec(args.env, env_kwargs, args.algorithm, hyper, seed, args.episodes)
             for seed in seeds]
     return ExperimentSpec(f"run {runs[0].env} {runs[0].algorithm}", runs, args.root_seed)
+
+
+def _apply_preset(hyper: dict[str, Any], preset: str | None, algorithm: str) -> bool:
+    """Put ``--preset`` into a run's hyperparameters where the algorithm has presets."""
+    from safelsvi.agents.presets import PRESETS
+    from safelsvi.experiments.spec import config_class
+
+    if preset is None:
+        return False
+    if preset not in PRESETS:
+        raise _UsageError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    if "preset" not in config_class(algorithm).names():
+        return False
+    if "preset" in hyper and hyper["preset"] != preset:
+        raise _UsageError(f"--preset {preset} and the run's preset={hyper['preset']} disagree")
+    hyper["preset"] = preset
+    return True
+
+
+def _with_preset(spec: Any, preset: str | None) -> Any:
+    """A sweep's runs with ``--preset`` applied (runs of algorithms without presets as is)."""
+    from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+
+    if preset is None:
+        return spec
+    runs = []
+    for run in spec.runs:
+        hyper = dict(run.hyperparameters)
+        _apply_preset(hyper, preset, run.algorithm)
+        runs.append(RunSpec(run.env, run.env_kwargs, run.algorithm, hyper, run.seed,
+                            run.episodes, run.snapshot_episodes))
+    return ExperimentSpec(spec.name, runs, spec.root_seed)
 
 
 def _execute(spec: Any, args: argparse.Namespace) -> Any:
@@ -166,17 +200,76 @@ def _run(args: argparse.Namespace) -> int:
 def _sweep(args: argparse.Namespace) -> int:
     from safelsvi.experiments.spec import load_sweep
 
-    out = _execute(load_sweep(args.spec), args)
+    out = _execute(_with_preset(load_sweep(args.spec), args.preset), args)
     _note(args, f"results in {out}")
     return 0
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from safelsvi.experiments.paper import reproduce_spec
+    from pathlib import Path
 
-    out = _execute(reproduce_spec(quick=args.quick), args)
+    from safelsvi.experiments.paper import (
+        TUNE_DIR,
+        compare_with_preset,
+        reproduce_spec,
+        tuning_study,
+    )
+    from safelsvi.experiments.tune import run_study
+
+    spec = reproduce_spec(quick=args.quick)
+    if args.tune:
+        study = tuning_study(evaluation_seeds=sorted({r.seed for r in spec.runs}))
+        selection = run_study(study, Path(args.out) / TUNE_DIR, backend=args.backend,
+                              workers=args.workers, ray_address=args.ray_address,
+                              quiet=args.quiet)
+        _note(args, compare_with_preset(selection))
+    out = _execute(spec, args)
     _post_process(out, args)
     _note(args, f"results in {out}")
+    return 0
+
+
+def _tune(args: argparse.Namespace) -> int:
+    from safelsvi.experiments.paper import TUNING_GRID
+    from safelsvi.experiments.spec import parse_seeds
+    from safelsvi.experiments.tune import (
+        TuningConfiguration,
+        TuningStudy,
+        parse_grid,
+        run_study,
+    )
+
+    grid = dict(parse_grid(g) for g in args.grid) if args.grid else dict(TUNING_GRID)
+    hyper = _parse_assignments(args.set, "--set")
+    env_kwargs = _parse_assignments(args.env_set, "--env-set")
+    _apply_preset(hyper, args.preset, args.algorithm)
+    if (args.episodes is None) == (args.phase2_episodes is None):
+        raise _UsageError("give exactly one of --episodes (K, both phases) and "
+                          "--phase2-episodes (K = K' + this)")
+    k_primes: list[int | None] = [None]
+    if args.k_prime is not None:
+        k_primes = list(parse_seeds(args.k_prime, "--k-prime"))
+    configurations = []
+    for k in k_primes:
+        h = dict(hyper)
+        if k is not None:
+            h["k_prime"] = k
+        episodes = args.episodes if args.episodes is not None else (
+            (k or 0) + args.phase2_episodes)
+        name = f"{args.algorithm} {args.env}" + (f" K'={k}" if k is not None else "")
+        configurations.append(TuningConfiguration(name, args.env, args.algorithm, h, episodes,
+                                                  env_kwargs))
+    seeds = parse_seeds(args.tuning_seeds, "--tuning-seeds")
+    evaluation = parse_seeds(args.eval_seeds, "--eval-seeds") if args.eval_seeds else ()
+    study = TuningStudy(args.name or f"{args.algorithm} {args.env}", configurations, grid,
+                        seeds, evaluation, objective=args.objective, window=args.window,
+                        rule=args.rule, root_seed=args.root_seed)
+    selection = run_study(study, args.out, backend=args.backend, workers=args.workers,
+                          ray_address=args.ray_address, quiet=args.quiet)
+    chosen = selection["selected"] or {n: e["best"] for n, e in
+                                       selection["per_configuration"].items()}
+    print(json.dumps({"selected": chosen, "total_violations": selection["total_violations"]}))
+    _note(args, f"study in {args.out} (selection.json, trials.parquet, tuning.md, figures/)")
     return 0
 
 
@@ -212,6 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
                      formatter_class=argparse.RawDescriptionHelpFormatter,
                      epilog="\n".join(__doc__.splitlines()[2:]))
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    preset_help = ("where unset constants come from: practical (default) or theory (see "
+                   "safelsvi.agents.presets)")
     demo = sub.add_parser("demo", help="roll out the safe policy and print V*(s1)")
     demo.add_argument("--env", default="Merge-v0")
     demo.add_argument("--seed", type=int, default=0)
@@ -231,16 +326,60 @@ def build_parser() -> argparse.ArgumentParser:
                      help="a hyperparameter (value parsed as JSON, else a string); repeatable")
     run.add_argument("--env-set", action="append", metavar="NAME=VALUE",
                      help="an environment constructor argument; repeatable")
+    run.add_argument("--preset", default=None, metavar="NAME",
+                     help=preset_help)
     _add_common(run)
     run.set_defaults(func=_run)
 
     sweep = sub.add_parser("sweep", help="run a sweep file (TOML)")
     sweep.add_argument("spec", metavar="SPEC.toml")
+    sweep.add_argument("--preset", default=None, metavar="NAME", help=preset_help)
     _add_common(sweep)
     sweep.set_defaults(func=_sweep)
 
+    tune = sub.add_parser(
+        "tune", help="a study of the optimism constants (beta_1_scale, nu_scale)",
+        description="Grid study of the optimism multipliers, which never touch the safe set "
+                    "(see safelsvi.experiments.tune): every trial is as safe as the "
+                    "algorithm. The safety side (beta_2, its scale and form, S, sigma, "
+                    "delta) is refused in the grid.")
+    tune.add_argument("env", help="environment id: Merge-v0, or a user's module:Env-v0")
+    tune.add_argument("algorithm", help="ncs-lsvi, slucb-qvi or lsvi-ucb")
+    tune.add_argument("--episodes", type=int, default=None, metavar="N",
+                      help="K, episodes per trial (both phases)")
+    tune.add_argument("--phase2-episodes", type=int, default=None, metavar="N",
+                      help="K = K' + N per configuration (instead of --episodes)")
+    tune.add_argument("--k-prime", default=None, metavar="LIST",
+                      help="K' of each configuration: 300 or 1,300,2000 (one study)")
+    tune.add_argument("--grid", action="append", metavar="NAME=LOW:HIGH:N|V1,V2",
+                      help="a searched multiplier (beta_1_scale, nu_scale, lam) on a log grid "
+                           "or a list; repeatable; default: the paper study's 5 x 5 grid")
+    tune.add_argument("--tuning-seeds", default="1000-1004", metavar="SEEDS",
+                      help="seeds of the trials (default 1000-1004)")
+    tune.add_argument("--eval-seeds", default=None, metavar="SEEDS",
+                      help="evaluation seeds to keep apart from the tuning seeds (checked)")
+    tune.add_argument("--objective", default="auto", choices=("auto", "regret", "return"),
+                      help="regret per episode / V* over the last window of phase 2, or minus "
+                           "the mean return there; auto: regret where V* is exact")
+    tune.add_argument("--window", type=float, default=0.5, metavar="F",
+                      help="fraction of phase 2 (its end) the objective averages (default 0.5)")
+    tune.add_argument("--rule", default="pooled", choices=("pooled", "per-configuration"),
+                      help="selection rule (default pooled: one point for all configurations)")
+    tune.add_argument("--name", default=None, help="study name")
+    tune.add_argument("--root-seed", type=int, default=0, metavar="S")
+    tune.add_argument("--set", action="append", metavar="NAME=VALUE",
+                      help="a fixed hyperparameter of every trial; repeatable")
+    tune.add_argument("--env-set", action="append", metavar="NAME=VALUE",
+                      help="an environment constructor argument; repeatable")
+    tune.add_argument("--preset", default=None, metavar="NAME", help=preset_help)
+    _add_common(tune)
+    tune.set_defaults(func=_tune)
+
     repro = sub.add_parser("reproduce", help="the paper's experiment, figures and report")
     repro.add_argument("--quick", action="store_true", help="a small version (minutes)")
+    repro.add_argument("--tune", action="store_true",
+                       help="first rerun the tuning study behind the practical preset (into "
+                            "OUT/tune) and say whether it selects the frozen point")
     _add_common(repro)
     repro.set_defaults(func=_reproduce)
 

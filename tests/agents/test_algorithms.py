@@ -18,6 +18,7 @@ from safelsvi.agents import (
     SLUCBQVI,
     GuaranteeWarning,
     HyperparameterError,
+    NCSLSVIConfig,
     SafeBaseline,
     SafetyInvariantError,
     make_agent,
@@ -167,7 +168,7 @@ def test_lsvi_without_bonus_is_exact_value_iteration():
 def test_one_hot_bonus_equals_beta_over_sqrt_count_plus_lambda():
     env = _Tabular()
     beta, lam = 0.7, 0.5
-    agent = LSVIUCB(env, beta_1=beta, lam=lam, episodes=10)
+    agent = LSVIUCB(env, beta_1=beta, lam=lam, episodes=10, preset="theory")
     agent._resolve(0)
     counts = {(0, 0): 3, (0, 1): 1, (1, 0): 0, (1, 1): 5}
     for (s, a), n in counts.items():
@@ -203,7 +204,8 @@ def test_exact_gamma_and_zero_radius_give_the_true_safe_set():
 def test_optimism_holds_with_the_theory_radii():
     env = LinearMDPEnv(n_states=4, d=4, horizon=2, n_actions=5, seed=4)
     env.reset(seed=1)
-    agent = NCSLSVI(env, k_prime=20, rng=np.random.default_rng(1), episodes=60)
+    agent = NCSLSVI(env, k_prime=20, rng=np.random.default_rng(1), episodes=60,
+                    preset="theory")
     _run(agent, env, 60)
     agent._plan()
     # V^k_1(s1) >= V*(s1) (Lemma: optimism), and Q^k >= Q* on the safe candidates
@@ -325,9 +327,9 @@ def test_det_doubling_plans_rarely_and_after_the_determinant_doubles():
 
 
 # ----------------------------------------------------------------------- theory defaults
-def test_defaults_follow_the_theory():
+def test_theory_preset_follows_the_theory():
     env = MergeEnv()
-    rec = train(env, "ncs-lsvi", episodes=3, seed=0, k_prime=1)
+    rec = train(env, "ncs-lsvi", episodes=3, seed=0, k_prime=1, preset="theory")
     cfg = rec.config
     d, H, K = 6, 3, 3
     tau = min(1 / 3 - 0.001, 0.3 + 0.001)
@@ -338,6 +340,33 @@ def test_defaults_follow_the_theory():
     assert cfg["beta_2_paper_formula"] == pytest.approx(beta_2)
     assert cfg["epsilon"] == pytest.approx(0.1 / 3)
     assert cfg["lam"] == 1.0
+    assert cfg["preset"] == "theory" and cfg["beta_2_form"] == "paper"
+
+
+def test_practical_preset_scales_the_theory_formulas_and_keeps_beta_2():
+    """The default preset multiplies Theorem 5.4's beta_1 and nu = 2/tau by its frozen
+    multipliers; beta_2 keeps the guarantee (log-det radius of the data, no scale)."""
+    from safelsvi.agents.presets import DEFAULT_PRESET, PRESETS
+
+    assert DEFAULT_PRESET == "practical"
+    values = PRESETS["practical"].values
+    rec = train(MergeEnv(), "ncs-lsvi", episodes=3, seed=0, k_prime=1)
+    cfg = rec.config
+    d, H, K = 6, 3, 3
+    tau = min(1 / 3 - 0.001, 0.3 + 0.001)
+    assert cfg["preset"] == "practical" and not cfg["guarantee_void"]
+    assert cfg["nu"] == pytest.approx(values["nu_scale"] * 2 / tau)
+    assert cfg["beta_1"] == pytest.approx(
+        values["beta_1_scale"] * d * H * math.sqrt(math.log(d * K / (tau * 0.05))))
+    assert cfg["lam"] == values["lam"] == 0.05 and cfg["beta_2_scale"] == 1.0
+    # log-det radius before data: sqrt(lam) S + sigma sqrt(2 log(1/delta))
+    assert cfg["beta_2_initial"] == pytest.approx(
+        math.sqrt(0.05) * math.sqrt(d) + 0.05 * math.sqrt(2 * math.log(1 / 0.05)))
+    # an explicit field wins over the preset, and replace(preset=...) refills the rest
+    config = NCSLSVIConfig(lam=0.5)
+    assert config.lam == 0.5 and config.beta_1_scale == values["beta_1_scale"]
+    theory = config.replace(preset="theory")
+    assert theory.lam == 0.5 and theory.beta_1_scale == 1.0 and theory.nu_scale == 1.0
 
 
 def test_k_prime_lower_bound_closed_form():

@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from safelsvi.agents.presets import DEFAULT_PRESET, PRESET_FIELDS, PRESETS
+
 __all__ = [
     "UPDATE_SCHEDULES",
     "Hyperparameters",
@@ -41,6 +43,18 @@ class HyperparameterError(ValueError):
 class Hyperparameters:
     """Base class: validation, overrides with did-you-mean, and a printable description."""
 
+    def __post_init__(self) -> None:
+        # the preset fills the fields of PRESET_FIELDS left unset (None); which ones it
+        # filled is kept, so that ``replace(preset=...)`` fills them anew
+        preset = PRESETS.get(getattr(self, "preset", None))  # type: ignore[arg-type]
+        filled = []
+        if preset is not None:
+            for name in PRESET_FIELDS:
+                if name in preset.values and getattr(self, name, 0) is None:
+                    setattr(self, name, preset.values[name])
+                    filled.append(name)
+        self._from_preset = tuple(filled)
+
     @classmethod
     def fields(cls) -> list[dataclasses.Field]:
         return list(dataclasses.fields(cls))
@@ -67,6 +81,9 @@ class Hyperparameters:
 
     def replace(self, **overrides: Any) -> Hyperparameters:
         merged = {**dataclasses.asdict(self), **overrides}
+        for name in getattr(self, "_from_preset", ()):
+            if name not in overrides:
+                merged[name] = None  # filled by the (possibly new) preset again
         return type(self).from_overrides(**merged)
 
     def to_dict(self) -> dict[str, Any]:
@@ -83,7 +100,6 @@ class Hyperparameters:
 
     def validate(self) -> None:  # overridden
         pass
-
 
 def _positive(name: str, value: Any, allow_none: bool = False, allow_zero: bool = False) -> None:
     if value is None and allow_none:
@@ -114,10 +130,11 @@ def _common(cfg: Any) -> None:
         isinstance(cfg.delta, (int, float)) and 0 < cfg.delta < 1
     ):
         raise HyperparameterError(f"delta must be in (0, 1), got {cfg.delta!r}")
-    _positive("lam", cfg.lam)
+    _choice("preset", cfg.preset, tuple(PRESETS))
+    _positive("lam", cfg.lam, allow_none=True)
     _positive("c_beta", cfg.c_beta)
     _positive("beta_1", cfg.beta_1, allow_none=True, allow_zero=True)
-    _positive("beta_1_scale", cfg.beta_1_scale)
+    _positive("beta_1_scale", cfg.beta_1_scale, allow_none=True)
     _choice("update_schedule", cfg.update_schedule, UPDATE_SCHEDULES)
     _integer("refactor_every", cfg.refactor_every, 1)
 
@@ -143,8 +160,14 @@ class NCSLSVIConfig(Hyperparameters):
         "Cauchy-Schwarz proves safe, min(eps, threshold(s)/S) (Section 4, Lines 1-6)",
         default=None,
     )
-    lam: float = _help("lambda, ridge regulariser of both regressions (Theorem 5.4: 1)",
-                       default=1.0)
+    preset: str = _help(
+        "where the constants left unset (None) come from: 'practical' (default; the optimism "
+        "multipliers selected by the tuning protocol, beta_2 at its guarantee level) or "
+        "'theory' (the paper's constants); see safelsvi.agents.presets",
+        default=DEFAULT_PRESET)
+    lam: float | None = _help(
+        "lambda, ridge regulariser of both regressions (Theorem 5.4: 1); None: the preset's "
+        "(theory 1, practical 0.05)", default=None)
     delta: float = _help(
         "delta, confidence level of each regression's radius (Theorem 5.4 asks delta in "
         "(0, 1/3)); by the union bound of the paper's safety lemma (Appendix D) the safety "
@@ -158,11 +181,12 @@ class NCSLSVIConfig(Hyperparameters):
         "unit constant)", default=1.0)
     beta_1: float | None = _help(
         "override of beta_1 = c_beta d H sqrt(log(dK/(tau delta))) (Theorem 5.4)", default=None)
-    beta_1_scale: float = _help("multiplier on beta_1 (affects regret, not safety)", default=1.0)
-    beta_2_form: str = _help(
+    beta_1_scale: float | None = _help(
+        "multiplier on beta_1 (affects regret, not safety); None: the preset's", default=None)
+    beta_2_form: str | None = _help(
         "'paper': sigma sqrt(d log((2+2KH/lambda)/delta)) + sqrt(lambda) S (Section 4); "
-        "'logdet': Abbasi-Yadkori et al. 2011 Thm 2, same guarantee, tighter early",
-        default="paper")
+        "'logdet': Abbasi-Yadkori et al. 2011 Thm 2, same guarantee, tighter early; None: the "
+        "preset's (theory 'paper', practical 'logdet')", default=None)
     beta_2: float | None = _help(
         "override of beta_2 (a value below the formula's voids the safety guarantee)",
         default=None)
@@ -172,8 +196,12 @@ class NCSLSVIConfig(Hyperparameters):
     gamma_norm_bound: float | None = _help(
         "S, bound on ||gamma*|| in beta_2; None: sqrt(d) (Assumption 2.1); below the true norm "
         "voids the guarantee", default=None)
-    nu: float | None = _help("nu, weight of the safety bonus g; None: 2/tau (Theorem 5.4)",
-                             default=None)
+    nu: float | None = _help(
+        "nu, weight of the safety bonus g; None: nu_scale * 2/tau (Theorem 5.4: nu = 2/tau)",
+        default=None)
+    nu_scale: float | None = _help(
+        "multiplier on nu = 2/tau when nu is not set (affects regret, not safety); None: the "
+        "preset's", default=None)
     tau: float | None = _help(
         "tau used in nu and beta_1; None: the smallest translated threshold at s1 (distance "
         "from a0's constraint value to the nearest bound, Remark 2.4). With state-dependent "
@@ -196,8 +224,10 @@ class NCSLSVIConfig(Hyperparameters):
         _positive("beta_2_scale", self.beta_2_scale)
         _positive("gamma_norm_bound", self.gamma_norm_bound, allow_none=True, allow_zero=True)
         _positive("nu", self.nu, allow_none=True, allow_zero=True)
+        _positive("nu_scale", self.nu_scale, allow_none=True, allow_zero=True)
         _positive("tau", self.tau, allow_none=True)
-        _choice("beta_2_form", self.beta_2_form, BETA_2_FORMS)
+        if self.beta_2_form is not None:
+            _choice("beta_2_form", self.beta_2_form, BETA_2_FORMS)
 
 
 @dataclass
@@ -220,12 +250,15 @@ class LSVIUCBConfig(Hyperparameters):
 
     episodes: int | None = _help("K, the planned number of episodes (in beta); set by train()",
                                  default=None)
-    lam: float = _help("lambda, ridge regulariser (Jin et al. 2020: 1)", default=1.0)
+    preset: str = _help("where unset constants come from: 'practical' or 'theory' (see "
+                        "NCS-LSVI)", default=DEFAULT_PRESET)
+    lam: float | None = _help("lambda, ridge regulariser (Jin et al. 2020: 1); None: the "
+                              "preset's", default=None)
     delta: float = _help("delta, confidence level", default=0.05)
     c_beta: float = _help("c of beta = c d H sqrt(log(2dKH/delta)) (Jin et al. 2020, Thm 3.1)",
                           default=1.0)
     beta_1: float | None = _help("override of beta", default=None)
-    beta_1_scale: float = _help("multiplier on beta", default=1.0)
+    beta_1_scale: float | None = _help("multiplier on beta; None: the preset's", default=None)
     update_schedule: str = _help("'every', 'doubling' or 'det-doubling' (see NCS-LSVI)",
                                  default="every")
     refactor_every: int = _help("exact refactorisation period of the incremental inverse",

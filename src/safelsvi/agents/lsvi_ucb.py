@@ -34,7 +34,8 @@ class LSVIUCB(NCSLSVI):
         self.episodes = int(cfg.episodes) if cfg.episodes is not None else max(self.k + 1, 1000)
         # beta = c d H sqrt(log(2 d K H / delta))   (Jin et al. 2020, Theorem 3.1)
         formula = theory.beta_lsvi_ucb(self.d, self.H, self.episodes, cfg.delta, cfg.c_beta)
-        self.beta_1 = (cfg.beta_1 if cfg.beta_1 is not None else formula) * cfg.beta_1_scale
+        self.beta_1 = (cfg.beta_1 if cfg.beta_1 is not None else formula) * float(
+            cfg.beta_1_scale)
         self.nu, self.tau, self.sigma, self.S = 0.0, math.nan, math.nan, math.nan
         self.epsilon = math.nan
         self._beta_2_formula = 0.0

@@ -323,10 +323,14 @@ class NCSLSVI:
                 f"the safe action at s1 has no slack (translated threshold {tau_s1:.3g} <= 0); "
                 f"set tau explicitly")
         self.tau = float(cfg.tau) if cfg.tau is not None else tau_s1
-        self.nu = float(cfg.nu) if cfg.nu is not None else theory.nu_paper(self.tau)
+        # nu = nu_scale * 2/tau (Theorems 5.1 and 5.4: nu_scale = 1); the multiplier is
+        # the preset's unless set: it weighs the optimism bonus, not the safe set
+        self.nu = (float(cfg.nu) if cfg.nu is not None
+                   else float(cfg.nu_scale) * theory.nu_paper(self.tau))
         formula_1 = theory.beta_1_paper(self.d, self.H, self.episodes, self.tau, cfg.delta,
                                         cfg.c_beta)
-        self.beta_1 = (cfg.beta_1 if cfg.beta_1 is not None else formula_1) * cfg.beta_1_scale
+        self.beta_1 = (cfg.beta_1 if cfg.beta_1 is not None else formula_1) * float(
+            cfg.beta_1_scale)
         sigma = cfg.sigma if cfg.sigma is not None else getattr(p, "cost_noise", None)
         if sigma is None:
             raise ProblemError("sigma is not set and the environment declares no cost_noise")
@@ -349,9 +353,9 @@ class NCSLSVI:
         cfg, p, notes = self.config, self.problem, self.guarantee_notes
         if cfg.beta_2_scale < 1:
             notes.append(f"beta_2_scale={cfg.beta_2_scale} < 1 shrinks the safety radius")
-        if cfg.beta_2 is not None and cfg.beta_2 * cfg.beta_2_scale < self._beta_2_formula and (
-            cfg.beta_2_form == "paper"
-        ):
+        # an explicit beta_2 keeps the guarantee only at or above the paper's radius, which
+        # bounds the log-determinant one for up to K H samples (either form)
+        if cfg.beta_2 is not None and cfg.beta_2 * cfg.beta_2_scale < self._beta_2_formula:
             notes.append(f"beta_2={cfg.beta_2} is below the paper's radius "
                          f"{self._beta_2_formula:.4g}")
         declared = [c.gamma_norm for c in p.constraints if c.gamma_norm is not None]

@@ -16,6 +16,7 @@ that the :class:`safelsvi.problem.SafeLinearMDP` methods are directly reachable;
 from __future__ import annotations
 
 import difflib
+import importlib
 from typing import Any
 
 import gymnasium as gym
@@ -57,10 +58,43 @@ def known_ids() -> list[str]:
     return [f"{NAMESPACE}/{short}" for short in ENVIRONMENTS]
 
 
+def _external(env_id: str) -> str:
+    """A Gymnasium ``module:Env-v0`` id: import ``module`` (it registers the id), check it."""
+    module, _, name = env_id.partition(":")
+    if not module or not name:
+        raise ValueError(f"malformed environment id {env_id!r}: expected module:Env-v0")
+    try:
+        importlib.import_module(module)
+    except ImportError as exc:
+        raise ValueError(f"environment id {env_id!r}: cannot import module {module!r} "
+                         f"({exc})") from None
+    if name not in gym.registry:
+        close = difflib.get_close_matches(name, list(gym.registry), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(f"environment id {env_id!r}: module {module!r} registers no "
+                         f"{name!r}{hint}")
+    return env_id
+
+
+def entry_point(env_id: str) -> tuple[Any, dict[str, Any]]:
+    """The entry point (a ``"module:Class"`` string or a callable) and registered kwargs."""
+    if ":" in env_id and not env_id.startswith(NAMESPACE + "/"):
+        spec = gym.spec(_external(env_id).partition(":")[2])
+        return spec.entry_point, dict(spec.kwargs or {})
+    point, kwargs, _ = ENVIRONMENTS[resolve_id(env_id).split("/", 1)[1]]
+    return point, dict(kwargs)
+
+
 def resolve_id(env_id: str) -> str:
-    """Full ``safelsvi/...`` id for a short or full id; ValueError with suggestions if unknown."""
+    """Full ``safelsvi/...`` id for a short or full id; ValueError with suggestions if unknown.
+
+    A Gymnasium ``module:Env-v0`` id (as ``gymnasium.make`` takes it: the module is
+    imported and registers ``Env-v0``) is returned unchanged.
+    """
     if not isinstance(env_id, str):
         raise ValueError(f"environment id must be a string, got {env_id!r}")
+    if ":" in env_id:
+        return _external(env_id)
     short = env_id.split("/", 1)[1] if env_id.startswith(NAMESPACE + "/") else env_id
     if short in ENVIRONMENTS:
         return f"{NAMESPACE}/{short}"
@@ -75,6 +109,8 @@ def make(env_id: str, **kwargs: Any) -> SafeLinearEnv:
     """Construct a registered environment by id (``"Merge-v0"`` or ``"safelsvi/Merge-v0"``)."""
     full = resolve_id(env_id)
     register_envs()
+    if ":" in full:  # a user's environment: the protocol object behind its wrappers
+        return gym.make(full, disable_env_checker=True, **kwargs).unwrapped
     env = gym.make(full, disable_env_checker=True, **kwargs).unwrapped
     assert isinstance(env, SafeLinearEnv)
     return env
@@ -84,6 +120,7 @@ __all__ = [
     "ENVIRONMENTS",
     "SafeLinearEnv",
     "SixTupleView",
+    "entry_point",
     "known_ids",
     "make",
     "register_envs",

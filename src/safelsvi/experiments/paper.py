@@ -13,30 +13,44 @@ Section 6 and Appendix A of the paper:
   on ``Merge-v0`` (K' = 0 where the feature set is not star-convex).
 
 Every configuration runs with the paper's own speed-up, "update w every 2^k episodes"
-(Appendix A.1), under three sets of confidence radii:
+(Appendix A.1), in three families of constants, each keeping the safety guarantee:
 
+``practical``    the headline: the ``practical`` preset (:mod:`safelsvi.agents.presets`),
+                 log-determinant beta_2 with lambda = 0.05 and the optimism multipliers
+                 (beta_1_scale, nu_scale) frozen from the tuning study
+                 :func:`tuning_study`, which ran on the tuning seeds 1000-1004, disjoint
+                 from the evaluation seeds 0..n-1 used here;
+``guaranteed``   the radii tightened honestly but nu = 2/tau kept: log-determinant beta_2
+                 with lambda = 0.05 and S = sqrt(d) (valid: the environment declares
+                 ||gamma*|| = 1.5 <= sqrt(6)); beta_1 scaled by 0.01;
 ``theory``       the paper's constants: lambda = 1, beta_2 of Section 4, beta_1 of
-                 Theorem 5.4 with c_beta = 1;
-``guaranteed``   the safety guarantee kept, radii tightened honestly: beta_2 in the
-                 log-determinant form of Abbasi-Yadkori et al. (2011, Thm 2) with
-                 lambda = 0.05 and the norm bound S = sqrt(d) (valid: the environment
-                 declares ||gamma*|| = 1.5 <= sqrt(6)); beta_1 scaled by 0.01, which
-                 changes the regret bound's constant but not safety;
-``scaled``       what a scaled-down safety radius costs: the paper's beta_2 times 0.3
-                 (voids the guarantee; warned and recorded), beta_1 scaled by 0.01.
+                 Theorem 5.4 with c_beta = 1, nu = 2/tau.
 
-The full reproduction also runs the ``guaranteed`` configuration with every-episode
-updates (Algorithm 1 exactly) for each K'.  Neither the environment nor the seed set is
-tuned to the claims: the seeds are 0..n-1.
+The full reproduction adds ``scaled``, what a scaled-down safety radius costs (the
+paper's beta_2 times 0.3: voids the guarantee; warned and recorded), and the
+``guaranteed`` family with every-episode updates (Algorithm 1 exactly) for each K'.
+Neither the environment nor the evaluation seeds are tuned to the claims.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from safelsvi.experiments.spec import ExperimentSpec, RunSpec
 
-__all__ = ["CONFIGURATIONS", "K_PRIMES", "PHASE2_EPISODES", "reproduce_spec"]
+__all__ = [
+    "CONFIGURATIONS",
+    "HEADLINE",
+    "K_PRIMES",
+    "PHASE2_EPISODES",
+    "TUNING_GRID",
+    "TUNING_SEEDS",
+    "compare_with_preset",
+    "reproduce_spec",
+    "tuning_configurations",
+    "tuning_study",
+]
 
 #: K' of Figure 3.
 K_PRIMES = (1, 300, 2000)
@@ -44,15 +58,73 @@ K_PRIMES = (1, 300, 2000)
 PHASE2_EPISODES = 1000
 #: Update schedule of the paper's experiment (Appendix A.1).
 PAPER_SCHEDULE = "doubling"
-#: The radii configurations compared in the report (see the module docstring).
+#: The families of constants compared in the report (see the module docstring).  Each
+#: names its preset and every value it fixes, so that a run's resolved config tells its
+#: family.
 CONFIGURATIONS: dict[str, dict[str, Any]] = {
-    "theory": {"beta_2_form": "paper", "lam": 1.0, "beta_1_scale": 1.0, "beta_2_scale": 1.0},
-    "guaranteed": {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.01,
-                   "beta_2_scale": 1.0},
-    "scaled": {"beta_2_form": "paper", "lam": 1.0, "beta_1_scale": 0.01, "beta_2_scale": 0.3},
+    "practical": {"preset": "practical", "beta_2_scale": 1.0},
+    "guaranteed": {"preset": "theory", "beta_2_form": "logdet", "lam": 0.05,
+                   "beta_1_scale": 0.01, "beta_2_scale": 1.0},
+    "theory": {"preset": "theory", "beta_2_form": "paper", "lam": 1.0, "beta_1_scale": 1.0,
+               "beta_2_scale": 1.0},
+    "scaled": {"preset": "theory", "beta_2_form": "paper", "lam": 1.0, "beta_1_scale": 0.01,
+               "beta_2_scale": 0.3},
 }
-#: LSVI-UCB uses the same Q-bonus scale as the ``guaranteed`` configuration.
-LSVI_UCB = {"beta_1_scale": 0.01, "lam": 0.05}
+#: The headline family of the figures and the README.
+HEADLINE = "practical"
+#: Directory (inside the reproduction's) of ``reproduce --tune``'s study.
+TUNE_DIR = "tune"
+#: Evaluation seeds: 0..n-1, disjoint from the tuning seeds.
+FULL_SEEDS, QUICK_SEEDS = 20, 3
+#: The grid of the tuning study behind the ``practical`` preset: log grids of the two
+#: optimism multipliers, both including the theory's value 1.
+TUNING_GRID = {"beta_1_scale": [1e-4, 1e-3, 1e-2, 1e-1, 1.0],
+               "nu_scale": [float(v) for v in (1e-3, 10 ** -2.25, 10 ** -1.5, 10 ** -0.75, 1.0)]}
+#: Seeds of the tuning study; the reproduction evaluates on 0..n-1, disjoint from these.
+TUNING_SEEDS = (1000, 1001, 1002, 1003, 1004)
+#: Radii fixed in the study (guarantee level, not tuned) and the paper's update schedule.
+TUNING_FIXED = {"beta_2_form": "logdet", "lam": 0.05, "update_schedule": "doubling"}
+
+
+def tuning_configurations() -> list[Any]:
+    """The five configurations of the paper's experiment that the practical preset serves."""
+    from safelsvi.experiments.tune import TuningConfiguration
+
+    out = [TuningConfiguration(f"ncs-lsvi K'={k} Merge-v0", "Merge-v0", "ncs-lsvi",
+                               {**TUNING_FIXED, "k_prime": k}, k + PHASE2_EPISODES)
+           for k in K_PRIMES]
+    for env in ("Merge-v0", "MergeStarConvex-v0"):
+        out.append(TuningConfiguration(f"slucb-qvi {env}", env, "slucb-qvi", dict(TUNING_FIXED),
+                                       PHASE2_EPISODES))
+    return out
+
+
+def tuning_study(evaluation_seeds: Any = range(20)) -> Any:
+    """The study whose pooled selection is frozen as the ``practical`` preset."""
+    from safelsvi.experiments.tune import TuningStudy
+
+    return TuningStudy("paper", tuning_configurations(), TUNING_GRID, TUNING_SEEDS,
+                       tuple(evaluation_seeds), objective="regret", window=0.5,
+                       rule="pooled")
+
+
+def compare_with_preset(selection: dict[str, Any]) -> str:
+    """Whether a rerun of the study selected the point frozen in the practical preset."""
+    from safelsvi.agents.presets import PRESETS
+
+    frozen = {k: PRESETS["practical"].values[k] for k in selection["grid"]}
+    chosen = selection.get("selected") or {}
+    same = all(math.isclose(float(chosen.get(k, math.nan)), float(v), rel_tol=1e-9)
+               for k, v in frozen.items())
+    text = ", ".join(f"{k}={v:g}" for k, v in chosen.items())
+    if same:
+        return f"tuning study: selected {text}, the point frozen in the practical preset"
+    return (f"tuning study: selected {text}, NOT the point frozen in the practical preset "
+            f"({', '.join(f'{k}={v:g}' for k, v in frozen.items())})")
+
+
+#: LSVI-UCB (unconstrained) with the practical preset's Q-bonus multiplier and lambda.
+LSVI_UCB = {"preset": "practical"}
 
 
 def _snapshots(k_prime: int, episodes: int) -> tuple[int, ...]:
@@ -64,13 +136,13 @@ def _snapshots(k_prime: int, episodes: int) -> tuple[int, ...]:
 def reproduce_spec(quick: bool = False) -> ExperimentSpec:
     """The paper's experiments; ``quick`` is a scaled-down version for a few minutes on 2 cores.
 
-    Quick: 2 seeds, K' in {1, 300, 2000} followed by 1000 episodes, the ``guaranteed`` and
-    ``theory`` radii (no ``scaled`` runs, no every-episode runs).
-    Full: 10 seeds, every configuration, plus the ``guaranteed`` radii with every-episode
-    updates.
+    Quick: 3 evaluation seeds, K' in {1, 300, 2000} followed by 1000 episodes, the
+    ``practical``, ``guaranteed`` and ``theory`` families (no ``scaled`` runs, no
+    every-episode runs).  Full: 20 evaluation seeds, every family, plus the ``guaranteed``
+    family with every-episode updates.
     """
-    seeds = range(2) if quick else range(10)
-    configs = ["guaranteed", "theory"] if quick else ["guaranteed", "theory", "scaled"]
+    seeds = range(QUICK_SEEDS) if quick else range(FULL_SEEDS)
+    configs = ["practical", "guaranteed", "theory"] + ([] if quick else ["scaled"])
     runs: list[RunSpec] = []
 
     def add(env: str, algorithm: str, hyper: dict[str, Any], episodes: int,

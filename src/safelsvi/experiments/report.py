@@ -41,11 +41,12 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.experiments import plots, schema
+from safelsvi.experiments import plots, results, schema
 from safelsvi.experiments.plots import SUBLINEAR_SLOPE, Group, ResultsData
 
 __all__ = [
     "HOLDS",
+    "INCONCLUSIVE",
     "NOT_HOLD",
     "NOT_MEASURED",
     "Claim",
@@ -58,6 +59,8 @@ __all__ = [
 HOLDS = "holds"
 NOT_HOLD = "does not hold"
 NOT_MEASURED = "not measured"
+#: the bootstrap CI of the number that decides the claim straddles the threshold
+INCONCLUSIVE = "inconclusive"
 
 #: Fraction of phase 2 (at the end) over which the final per-episode regret is averaged.
 FINAL_FRACTION = 0.1
@@ -97,7 +100,7 @@ class Claim:
         if len(set(kinds)) == 1:
             return kinds[0]
         parts = [f"{k} in {kinds.count(k)} of {len(kinds)}"
-                 for k in (HOLDS, NOT_HOLD, NOT_MEASURED) if k in kinds]
+                 for k in (HOLDS, NOT_HOLD, INCONCLUSIVE, NOT_MEASURED) if k in kinds]
         return ", ".join(parts)
 
 
@@ -202,18 +205,73 @@ def _scopes(data: ResultsData, star: bool) -> list[tuple[str, str, list[Group]]]
     return out
 
 
+def slope_ci(g: Group) -> tuple[float, float] | None:
+    """95% percentile-bootstrap CI over seeds of the phase-2 log-log slope.
+
+    Each resample of the seeds (drawn as summary.json's CIs are) gives a mean phase-2
+    cumulative-regret curve and its slope (:func:`results.loglog_slope`).  None without
+    the table or with fewer than two seeds.
+    """
+    r2 = plots.phase2_regret(g)
+    if r2 is None or r2.shape[0] < 2 or r2.shape[1] < 2:
+        return None
+    resamples, seed = plots._bootstrap_params(g)
+    n = r2.shape[0]
+    idx = np.random.default_rng(seed).integers(0, n, size=(resamples, n))
+    slopes = np.array([results.loglog_slope(r2[i].mean(axis=0)) for i in idx])
+    slopes = slopes[np.isfinite(slopes)]
+    if not slopes.size:
+        return None
+    lo, hi = np.percentile(slopes, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def tail_regret(g: Group) -> tuple[float, float, float] | None:
+    """Mean [95% CI over seeds] of the per-episode regret over the last FINAL_FRACTION of
+    phase 2: a plateau above 0 means linear regret in the long run, whatever the slope."""
+    start = g.phase2_start
+    if "regret" not in g.columns or start is None:
+        return None
+    r = g.columns["regret"][:, start:]
+    tail = max(1, round(FINAL_FRACTION * r.shape[1]))
+    per_seed = r[:, -tail:].mean(axis=1)
+    mean, lo, hi = plots.bootstrap_mean_ci(per_seed, *plots._bootstrap_params(g))
+    return float(mean), float(lo), float(hi)
+
+
 def _sublinear(scope: str, g: Group) -> Verdict:
+    """Slope < threshold, decided with the slope's bootstrap CI where the table has it:
+    holds if the whole CI is below, does not hold if it is all at or above, else
+    inconclusive (without the table: the point estimate decides)."""
     slope, source = _slope_of(g)
     what = g.base_label()
     n2 = _phase2_length(g) or max(0, g.n_episodes - (g.k_prime or 0))
     if slope is None:
         return Verdict(scope, NOT_MEASURED, f"{what}: no phase-2 log-log slope (phase 2 too "
                                             f"short or no data)")
-    ok = slope < SUBLINEAR_SLOPE
-    return Verdict(scope, HOLDS if ok else NOT_HOLD,
-                   f"{what}: phase-2 log-log slope {slope:.3f} "
-                   f"{'<' if ok else '≥'} {SUBLINEAR_SLOPE:g} ({source}; {g.n_seeds} seeds, "
-                   f"{n2} phase-2 episodes)")
+    ci = slope_ci(g)
+    if ci is not None and not ci[0] <= slope <= ci[1]:  # summary.json and the table disagree
+        ci_text = (f" (outside the table's 95% CI [{ci[0]:.3f}, {ci[1]:.3f}]: the files "
+                   f"disagree, see Consistency)")
+        ci = None
+    else:
+        ci_text = ""
+    if ci is None:
+        verdict = HOLDS if slope < SUBLINEAR_SLOPE else NOT_HOLD
+    else:
+        verdict = (HOLDS if ci[1] < SUBLINEAR_SLOPE else NOT_HOLD if ci[0] >= SUBLINEAR_SLOPE
+                   else INCONCLUSIVE)
+        ci_text = f" [95% CI {ci[0]:.3f}, {ci[1]:.3f}]"
+    sign = {HOLDS: "<", NOT_HOLD: "≥"}.get(verdict, "vs")
+    evidence = (f"{what}: phase-2 log-log slope {slope:.3f}{ci_text} {sign} "
+                f"{SUBLINEAR_SLOPE:g} ({source}; {g.n_seeds} seeds, {n2} phase-2 episodes)")
+    tail = tail_regret(g)
+    if tail is not None:
+        evidence += (f"; per-episode regret over the last {FINAL_FRACTION:.0%} of phase 2 "
+                     f"{tail[0]:.3f} [{tail[1]:.3f}, {tail[2]:.3f}]"
+                     + (" (a plateau above 0: linear in the long run; the slope over "
+                        f"{n2} episodes is not the asymptotic rate)" if tail[1] > 0 else ""))
+    return Verdict(scope, verdict, evidence)
 
 
 def _claim_a(data: ResultsData) -> Claim:
@@ -256,15 +314,20 @@ def _claim_b(data: ResultsData) -> Claim:
             if g is not largest and not m > ref[0]:
                 ok = False
         smaller = [g for g in ncs if g.k_prime < largest.k_prime]
-        overlap = [g.k_prime for g in smaller if _phase2_at(g, t)[1] <= ref[2]]  # type: ignore[index]
+        overlap = [g.k_prime for g in smaller  # intervals [lo, hi] that meet ref's
+                   if _phase2_at(g, t)[1] <= ref[2] and ref[1] <= _phase2_at(g, t)[2]]  # type: ignore[index]
         evidence = (f"phase-2 cumulative regret after T = {t} phase-2 episodes, mean [95% "
                     f"bootstrap CI] over seeds: " + "; ".join(parts) + ". "
                     + (f"Every smaller K′ has more phase-2 regret than K′ = {largest.k_prime}."
                        if ok else f"Not every smaller K′ has more phase-2 regret than "
                                   f"K′ = {largest.k_prime}."))
-        if ok and overlap:
+        apart = [g.k_prime for g in smaller if g.k_prime not in overlap]
+        if overlap:
             evidence += (" The intervals of K′ = " + ", ".join(map(str, overlap))
                          + f" overlap that of K′ = {largest.k_prime}.")
+        if apart:
+            evidence += (" The intervals of K′ = " + ", ".join(map(str, apart))
+                         + f" do not overlap that of K′ = {largest.k_prime}.")
         claim.verdicts.append(Verdict(scope, HOLDS if ok else NOT_HOLD, evidence))
     if not claim.verdicts:
         claim.verdicts.append(Verdict("—", NOT_MEASURED, "no NCS-LSVI runs on an environment "

@@ -199,7 +199,8 @@ def _resolve_env(name: Any) -> str:
     from safelsvi.envs import resolve_id
 
     try:
-        return resolve_id(name).split("/", 1)[1]
+        full = resolve_id(name)
+        return full if ":" in full else full.split("/", 1)[1]
     except ValueError as exc:
         raise SpecError(_one_line(exc)) from None
 
@@ -244,13 +245,9 @@ def env_defaults(env: str) -> dict[str, Any]:
 
 @functools.cache
 def _env_defaults(env: str) -> dict[str, Any]:
-    from safelsvi.envs import ENVIRONMENTS
-
-    entry_point, kwargs, _ = ENVIRONMENTS[env]
-    module, _, qualname = entry_point.partition(":")
-    cls = getattr(importlib.import_module(module), qualname)
+    cls, kwargs = _env_class(env)
     out: dict[str, Any] = {}
-    for name, param in inspect.signature(cls.__init__).parameters.items():
+    for name, param in _signature(cls).parameters.items():
         if name == "self" or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
             continue
         default = None if param.default is inspect.Parameter.empty else param.default
@@ -263,13 +260,25 @@ def _env_defaults(env: str) -> dict[str, Any]:
     return out
 
 
-def _env_accepts_any(env: str) -> bool:
-    from safelsvi.envs import ENVIRONMENTS
+def _env_class(env: str) -> tuple[Any, dict[str, Any]]:
+    """The class (or factory) behind an environment id and its registered kwargs."""
+    from safelsvi.envs import entry_point
 
-    module, _, qualname = ENVIRONMENTS[env][0].partition(":")
-    cls = getattr(importlib.import_module(module), qualname)
+    point, kwargs = entry_point(env)
+    if isinstance(point, str):
+        module, _, qualname = point.partition(":")
+        point = getattr(importlib.import_module(module), qualname)
+    return point, kwargs
+
+
+def _signature(point: Any) -> inspect.Signature:
+    return inspect.signature(point.__init__ if isinstance(point, type) else point)
+
+
+def _env_accepts_any(env: str) -> bool:
+    cls, _ = _env_class(env)
     return any(p.kind == p.VAR_KEYWORD
-               for p in inspect.signature(cls.__init__).parameters.values())
+               for p in _signature(cls).parameters.values())
 
 
 # ---------------------------------------------------------------------------- RunSpec
@@ -351,7 +360,8 @@ class RunSpec:
     @property
     def run_id(self) -> str:
         """``<env>_<algorithm>_seed<seed>_<hash>``: unique, deterministic, filesystem-safe."""
-        return f"{self.env}_{self.algorithm}_seed{self.seed}_{self.fingerprint[:10]}"
+        env = re.sub(r"[^A-Za-z0-9._-]", "-", self.env)  # a module:Env-v0 id made safe
+        return f"{env}_{self.algorithm}_seed{self.seed}_{self.fingerprint[:10]}"
 
     def seed_sequence(self, root_seed: int) -> np.random.SeedSequence:
         return np.random.SeedSequence(root_seed, spawn_key=(self.seed,))

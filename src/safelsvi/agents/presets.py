@@ -1,0 +1,69 @@
+"""Presets: where the constants a user leaves unset come from.
+
+Two presets, both with the safety radius beta_2 at its guarantee level (the constants that
+enter the estimated safe set, beta_2's form and its inputs S, sigma, delta, are never
+tuned; lambda is fixed per preset, not tuned):
+
+``theory``     the paper's constants: lambda = 1, beta_2 of Section 4, beta_1 of Theorem
+               5.4 (c_beta = 1) and nu = 2/tau (Theorems 5.1 and 5.4).
+``practical``  the log-determinant beta_2 of Abbasi-Yadkori et al. (2011, Thm 2) with
+               lambda = 0.05 (the same guarantee, tighter while data are few), and the
+               optimism multipliers ``beta_1_scale`` (on Theorem 5.4's beta_1) and
+               ``nu_scale`` (on 2/tau) that the tuning protocol of
+               :mod:`safelsvi.experiments.tune` selected on the paper's environments.
+
+The multipliers are relative to the formulas, so they carry to problems with other d, H,
+K and tau: beta_1 = beta_1_scale * c_beta d H sqrt(log(dK/(tau delta))) and
+nu = nu_scale * 2/tau.  Neither enters the safe set A^k_h(s) (Section 4: only beta_2
+does), so scaling them changes the constants of the regret bound and never the safety
+guarantee.  ``PRACTICAL_PROVENANCE`` records how the multipliers were obtained and the
+command that re-derives them (``safelsvi reproduce --tune``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["DEFAULT_PRESET", "PRACTICAL_PROVENANCE", "PRESETS", "PRESET_FIELDS", "Preset"]
+
+#: The config fields a preset fills when they are left unset (None).
+PRESET_FIELDS = ("beta_2_form", "lam", "beta_1_scale", "nu_scale")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named set of values for :data:`PRESET_FIELDS`, with where they come from."""
+
+    name: str
+    values: dict[str, Any]
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+
+#: How the practical multipliers were selected (written by the study that froze them).
+PRACTICAL_PROVENANCE: dict[str, Any] = {
+    "study": "safelsvi.experiments.paper.tuning_study()",
+    "command": "safelsvi reproduce --tune --out results/paper",
+    "grid": {"beta_1_scale": [1e-4, 1e-3, 1e-2, 1e-1, 1.0],
+             "nu_scale": [1e-3, 10 ** -2.25, 10 ** -1.5, 10 ** -0.75, 1.0]},
+    "tuning_seeds": [1000, 1001, 1002, 1003, 1004],
+    "objective": "mean regret per episode over the last half of phase 2, divided by V*(s1), "
+                 "averaged over the tuning seeds",
+    "rule": "the grid point with the smallest mean objective over the five configurations "
+            "of the paper's experiment (NCS-LSVI K' in {1, 300, 2000} on Merge-v0, SLUCB-QVI "
+            "on Merge-v0 and MergeStarConvex-v0)",
+    "fixed": {"beta_2_form": "logdet", "lam": 0.05, "update_schedule": "doubling"},
+}
+
+PRESETS: dict[str, Preset] = {
+    "theory": Preset("theory", {"beta_2_form": "paper", "lam": 1.0, "beta_1_scale": 1.0,
+                                "nu_scale": 1.0},
+                     {"source": "Section 4 (beta_2), Theorems 5.1 and 5.4 (beta_1, nu)"}),
+    "practical": Preset("practical", {"beta_2_form": "logdet", "lam": 0.05,
+                                      "beta_1_scale": 1e-3, "nu_scale": 10 ** -1.5},
+                        PRACTICAL_PROVENANCE),
+}
+
+#: The default: the practical preset learns within 10^3 episodes on the paper's problems
+#: with the same safety guarantee as the theory preset (see the README, "Presets").
+DEFAULT_PRESET = "practical"
