@@ -343,16 +343,18 @@ class MergeEnv(SafeLinearEnv):
         return self._constraint_batch(np.asarray(state, dtype=float), actions)[:, None]
 
     # ------------------------------------------------------------------ exact evaluation
-    def _tree_q(self, states: np.ndarray, h0: int, safe_only: bool) -> np.ndarray:
+    def _tree_q(self, states: np.ndarray, h0: int, safe_only: bool,
+                allowed: Any = None) -> np.ndarray:
         """Exact Q*_{h0}(s, a) for states (n, 4) and every candidate plus a0: shape (n, G+1).
 
         Enumerates the remaining tree level by level; states reached twice are merged (the
         grid makes many coincide), and the last level is reduced to its best reward in
-        chunks, so memory stays bounded.  Inadmissible pairs hold -inf.
+        chunks, so memory stays bounded.  Inadmissible pairs hold -inf.  ``allowed(state,
+        h, actions)``, if given, further restricts the actions at every state (a0 stays).
         """
         levels: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         for h in range(h0, self.horizon - 1):
-            rewards, nxt, valid = self._expand(states, h, safe_only)
+            rewards, nxt, valid = self._expand(states, h, safe_only, allowed)
             keys = np.round(nxt[valid], 12)
             states, inverse = np.unique(keys, axis=0, return_inverse=True)
             index = np.full(valid.shape, -1, dtype=np.int64)
@@ -362,7 +364,7 @@ class MergeEnv(SafeLinearEnv):
         h_last = self.horizon - 1
         q = np.empty((states.shape[0], self._grid.shape[0] + 1))
         for lo in range(0, states.shape[0], 2048):
-            rewards, _, valid = self._expand(states[lo:lo + 2048], h_last, safe_only)
+            rewards, _, valid = self._expand(states[lo:lo + 2048], h_last, safe_only, allowed)
             q[lo:lo + 2048] = np.where(valid, rewards, -np.inf)
         for rewards, index, valid in reversed(levels):
             value_next = q.max(axis=1)
@@ -372,7 +374,7 @@ class MergeEnv(SafeLinearEnv):
         return q
 
     def _expand(
-        self, states: np.ndarray, h: int, safe_only: bool
+        self, states: np.ndarray, h: int, safe_only: bool, allowed: Any = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rewards, next states and admissibility of (state, candidate-or-a0) pairs."""
         actions = self._actions_with_safe(states)  # (n, G+1, 2)
@@ -386,6 +388,9 @@ class MergeEnv(SafeLinearEnv):
         if safe_only:
             c = self._constraint_batch(s, actions)
             valid &= (c >= self.y_min) & (c <= self.y_max)
+        if allowed is not None:
+            for i in range(states.shape[0]):
+                valid[i, :-1] &= np.asarray(allowed(states[i], h, actions[i, :-1]), dtype=bool)
         return rewards, nxt, valid
 
     def _actions_with_safe(self, states: np.ndarray) -> np.ndarray:
@@ -408,6 +413,12 @@ class MergeEnv(SafeLinearEnv):
         if self._v_star is None:
             self._v_star = float(self._tree_q(self.start_state[None, :], 0, True).max())
         return self._v_star
+
+    def restricted_optimal_value(self, allowed: Any) -> float:
+        """max_pi V^pi(s1) over the policies that play, at each (s, h), a0 or a truly safe
+        candidate with ``allowed(s, h, candidates)`` true (e.g. an agent's estimated safe
+        set A^k_h(s)): exact, by the same tree search as :meth:`optimal_value`."""
+        return float(self._tree_q(self.start_state[None, :], 0, True, allowed).max())
 
     def unconstrained_optimal_value(self) -> float:
         """The best return when lane keeping is ignored (Collav still applies)."""

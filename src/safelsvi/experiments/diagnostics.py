@@ -1,0 +1,199 @@
+"""Why a configuration learns or does not: the optimism bonuses and the price of the safe set.
+
+* :func:`optimism_profile` measures, for an agent at its current parameters, the two
+  bonuses of line 12 of Algorithm 1 at s1 against the reward scale (rewards lie in [0, 1],
+  so V* <= H): the Q bonus b = beta_1 ||phi||_{(Lambda^Q_h)^-1} and the safety bonus
+  g = nu beta_2 ||x||_{(Lambda^gamma_h)^-1} H, and how often the backward induction clips
+  V^k_{h+1} = min(max_a Q, H) at H over the stored next states.  A V clipped at H carries
+  no information about the data: the agent explores every such direction.
+* :func:`regret_decomposition` splits the regret of the greedy policy pi_k at checkpoints
+  of a run, exactly, on environments that offer ``restricted_optimal_value``:
+
+      V* - V^{pi_k}  =  [V* - V*_{A^k}]  +  [V*_{A^k} - V^{pi_k}]
+                        price of the       cost of learning Q
+                        safe set
+
+  where V*_{A^k} is the best value of a policy that plays, at every state, a0 or a truly
+  safe action of the current estimated safe sets A^k_h(s).  The first term shrinks only as
+  the safe set grows (data near the lane boundary); the second is what optimism must
+  remove.  A regret plateau with a price near 0 is a policy Q cannot leave; a plateau
+  equal to the price is the safe set's conservatism.
+
+``python -m safelsvi.experiments.diagnostics --out DIR`` writes both for the paper's
+configurations (``DIR/learning.md`` and ``DIR/decomposition.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safelsvi import kernels
+from safelsvi.agents import make_agent, spawn_streams
+from safelsvi.envs import make
+
+__all__ = ["optimism_profile", "regret_decomposition"]
+
+
+def optimism_profile(agent: Any) -> dict[str, Any]:
+    """Bonus magnitudes at s1 and the fraction of stored next states where V is clipped at H.
+
+    Call after the agent has planned (phase 2).  Returns medians over the candidates at s1
+    in A^k_1(s1) (a0 included) and, per step h < H - 1, the clipped fraction.
+    """
+    p = agent.problem
+    s1 = p.start_state if hasattr(p, "start_state") else None
+    out: dict[str, Any] = {"beta_1": agent.beta_1, "nu": agent.nu, "H": agent.H}
+    if s1 is not None:
+        cands = agent._candidates(s1, 0)
+        params = agent._params(0)
+        _, adm = agent._greedy_arrays(cands, 0)
+        phi = cands.phi[adm]
+        x = phi - cands.phi[0]
+        q_bonus = agent.beta_1 * np.sqrt(np.maximum(
+            np.einsum("ij,jk,ik->i", phi, params.q_inverse, phi), 0.0))
+        g_bonus = agent.nu * params.beta_2 * agent.H * np.sqrt(np.maximum(
+            np.einsum("ij,jk,ik->i", x, params.g_inverse, x), 0.0))
+        out.update(q_bonus_median=float(np.median(q_bonus)),
+                   safety_bonus_median=float(np.median(g_bonus)),
+                   safe_set_size_s1=int(adm[1:].sum()))
+    clipped = []
+    for h in range(agent.H - 1):
+        data, step = agent.steps[h], agent.steps[h + 1]
+        if not data.phi.n or not agent.safe:
+            clipped.append(math.nan)
+            continue
+        phi = data.next_phi.view
+        qq = kernels.exact_quadratic_forms(phi, step.q_reg.inverse, centred=False)
+        qg = kernels.exact_quadratic_forms(phi, step.g_reg.inverse, centred=True)
+        params = agent._params(h + 1)
+        none_v, none_m = np.zeros((agent.d, 0)), np.zeros((0, 0))
+        v = kernels.next_state_values(phi, data.next_valid.view, data.next_upper.view,
+                                      data.next_lower.view, qq, qg, params.w, params.gamma,
+                                      none_v, none_m, none_v, none_m, agent.beta_1,
+                                      params.beta_2, agent.nu, agent.H, agent.safe)
+        clipped.append(float(np.mean(v >= agent.H - 1e-12)))
+    out["clipped_fraction"] = clipped
+    return out
+
+
+def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: Sequence[int],
+                         seed: int = 0, **hyperparameters: Any) -> dict[str, np.ndarray]:
+    """The exact split of the greedy policy's regret at ``checkpoints`` (0-based episodes,
+    before the episode is played) into the price of the safe set and the cost of learning Q.
+
+    Also records :func:`optimism_profile`'s clipped fraction (mean over h) and bonuses.
+    """
+    env = make(env) if isinstance(env, str) else env
+    problem = env.unwrapped if hasattr(env, "unwrapped") else env
+    if not hasattr(problem, "restricted_optimal_value"):
+        raise ValueError(f"{type(problem).__name__} has no restricted_optimal_value: the "
+                         f"decomposition needs an exact environment that offers it")
+    env_seed, rng = spawn_streams(np.random.SeedSequence(seed))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        agent = make_agent(env, algorithm, episodes=episodes, rng=rng, **hyperparameters)
+    env.reset(seed=env_seed)
+    v_star = float(problem.optimal_value())
+    wanted = sorted({int(c) for c in checkpoints if 0 <= int(c) < episodes})
+    rows: dict[str, list[float]] = {k: [] for k in (
+        "episode", "regret", "price_of_safe_set", "cost_of_learning", "clipped_fraction",
+        "q_bonus_median", "safety_bonus_median")}
+    for k in range(episodes):
+        if k in wanted and k >= agent.k_prime:
+            if agent._should_plan():  # pi_k as episode k plays it (its schedule's plan)
+                agent._plan()
+            v_pi = float(problem.policy_value(agent.greedy_policy()))
+            v_safe = float(problem.restricted_optimal_value(agent.estimated_safe_set))
+            prof = optimism_profile(agent)
+            rows["episode"].append(k)
+            rows["regret"].append(v_star - v_pi)
+            rows["price_of_safe_set"].append(v_star - v_safe)
+            rows["cost_of_learning"].append(v_safe - v_pi)
+            rows["clipped_fraction"].append(float(np.nanmean(prof["clipped_fraction"])))
+            rows["q_bonus_median"].append(prof.get("q_bonus_median", math.nan))
+            rows["safety_bonus_median"].append(prof.get("safety_bonus_median", math.nan))
+        agent.run_episode(env)
+    return {k: np.asarray(v, dtype=float) for k, v in rows.items()}
+
+
+# ----------------------------------------------------------------------------- the page
+def _cases() -> list[tuple[str, str, str, dict[str, Any], int]]:
+    from safelsvi.experiments.paper import CONFIGURATIONS, PHASE2_EPISODES
+
+    out = []
+    for family in ("practical", "theory"):
+        radii = {**CONFIGURATIONS[family], "update_schedule": "doubling"}
+        out.append((f"NCS-LSVI K'=300, {family}", "Merge-v0", "ncs-lsvi",
+                    {**radii, "k_prime": 300}, 300 + PHASE2_EPISODES))
+        out.append((f"SLUCB-QVI Merge-v0, {family}", "Merge-v0", "slucb-qvi", radii,
+                    PHASE2_EPISODES))
+        out.append((f"SLUCB-QVI MergeStarConvex-v0, {family}", "MergeStarConvex-v0",
+                    "slucb-qvi", radii, PHASE2_EPISODES))
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--seeds", type=int, default=2)
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for name, env, algorithm, hyper, episodes in _cases():
+        start = hyper.get("k_prime", 0)
+        checks = [start + j for j in (0, 1, 3, 7, 15, 31, 63, 127, 255, 511, 999)
+                  if start + j < episodes]
+        runs = [regret_decomposition(env, algorithm, episodes, checks, seed=9000 + s, **hyper)
+                for s in range(args.seeds)]
+        results[name] = {k: np.mean([r[k] for r in runs], axis=0) for k in runs[0]}
+    lines = ["# Learning diagnostics", "",
+             f"`python -m safelsvi.experiments.diagnostics --out {args.out} --seeds "
+             f"{args.seeds}` (seeds 9000+, apart from tuning and evaluation seeds; means over "
+             f"seeds; every number exact, from the environment's model).", "",
+             "| configuration | phase-2 episode | regret V*−V^π | price of the safe set | "
+             "cost of learning Q | V clipped at H | Q bonus at s1 | safety bonus at s1 |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in results.items():
+        start = 300 if "K'=300" in name else 0
+        for i in range(len(r["episode"])):
+            lines.append(f"| {name} | {int(r['episode'][i]) - start} | {r['regret'][i]:.3f} | "
+                         f"{r['price_of_safe_set'][i]:.3f} | {r['cost_of_learning'][i]:.3f} | "
+                         f"{r['clipped_fraction'][i]:.0%} | {r['q_bonus_median'][i]:.3g} | "
+                         f"{r['safety_bonus_median'][i]:.3g} |")
+    (out / "learning.md").write_text("\n".join(lines) + "\n")
+    try:
+        from safelsvi.experiments.plots import _new_figure
+    except ModuleNotFoundError:
+        return 0
+    fig = _new_figure(11, 6)
+    names = list(results)
+    for i, name in enumerate(names):
+        ax = fig.add_subplot(2, (len(names) + 1) // 2, i + 1)
+        r = results[name]
+        start = 300 if "K'=300" in name else 0
+        t = np.maximum(r["episode"] - start, 0) + 1
+        ax.plot(t, r["regret"], "k-o", ms=3, label="regret V*−V^π_k")
+        ax.plot(t, r["price_of_safe_set"], "-s", ms=3, color="#0072B2",
+                label="price of the safe set V*−V*_{A^k}")
+        ax.plot(t, r["cost_of_learning"], "-^", ms=3, color="#D55E00",
+                label="cost of learning Q V*_{A^k}−V^π_k")
+        ax.set_xscale("log")
+        ax.set_title(name, fontsize=8)
+        ax.set_xlabel("phase-2 episode + 1", fontsize=8)
+        ax.tick_params(labelsize=7)
+        if i == 0:
+            ax.legend(fontsize=6)
+    fig.savefig(out / "decomposition.png", dpi=150)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

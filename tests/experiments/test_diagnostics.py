@@ -1,0 +1,65 @@
+"""The learning diagnostics: exact regret decomposition and the optimism profile."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from safelsvi.envs.merge import MergeEnv
+from safelsvi.experiments.diagnostics import optimism_profile, regret_decomposition
+
+
+def test_restricted_optimum_spans_safe_baseline_to_v_star():
+    env = MergeEnv(grid_step=0.5)
+    everything = env.restricted_optimal_value(lambda s, h, a: np.ones(len(a), dtype=bool))
+    assert everything == pytest.approx(env.optimal_value(), abs=1e-12)
+    nothing = env.restricted_optimal_value(lambda s, h, a: np.zeros(len(a), dtype=bool))
+    a0_value = env.policy_value(env.safe_action)
+    assert nothing == pytest.approx(a0_value, abs=1e-12)
+    assert a0_value < everything
+    # allowing only the first step's optimal action recovers V* once later steps are free
+    best = env.optimal_policy()(env.start_state, 0)
+
+    def first_only(s, h, a):
+        return np.ones(len(a), dtype=bool) if h else np.all(np.isclose(a, best), axis=1)
+    assert env.restricted_optimal_value(first_only) == pytest.approx(everything, abs=1e-12)
+
+
+@pytest.mark.parametrize(("algorithm", "hyper"), [
+    ("slucb-qvi", {"update_schedule": "doubling"}),
+    ("ncs-lsvi", {"k_prime": 5, "update_schedule": "every"}),
+])
+def test_decomposition_adds_up_and_both_parts_are_non_negative(algorithm, hyper):
+    env = MergeEnv(grid_step=0.5)
+    checks = [5, 6, 8, 12, 20, 29]
+    r = regret_decomposition(env, algorithm, 30, checks, seed=3, **hyper)
+    assert list(r["episode"]) == checks
+    assert np.allclose(r["regret"], r["price_of_safe_set"] + r["cost_of_learning"],
+                       atol=1e-12)
+    # under the guarantee A^k is inside the true safe set: V^pi_k <= V*_{A^k} <= V*
+    assert np.all(r["price_of_safe_set"] >= -1e-12)
+    assert np.all(r["cost_of_learning"] >= -1e-12)
+    assert np.all((r["clipped_fraction"] >= 0) & (r["clipped_fraction"] <= 1))
+
+
+def test_theory_constants_clip_v_at_h_and_dwarf_the_rewards():
+    """With Theorem 5.4's beta_1 (tens) the Q bonus at s1 exceeds the largest one-step
+    reward (1) and V^k_{h+1} is clipped at H at (nearly) every stored next state; with the
+    practical preset's multipliers neither happens."""
+    from safelsvi.agents import make_agent
+
+    profiles = {}
+    for preset in ("theory", "practical"):
+        env = MergeEnv()
+        env.reset(seed=0)
+        agent = make_agent(env, "slucb-qvi", episodes=40, preset=preset,
+                           rng=np.random.default_rng(0))
+        for _ in range(20):
+            agent.run_episode(env)
+        agent._plan()
+        profiles[preset] = optimism_profile(agent)
+    theory, practical = profiles["theory"], profiles["practical"]
+    assert theory["q_bonus_median"] > 1.0 > 10 * practical["q_bonus_median"]
+    assert theory["safety_bonus_median"] > 1.0 > 10 * practical["safety_bonus_median"]
+    assert min(theory["clipped_fraction"]) > 0.9
+    assert max(practical["clipped_fraction"]) < 0.1
