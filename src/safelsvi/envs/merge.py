@@ -74,6 +74,10 @@ from safelsvi.problem import LinearConstraint, Policy
 __all__ = ["MergeEnv"]
 
 
+#: V*(s1) per model (MergeEnv._model_key), computed once per process
+_V_STAR: dict[tuple[Any, ...], float] = {}
+
+
 def _pair(name: str, value: Any) -> tuple[float, float]:
     arr = np.asarray(value, dtype=float) if not isinstance(value, str) else None
     if arr is None or arr.shape != (2,) or not np.all(np.isfinite(arr)):
@@ -408,10 +412,24 @@ class MergeEnv(SafeLinearEnv):
         # a tiny tolerance so that grid points exactly on the band edges count as inside it
         return (speed >= lo - 1e-12) & (speed <= hi + 1e-12)
 
+    def _model_key(self) -> tuple[Any, ...]:
+        """Everything the exact values depend on (not the noise): the key of their cache."""
+        return (type(self), self.collav, self.horizon, self.alpha, self.speed_limit,
+                self.action_limit, self.grid_step, self.y_min, self.y_max, self.collav_band,
+                self.v_ref, self.kappa, tuple(self.goal), tuple(self.start_state),
+                self.feature_scale, self.epsilon)
+
     def optimal_value(self) -> float:
-        """V*(s1): the best safe return over the candidate grid plus a0, exact."""
+        """V*(s1): the best safe return over the candidate grid plus a0, exact.
+
+        The tree search takes seconds; its value is kept per model (:meth:`_model_key`) for
+        the life of the process, so that the runs of a sweep compute it once.
+        """
         if self._v_star is None:
-            self._v_star = float(self._tree_q(self.start_state[None, :], 0, True).max())
+            key = self._model_key()
+            if key not in _V_STAR:
+                _V_STAR[key] = float(self._tree_q(self.start_state[None, :], 0, True).max())
+            self._v_star = _V_STAR[key]
         return self._v_star
 
     def restricted_optimal_value(self, allowed: Any) -> float:
