@@ -24,7 +24,7 @@ TINY = {
     "snapshot_episodes": [0, 10],
     "grid": [
         {"env": "Merge-v0", "algorithm": "ncs-lsvi",
-         "hyperparameters": {"k_prime": [1, 5], "beta_2_form": "logdet", "lam": 0.05}},
+         "hyperparameters": {"k_prime": [1, 5], "beta_2_form": "logdet", "lam": 0.5}},
         {"env": "LinearMDP-v0", "algorithm": ["lsvi-ucb", "safe-baseline"], "episodes": 30},
     ],
 }

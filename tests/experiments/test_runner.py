@@ -69,8 +69,8 @@ def test_spec_settings_fingerprint_and_seeding(tiny_spec, tiny_data):
     spec = tiny_spec()
     assert len(spec.runs) == 8
     assert spec.swept_hyperparameters == ["k_prime", "lam"]
-    assert spec.settings == (["k_prime=1,lam=0.05"] * 2 + ["k_prime=5,lam=0.05"] * 2
-                             + ["lam=1.0"] * 2 + ["default"] * 2)
+    assert spec.settings == (["k_prime=1,lam=0.5"] * 2 + ["k_prime=5,lam=0.5"] * 2
+                             + ["lam=0.05"] * 2 + ["default"] * 2)
     again = spec_from_dict(json.loads(json.dumps(tiny_data)), "again")
     assert again.fingerprint == spec.fingerprint == ExperimentSpec.from_dict(
         spec.to_dict()).fingerprint
@@ -185,7 +185,7 @@ def test_table_columns_dtypes_and_rows(reference_dir, tiny_spec):
         assert set(k_prime) == ({run.hyperparameters["k_prime"]} if run.algorithm == "ncs-lsvi"
                                 else {None})
         lam = set(data["lam"][rows])
-        assert lam == {None} if run.algorithm == "safe-baseline" else lam <= {0.05, 1.0}
+        assert lam == {None} if run.algorithm == "safe-baseline" else lam <= {0.5, 0.05}
         # the run files
         run_dir = reference_dir / RUNS_DIR
         own = pq.read_table(run_dir / f"{run.run_id}.parquet")
@@ -217,9 +217,9 @@ def test_summary_recomputed(reference_dir):
             for k, v in t.items()}
     summary = json.loads((reference_dir / SUMMARY_FILE).read_text())
     assert [(e["env"], e["algorithm"], e["setting"]) for e in summary] == [
-        ("Merge-v0", "ncs-lsvi", "k_prime=1,lam=0.05"), ("Merge-v0", "ncs-lsvi",
-                                                         "k_prime=5,lam=0.05"),
-        ("LinearMDP-v0", "lsvi-ucb", "lam=1.0"), ("LinearMDP-v0", "safe-baseline", "default")]
+        ("Merge-v0", "ncs-lsvi", "k_prime=1,lam=0.5"), ("Merge-v0", "ncs-lsvi",
+                                                        "k_prime=5,lam=0.5"),
+        ("LinearMDP-v0", "lsvi-ucb", "lam=0.05"), ("LinearMDP-v0", "safe-baseline", "default")]
     configs = [json.loads(p.read_text()) for p in (reference_dir / RUNS_DIR).glob("*.json")]
     for entry in summary:
         assert tuple(entry) == SUMMARY_KEYS

@@ -530,7 +530,9 @@ def _family_names(groups: list[Group]) -> None:
                                   for k, v in values.items()):
                     label, covered = f"{name} radii", set(values)
                     break
-            rest = [f"{k}={v}" for k, v in sorted(params.items()) if k not in covered]
+            # a null value is the preset's: named by the preset, not by the value
+            rest = [f"{k}={v}" for k, v in sorted(params.items())
+                    if k not in covered and v is not None]
             g.family_label = ", ".join(([label] if label else []) + rest) or g.family
 
 

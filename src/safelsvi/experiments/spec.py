@@ -238,6 +238,19 @@ def _hyperparameter_defaults(algorithm: str) -> dict[str, Any]:
     return out
 
 
+@functools.lru_cache(maxsize=4096)
+def _effective(algorithm: str, hyper_json: str) -> dict[str, Any]:
+    hyper = json.loads(hyper_json)
+    out = {**_hyperparameter_defaults(algorithm), **hyper}
+    try:  # the config fills what its preset governs; an invalid run is refused elsewhere
+        config = config_class(algorithm).from_overrides(**_to_python(hyper))
+    except Exception:
+        return out
+    for name in getattr(config, "_from_preset", ()):
+        out[name] = _jsonable(getattr(config, name), name)
+    return out
+
+
 def env_defaults(env: str) -> dict[str, Any]:
     """Constructor defaults of an environment, with its registration's kwargs applied."""
     return dict(_env_defaults(env))
@@ -367,7 +380,9 @@ class RunSpec:
         return np.random.SeedSequence(root_seed, spawn_key=(self.seed,))
 
     def effective_hyperparameters(self) -> dict[str, Any]:
-        return {**hyperparameter_defaults(self.algorithm), **self.hyperparameters}
+        """Every hyperparameter's value for this run: the given ones, the preset's for the
+        fields a preset fills (the run's own preset, or the default one), else the default."""
+        return dict(_effective(self.algorithm, canonical_json(self.hyperparameters)))
 
     def effective_env_kwargs(self) -> dict[str, Any]:
         return {**env_defaults(self.env), **self.env_kwargs}
