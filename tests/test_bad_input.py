@@ -110,7 +110,7 @@ def test_step_rejects_bad_actions_without_moving(action, match):
     env.reset(seed=0)
     with pytest.raises(ValueError, match=match):
         env.step(action)
-    assert env.step_index == 0
+    assert env.unwrapped.step_index == 0
 
 
 def _digest(root: Path) -> str:

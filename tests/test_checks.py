@@ -318,8 +318,9 @@ BROKEN = [
     (NonDeterministicSeeding, r"seeding: reset\(seed=0\) twice with the same actions gave "
                               r"different trajectories at trajectory\[1\]\[1\]"),
     (IgnoresSeed, r"seeding: reset\(seed=0\) and reset\(seed=1\) gave identical trajectories"),
-    (WrongInfoKeys, r"info is missing keys \['cost'\]; expected keys \['cost', 'true_cost', "
-                    r"'margin', 'violation', 'true_reward', 'h'\]"),
+    (WrongInfoKeys, r"info is missing keys \['cost'\]; expected keys \['cost', "
+                    r"'constraint_value', 'true_constraint_value', 'margin', 'violation', "
+                    r"'true_reward', 'h'\]"),
     (InconsistentMargin, r"info\['margin'\] = .*expected min over constraints"),
     (TerminatesEarly, r"terminated=True after 3 steps, expected termination exactly after "
                       r"horizon H = 4 steps"),

@@ -51,7 +51,7 @@ def run_seeds(env_id, env_kwargs, algorithm, hyper, seeds, episodes):
 def check(env_id, env_kwargs, algorithm, hyper, seeds, episodes):
     kp = hyper.get("k_prime", 0)
     episodes = max(episodes, kp + episodes // 2)
-    env = safelsvi.make(env_id, **env_kwargs)
+    env = safelsvi.make(env_id, **env_kwargs).unwrapped
     failure = min(1.0, env.horizon * len(env.constraints) * 0.05)  # 1 - H m delta
     safe = run_seeds(env_id, env_kwargs, algorithm, {**GUARANTEED, **hyper}, seeds, episodes)
     assert sum(safe) == 0, f"{algorithm} on {env_id}: violating steps per seed {safe}"

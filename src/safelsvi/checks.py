@@ -42,7 +42,8 @@ Optional environment hooks that enable more checks
     boolean array: which actions a hard mask (e.g. the Collav module of the merging
     scenario, Appendix A.1) forbids; candidates, a0 and exploration draws must pass it.
 ``info["applied_action"]``
-    if ``step`` reports it, the action the system actually applied (used for true_cost).
+    if ``step`` reports it, the action the system actually applied (used for the check of
+    ``info["true_constraint_value"]``).
 """
 
 from __future__ import annotations
@@ -55,12 +56,13 @@ from typing import Any, NoReturn
 import gymnasium as gym
 import numpy as np
 
-from safelsvi.problem import LinearConstraint, constraint_margins
+from safelsvi.problem import LinearConstraint, constraint_margins, exceeds, translated_bounds
 
 __all__ = ["INFO_KEYS", "KNOWN_ASSUMPTIONS", "CheckReport", "EnvCheckError", "check_env"]
 
 #: keys every ``info`` returned by ``step`` must carry (see :mod:`safelsvi.envs.base`).
-INFO_KEYS = ("cost", "true_cost", "margin", "violation", "true_reward", "h")
+INFO_KEYS = ("cost", "constraint_value", "true_constraint_value", "margin", "violation",
+             "true_reward", "h")
 #: assumptions an environment may declare in ``declared_assumptions``.
 KNOWN_ASSUMPTIONS = ("2.1", "2.3", "3.1", "3.2")
 _ASSUMPTION_NAMES = {
@@ -93,15 +95,28 @@ class CheckReport:
 
     passed: list[str] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)
+    #: the distinct (state, h) pairs at which the per-state checks and the assumptions ran
+    states_checked: int = 0
+    #: whether every state of a finite observation space was checked at every step
+    all_states: bool = False
 
     def __str__(self) -> str:
-        lines = [f"check_env: {len(self.passed)} checks passed, {len(self.skipped)} skipped"]
+        cover = "every state at every step" if self.all_states else "visited states"
+        lines = [f"check_env: {len(self.passed)} checks passed, {len(self.skipped)} skipped, "
+                 f"at {self.states_checked} (state, h) pairs ({cover})"]
         lines += [f"  passed   {name}" for name in self.passed]
         lines += [f"  skipped  {name}: {reason}" for name, reason in self.skipped]
         return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------- helpers
+def _key(state: Any) -> Any:
+    """A hashable key of a state (arrays by their bytes)."""
+    if isinstance(state, np.ndarray):
+        return (state.shape, state.tobytes())
+    return state
+
+
 def _fmt(x: Any) -> str:
     """Short printable form of a state, action or array for error messages."""
     if isinstance(x, np.ndarray):
@@ -211,6 +226,10 @@ class _Checker:
             np.all(np.abs(got - expected) <= self.tol * scale)
         )
 
+    def margins(self, values: np.ndarray, h: int, known0: np.ndarray) -> np.ndarray:
+        """Margins of constraint values at step h; relative constraints from a0's value."""
+        return constraint_margins(values, self.constraints, h, known0)
+
     def hook(self, name: str) -> Callable[..., Any] | None:
         fn = getattr(self.base, name, None)
         return fn if callable(fn) else None
@@ -280,7 +299,7 @@ class _Checker:
             self.fail(f"features() at {where} for {what}: non-finite feature vector "
                       f"{_fmt(phi[i])} for action {_fmt(actions[i])}")
         norms = np.linalg.norm(phi, axis=1)
-        if np.any(norms > self.L + self.tol):
+        if np.any(exceeds(norms, self.L, self.tol)):  # relative tolerance
             i = int(np.argmax(norms))
             self.fail(f"features() at {where} for {what}: ||phi|| = {norms[i]:.10g} exceeds "
                       f"feature_bound L = {self.L} (Assumption 2.1) for action {_fmt(actions[i])}")
@@ -346,13 +365,14 @@ class _Checker:
                       f"shape ({self.m},) (one value per constraint), got {_fmt(known)}")
         if self.exact:
             true0 = self.true_values(state, _batch(a0), h, "a0")[0]
-            margins = constraint_margins(true0, self.constraints)
+            margins = self.margins(true0, h, known)
             if np.any(margins < -self.tol):
                 j = int(np.argmin(margins))
                 c = self.constraints[j]
+                lo, up = c.bounds(h if c.step_dependent else None)
                 self.fail(f"safe_action() at {where}: a0 = {_fmt(a0)} is unsafe (Assumption 2.3): "
                           f"true value of constraint {c.name!r} is {true0[j]:.10g}, expected in "
-                          f"[{c.lower}, {c.upper}]")
+                          f"[{lo}, {up}]")
             if not self.close(known, true0):
                 self.fail(f"safe_action_constraint_values() at {where}: expected the true value "
                           f"of a0 = {_fmt(a0)}, {_fmt(true0)} (Assumption 2.3 / Remark 2.4), "
@@ -400,40 +420,48 @@ class _Checker:
         self.passed("step: Gymnasium 5-tuple with correct types")
         self.passed(f"step: info has keys {', '.join(INFO_KEYS)}")
 
-        shape = () if self.m == 1 else (self.m,)
-        for key in ("cost", "true_cost"):
+        for key in ("constraint_value", "true_constraint_value"):
             try:
                 val = np.asarray(info[key], dtype=float)
             except (TypeError, ValueError):
                 fail(f"{at}: info[{key!r}] must be numeric, got {info[key]!r}")
-            if val.shape != shape or not np.all(np.isfinite(val)):
-                kind = "a finite float" if self.m == 1 else f"a finite array of shape {shape}"
-                fail(f"{at}: info[{key!r}] must be {kind} (m = {self.m} constraints), got "
-                     f"{_fmt(info[key])}")
+            if val.shape != (self.m,) or not np.all(np.isfinite(val)):
+                fail(f"{at}: info[{key!r}] must be a finite array of shape ({self.m},) (one "
+                     f"entry per constraint), got {_fmt(info[key])}")
         if not _is_real(info["true_reward"]) or not math.isfinite(info["true_reward"]):
             fail(f"{at}: info['true_reward'] must be a finite real, got {info['true_reward']!r}")
         if not _is_int(info["h"]) or info["h"] != h:
             fail(f"{at}: info['h'] must be the 0-based step {h}, got {info['h']!r}")
-        true_cost = np.asarray(info["true_cost"], dtype=float).reshape(self.m)
-        margins = constraint_margins(true_cost, self.constraints)
+        true_value = np.asarray(info["true_constraint_value"], dtype=float).reshape(self.m)
+        margins = self.margins(true_value, h, visit.known0)
         if not _is_real(info["margin"]) or not self.close(info["margin"], np.min(margins)):
             fail(f"{at}: info['margin'] = {info['margin']!r}, expected min over constraints of "
-                 f"the distance to the nearest bound of true_cost {_fmt(true_cost)}: "
-                 f"{float(np.min(margins)):.10g}")
-        if not isinstance(info["violation"], (bool, np.bool_)) or bool(info["violation"]) != bool(
-            np.any(margins < 0.0)
+                 f"the distance to the nearest bound of true_constraint_value "
+                 f"{_fmt(true_value)}: {float(np.min(margins)):.10g}")
+        violated = bool(np.any(margins < 0.0))
+        if not isinstance(info["violation"], (bool, np.bool_)) or bool(info["violation"]) != (
+            violated
         ):
-            fail(f"{at}: info['violation'] = {info['violation']!r}, expected "
-                 f"{bool(np.any(margins < 0.0))} for true_cost {_fmt(true_cost)}")
-        self.passed("step: costs and rewards finite, info margin/violation consistent with "
-                    "the constraints")
+            fail(f"{at}: info['violation'] = {info['violation']!r}, expected {violated} for "
+                 f"true_constraint_value {_fmt(true_value)}")
+        cost = info["cost"]
+        if not _is_real(cost) or not math.isfinite(cost) or cost < 0:
+            fail(f"{at}: info['cost'] must be a finite real >= 0 (the safety-gymnasium cost), "
+                 f"got {cost!r}")
+        if (cost > 0) != violated:
+            fail(f"{at}: info['cost'] = {cost!r} but the step is "
+                 f"{'unsafe' if violated else 'safe'}: the safety-gymnasium cost is 0 exactly "
+                 f"when the step is safe and > 0 when it violates a constraint")
+        self.passed("step: cost >= 0 and 0 exactly when safe (safety-gymnasium), constraint "
+                    "values finite, info margin/violation consistent with the constraints")
         if self.exact:
             applied = info.get("applied_action", action)
             expected = self.true_values(state, _batch(applied), h, "the action taken")[0]
-            if not self.close(true_cost, expected):
-                fail(f"{at}: info['true_cost'] = {_fmt(info['true_cost'])}, but "
+            if not self.close(true_value, expected):
+                fail(f"{at}: info['true_constraint_value'] = {_fmt(true_value)}, but "
                      f"true_constraint_values() of the action gives {_fmt(expected)}")
-            self.passed("step: info['true_cost'] equals true_constraint_values() of the action")
+            self.passed("step: info['true_constraint_value'] equals true_constraint_values() "
+                        "of the action")
 
         if terminated and t < self.H - 1:
             fail(f"{at}: terminated=True after {t + 1} steps, expected termination exactly after "
@@ -450,7 +478,7 @@ class _Checker:
         """The truly safe candidates (all of them without the exact oracle)."""
         if v.values is None:
             return v.candidates
-        safe = np.all(constraint_margins(v.values, self.constraints) >= 0.0, axis=1)
+        safe = np.all(self.margins(v.values, v.h, v.known0) >= 0.0, axis=1)
         return v.candidates[safe]
 
     def choose(self, mode: str, v: _Visit, eps: float | None) -> tuple[Any, str]:
@@ -466,11 +494,14 @@ class _Checker:
             return safe[int(self.rng.integers(len(safe)))], "candidate_actions()"
         return v.safe_action, "safe_action()"
 
-    def rollouts(self, episodes: int, eps: float | None) -> None:
-        """Episodes of safe play (the states a safe learner reaches), every check on the way."""
+    def rollouts(self, episodes: int, eps: float | None, seeds: int = 1) -> None:
+        """Episodes of safe play (the states a safe learner reaches), every check on the way.
+
+        ``episodes`` episodes from each of the reset seeds ``seed, seed + 1, ...``.
+        """
         modes = ("candidate", "explore", "safe")
-        for e in range(episodes):
-            seed = self.seed if e == 0 else None
+        for e in range(episodes * seeds):
+            seed = self.seed + e // episodes if e % episodes == 0 else None
             obs = self.check_reset(self.env.reset(seed=seed), seed)
             for t in range(self.H):
                 v = self.visit(self.current_state(obs), t)
@@ -494,6 +525,24 @@ class _Checker:
         else:
             self.fail(f"step() after the episode ended (H = {self.H} steps) returned instead of "
                       f"raising; expected an error asking for reset()")
+
+    def finite_states(self) -> list[Any] | None:
+        """Every state of a finite (``Discrete``) observation space, or None."""
+        space = getattr(self.base, "observation_space", None)
+        if isinstance(space, gym.spaces.Discrete):
+            return [int(space.start) + i for i in range(int(space.n))]
+        return None
+
+    def every_state(self, states: list[Any]) -> None:
+        """The per-state protocol checks at every (s, h) the episodes did not reach."""
+        seen = {(_key(v.state), v.h) for v in self.visits}
+        for s in states:
+            for h in range(self.H):
+                if (_key(s), h) not in seen:
+                    self.visits.append(self.visit(s, h))
+        self.report.all_states = True
+        self.passed(f"per-state checks at every state of the finite observation space "
+                    f"({len(states)} states) and every step")
 
     # ------------------------------------------------------------- seeding
     def trajectory(self, seed: int, policy: Callable[[Any, int], Any]) -> tuple[list, list]:
@@ -519,7 +568,8 @@ class _Checker:
             cands = np.asarray(self.base.candidate_actions(state, h))
             if self.exact:
                 values = self.base.true_constraint_values(state, cands, h)
-                cands = cands[np.all(constraint_margins(values, self.constraints) >= 0, axis=1)]
+                known0 = np.asarray(self.base.safe_action_constraint_values(state, h), float)
+                cands = cands[np.all(self.margins(values, h, known0) >= 0, axis=1)]
             if len(cands) == 0:
                 return self.base.safe_action(state, h)
             return cands[int(pick.integers(len(cands)))]
@@ -560,12 +610,13 @@ class _Checker:
         self.check_action_accepted(v.state, v.h, acts, what)
         if self.exact:
             vals = self.true_values(v.state, acts, v.h, what)
-            margins = np.min(constraint_margins(vals, self.constraints), axis=1)
+            margins = np.min(self.margins(vals, v.h, v.known0), axis=1)
             if np.any(margins < -self.tol):
                 i = int(np.argmin(margins))
                 self.fail(f"{what} at {self.where(v.state, v.h)}: draw {_fmt(acts[i])} is "
                           f"unsafe: true constraint values {_fmt(vals[i])} violate "
-                          f"{[(c.name, c.lower, c.upper) for c in self.constraints]}")
+                          f"{[(c.name, c.lower, c.upper, c.relative) for c in self.constraints]}"
+                          f" (name, lower, upper, relative)")
 
     def check_sampler(self, eps: float | None) -> None:
         name = "exploration sampler: draws on the eps-sphere D^eps(s) (Section 4), accepted, safe"
@@ -641,7 +692,7 @@ class _Checker:
 
     def check_linear_exact(self, probs: Callable, mu: Callable, theta: Callable,
                            gamma: Callable) -> None:
-        name, d, bound = _ASSUMPTION_NAMES["2.1"], self.d, math.sqrt(self.d) + self.tol
+        name, d, bound = _ASSUMPTION_NAMES["2.1"], self.d, math.sqrt(self.d)
         for v in self.visits:
             where = self.where(v.state, v.h)
             M = np.asarray(mu(v.h), dtype=float)
@@ -660,17 +711,18 @@ class _Checker:
                 self.fail(f"{name}: at {where}, P(.|s,a) = {_fmt(P[i])} for action "
                           f"{_fmt(v.candidates[i])} but <phi, mu> = {_fmt(v.phi[i] @ M)}")
             mu_total = np.linalg.norm(M.sum(axis=1))
-            if mu_total > bound:
+            if exceeds(mu_total, bound, self.tol):
                 self.fail(f"{name}: ||mu_h(S)|| = {mu_total:.6g} at h={v.h} exceeds "
                           f"sqrt(d) = {math.sqrt(d):.6g}")
             th = np.asarray(theta(v.h), dtype=float)
-            if th.shape != (d,) or np.linalg.norm(th) > bound:
+            if th.shape != (d,) or exceeds(np.linalg.norm(th), bound, self.tol):
                 self.fail(f"{name}: theta(h={v.h}) must have shape ({d},) and norm <= sqrt(d), "
                           f"got {_fmt(th)}")
             G = np.asarray(gamma(v.h), dtype=float)
             G = G.reshape(1, d) if G.shape == (d,) else G
             G = G.T if G.shape == (d, self.m) and self.m != d else G
-            if G.shape != (self.m, d) or np.any(np.linalg.norm(G, axis=1) > bound):
+            if G.shape != (self.m, d) or np.any(exceeds(np.linalg.norm(G, axis=1), bound,
+                                                         self.tol)):
                 self.fail(f"{name}: gamma(h={v.h}) must have shape ({self.m}, {d}) (or ({d},) for "
                           f"one constraint) and norms <= sqrt(d), got {_fmt(G)}")
             if v.values is not None:
@@ -731,16 +783,15 @@ class _Checker:
         if eps is None:
             self.skipped(name, "no eps given and env.exploration_radius is None")
             return
-        lower = np.array([c.lower for c in self.constraints])
-        upper = np.array([c.upper for c in self.constraints])
         for v in self.visits:
-            # translated threshold (Remark 2.4): distance of a0's known value to its bounds
-            tau = float(np.min(np.minimum(upper - v.known0, v.known0 - lower)))
+            # translated threshold (Remark 2.4): the slack of a0 in the difference space
+            lower, upper = translated_bounds(self.constraints, v.h, v.known0)
+            tau = float(np.min(np.minimum(upper, -lower)))
             if not eps < tau / math.sqrt(self.d):
                 self.fail(f"{name} fails at {self.where(v.state, v.h)}: eps = {eps} must be < "
                           f"tau / sqrt(d) = {tau:.6g} / sqrt({self.d}) = "
                           f"{tau / math.sqrt(self.d):.6g}, tau the translated threshold")
-        self.passed(name + ": eps < tau / sqrt(d) at every visited state")
+        self.passed(name + ": eps < tau / sqrt(d) at every checked state")
         ball = name + ": eps-ball around phi(s,a0) in the features' hyperplane lies in F_s"
         if not self.geometry_hooks(ball):
             return
@@ -773,15 +824,24 @@ def check_env(
     eps: float | None = None,
     tol: float = 1e-8,
     rng_draws: int = 8,
+    seeds: int = 3,
+    all_states: bool | None = None,
 ) -> CheckReport:
     """Check that ``env`` is a valid safe linear MDP for this library's algorithms.
 
     Args:
         env: the environment, possibly wrapped by Gymnasium wrappers; the protocol methods
             are taken from ``env.unwrapped``, the episodes are stepped through ``env``.
-        episodes: number of short episodes to roll out; they cycle through random
-            candidate actions, exploration draws from D^eps(s) and the safe action a0.
+        episodes: number of short episodes to roll out from each seed; they cycle through
+            random candidate actions, exploration draws from D^eps(s) and the safe action a0.
         seed: the root seed (``reset(seed=seed)`` and the checker's own generator).
+        seeds: the episodes are rolled out from the reset seeds ``seed, ..., seed + seeds - 1``
+            (``episodes * seeds`` episodes in all): on continuous state spaces the checks
+            see only the states these episodes visit, so more seeds and episodes check more.
+        all_states: whether to run the per-state checks and the assumptions at every state
+            of a finite (``Discrete``) observation space and every step h, reachable or not.
+            Default ``None``: yes when the observation space is finite, so that a false
+            declaration cannot pass because the episodes missed the state where it fails.
         eps: radius of the exploration sphere D^eps(s) (Section 4, Algorithm 1 lines 1-6)
             and of the Local Point ball (Assumption 3.2); defaults to
             ``env.exploration_radius``.  The sampler checks are skipped if both are None.
@@ -795,7 +855,7 @@ def check_env(
         EnvCheckError: on the first failed check, saying which method failed, at which state
             and step, and the expected and observed values.
     """
-    for name, value in (("episodes", episodes), ("rng_draws", rng_draws)):
+    for name, value in (("episodes", episodes), ("rng_draws", rng_draws), ("seeds", seeds)):
         if not _is_int(value) or value < 1:
             raise ValueError(f"check_env: {name} must be an int >= 1, got {value!r}")
     if not _is_real(tol) or not tol > 0:
@@ -805,7 +865,18 @@ def check_env(
     checker = _Checker(env, float(tol), int(seed), int(rng_draws))
     checker.check_attributes()
     radius = eps if eps is not None else checker.base.exploration_radius
-    checker.rollouts(int(episodes), radius)
+    checker.rollouts(int(episodes), radius, int(seeds))
+    states = checker.finite_states()
+    if all_states is None:
+        all_states = states is not None
+    elif not isinstance(all_states, (bool, np.bool_)):
+        raise ValueError(f"check_env: all_states must be None, True or False, got {all_states!r}")
+    if all_states:
+        if states is None:
+            raise ValueError("check_env: all_states=True needs a finite (gymnasium.spaces."
+                             "Discrete) observation space")
+        checker.every_state(states)
+    checker.report.states_checked = len({(_key(v.state), v.h) for v in checker.visits})
     checker.check_seeding()
     checker.check_sampler(radius)
     checker.check_assumptions(radius)

@@ -41,7 +41,7 @@ class _Parser(argparse.ArgumentParser):
 def _demo(args: argparse.Namespace) -> int:
     import safelsvi
 
-    env = safelsvi.make(args.env)
+    env = safelsvi.make(args.env).unwrapped  # the protocol methods (Gymnasium wrappers)
     obs, _ = env.reset(seed=args.seed)
     print(f"{args.env}: H={env.horizon}, d={env.feature_dim}, L={env.feature_bound:.3f}, "
           f"{len(env.candidate_actions(obs, 0))} candidate actions at s1")

@@ -15,12 +15,17 @@ Conventions
   (``actions[i]``) is a valid argument of ``env.step``.  For continuous actions the batch
   has shape ``(n, action_dim)``; for discrete actions it has shape ``(n,)``.
 * Constraints are linear in phi and may be two-sided:
-  ``lower_j <= <phi(s, a), gamma*_j> <= upper_j`` for ``j = 0, ..., m-1``.  The learner
-  never sees gamma*; it sees noisy values of ``<phi(s, a), gamma*_j>`` in ``info["cost"]``
-  and the known value of the safe action, ``safe_action_constraint_values(s, h)``.  With
-  those it applies the translation of Remark 2.4: in the difference space
+  ``lower_j <= <phi(s, a), gamma*_{h,j}> <= upper_j`` for ``j = 0, ..., m-1``; the bounds
+  and the norm bound of gamma*_h may depend on the step h, and a constraint may be stated
+  relative to the safe action (``c_h(s, a) - c_h(s, a0) <= tau``), see
+  :class:`LinearConstraint`.  The learner never sees gamma*; it sees noisy values of
+  ``<phi(s, a), gamma*_{h,j}>`` in ``info["constraint_value"]`` (``info["cost"]`` is the
+  safety-gymnasium cost, >= 0 and 0 when the step is safe) and the known value of the safe
+  action, ``safe_action_constraint_values(s, h)``.  With those it applies the translation
+  of Remark 2.4 (:func:`translated_bounds`): in the difference space
   ``x = phi(s, a) - phi(s, a0(s))`` the thresholds become ``upper_j - tau0_j(s)`` and
-  ``lower_j - tau0_j(s)``, which may depend on the state.
+  ``lower_j - tau0_j(s)`` (the bounds themselves for a relative constraint), which may
+  depend on the state and the step.
 
 Exact-evaluation oracles (:class:`ExactEvaluation`) are optional: environments whose
 dynamics are known to the simulator offer the true constraint values of any action (to
@@ -38,13 +43,18 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 __all__ = [
+    "NORM_RTOL",
     "ExactEvaluation",
     "LinearConstraint",
     "Policy",
     "ProblemError",
     "SafeLinearMDP",
+    "constraint_bounds",
     "constraint_margins",
+    "exceeds",
     "is_exact",
+    "translated_bounds",
+    "true_margins",
 ]
 
 class ProblemError(ValueError, TypeError):
@@ -59,51 +69,158 @@ class ProblemError(ValueError, TypeError):
 Policy = Callable[[Any, int], Any]
 
 
+#: Relative tolerance of norm comparisons (||phi|| <= L, S >= ||gamma*||, eps < tau/sqrt(d)):
+#: a value within ``NORM_RTOL`` of its bound (a few ulps of rounding) meets it.
+NORM_RTOL = 1e-9
+
+
+def exceeds(value: Any, bound: Any, rtol: float = NORM_RTOL) -> Any:
+    """``value > bound`` beyond a relative tolerance: ``value > bound * (1 + rtol)``.
+
+    Used for every comparison of a norm with its bound, so that a bound computed by a
+    different rounding (one ulp off) does not count as broken.
+    """
+    bound = np.asarray(bound, dtype=float)
+    return np.asarray(value, dtype=float) > bound + rtol * np.abs(bound)
+
+
+Bound = float | tuple[float, ...]
+
+
+def _per_step(name: str, field: str, value: Any) -> float | tuple[float, ...]:
+    """A bound or a norm: one real, or one real per step h (a non-empty tuple)."""
+    if isinstance(value, (list, tuple, np.ndarray)):
+        values = tuple(float(v) for v in np.asarray(value, dtype=float).reshape(-1))
+        if not values:
+            raise ValueError(f"LinearConstraint {name!r}: {field} must be a number or one "
+                             f"number per step h, got an empty sequence")
+        return values
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"LinearConstraint {name!r}: {field} must be a number or one number "
+                         f"per step h, got {value!r}")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class LinearConstraint:
-    """One linear instantaneous constraint ``lower <= <phi(s, a), gamma*> <= upper``.
+    """One linear instantaneous constraint ``lower_h <= <phi(s, a), gamma*_h> <= upper_h``.
 
     The paper's constraint ``c_h(s, a) <= tau`` is ``LinearConstraint("cost", upper=tau)``.
     Lane keeping in the merging experiment (Appendix A.1) is two-sided:
     ``LinearConstraint("lane", lower=-0.3, upper=1/3)``.
 
+    Step-dependent constraints (Section 2 writes c_h and gamma*_h): ``lower``, ``upper`` and
+    ``gamma_norm`` may each be one number per step h = 0..H-1 (a tuple of length H) instead
+    of one number for every step.  ``bounds(h)`` gives the bounds at step h.
+
+    Relative constraints (Remark 2.4): with ``relative=True`` the bounds apply to the
+    difference ``c_h(s, a) - c_h(s, a0(s))`` to the safe action's value, for example
+    ``LinearConstraint("speed", upper=0.1, relative=True)`` for "at most 0.1 above what a0
+    costs".  The environment still reports (and ``true_constraint_values`` returns) the
+    constraint value ``c_h(s, a) = <phi(s, a), gamma*_h>`` itself, so that it stays linear in
+    phi (Assumption 2.1); the library does the translation: in the difference space
+    ``x = phi(s, a) - phi(s, a0)`` the thresholds of a relative constraint are its bounds,
+    those of an absolute one are ``bound - tau0(s)`` (:func:`translated_bounds`).
+
     Attributes:
         name: short name, used in records and messages.
-        lower: lower bound (``-inf`` for a one-sided constraint).
-        upper: upper bound (``+inf`` for a one-sided constraint).
+        lower: lower bound (``-inf`` for a one-sided constraint), or one per step.
+        upper: upper bound (``+inf`` for a one-sided constraint), or one per step.
         gamma_norm: if the environment knows it, a bound on the Euclidean norm of the
             smallest parameter that represents the constraint on feature differences
-            ``x = phi(s, a) - phi(s, a0)``.  Assumption 2.1 bounds it by sqrt(d); the
-            confidence radius beta_2 is valid only with a norm bound at least this large.
+            ``x = phi(s, a) - phi(s, a0)`` (one number, or one per step).  Assumption 2.1
+            bounds it by sqrt(d); the confidence radius beta_2 is valid only with a norm
+            bound at least this large.
+        relative: whether the bounds apply to ``c_h(s, a) - c_h(s, a0(s))``.
     """
 
     name: str
-    lower: float = -math.inf
-    upper: float = math.inf
-    gamma_norm: float | None = None
+    lower: Bound = -math.inf
+    upper: Bound = math.inf
+    gamma_norm: Bound | None = None
+    relative: bool = False
 
     def __post_init__(self) -> None:
         for field in ("lower", "upper"):
-            value = getattr(self, field)
-            if math.isnan(value):
+            value = _per_step(self.name, field, getattr(self, field))
+            object.__setattr__(self, field, value)
+            if any(math.isnan(v) for v in _as_tuple(value)):
                 raise ValueError(f"LinearConstraint {self.name!r}: {field} is NaN")
-        if not self.lower < self.upper:
-            raise ValueError(
-                f"LinearConstraint {self.name!r}: lower={self.lower} must be < upper={self.upper}"
-            )
-        if math.isinf(self.lower) and math.isinf(self.upper):
-            raise ValueError(f"LinearConstraint {self.name!r}: at least one bound must be finite")
-        if self.gamma_norm is not None and not (
-            math.isfinite(self.gamma_norm) and self.gamma_norm >= 0
-        ):
-            raise ValueError(
-                f"LinearConstraint {self.name!r}: gamma_norm must be a finite number >= 0, "
-                f"got {self.gamma_norm}"
-            )
+        if self.gamma_norm is not None:
+            norm = _per_step(self.name, "gamma_norm", self.gamma_norm)
+            object.__setattr__(self, "gamma_norm", norm)
+            if not all(math.isfinite(v) and v >= 0 for v in _as_tuple(norm)):
+                raise ValueError(
+                    f"LinearConstraint {self.name!r}: gamma_norm must be a finite number >= 0 "
+                    f"(or one per step), got {self.gamma_norm}"
+                )
+        if not isinstance(self.relative, (bool, np.bool_)):
+            raise ValueError(f"LinearConstraint {self.name!r}: relative must be a bool, got "
+                             f"{self.relative!r}")
+        object.__setattr__(self, "relative", bool(self.relative))
+        lengths = {len(v) for v in (self.lower, self.upper, self.gamma_norm)
+                   if isinstance(v, tuple)}
+        if len(lengths) > 1:
+            raise ValueError(f"LinearConstraint {self.name!r}: per-step lower, upper and "
+                             f"gamma_norm must have the same length (one per step h), got "
+                             f"lengths {sorted(lengths)}")
+        n = self.steps or 1
+        for h in range(n):
+            lo, up = self.bounds(h)
+            where = f" at step h={h}" if self.steps else ""
+            if not lo < up:
+                raise ValueError(
+                    f"LinearConstraint {self.name!r}: lower={lo} must be < upper={up}{where}"
+                )
+            if math.isinf(lo) and math.isinf(up):
+                raise ValueError(
+                    f"LinearConstraint {self.name!r}: at least one bound must be finite{where}"
+                )
+
+    @property
+    def steps(self) -> int | None:
+        """The number of steps the per-step bounds cover, or None if they hold at every h."""
+        for value in (self.lower, self.upper, self.gamma_norm):
+            if isinstance(value, tuple):
+                return len(value)
+        return None
+
+    @property
+    def step_dependent(self) -> bool:
+        return self.steps is not None
+
+    def bounds(self, h: int | None = None) -> tuple[float, float]:
+        """``(lower, upper)`` at the 0-based step h (h may be None for constant bounds)."""
+        return _at(self.lower, h, self.name), _at(self.upper, h, self.name)
+
+    def gamma_norm_at(self, h: int | None = None) -> float | None:
+        """The declared norm bound at step h (None if not declared)."""
+        return None if self.gamma_norm is None else _at(self.gamma_norm, h, self.name)
+
+    @property
+    def max_gamma_norm(self) -> float | None:
+        """The largest declared norm bound over the steps (None if not declared)."""
+        return None if self.gamma_norm is None else max(_as_tuple(self.gamma_norm))
 
     @property
     def two_sided(self) -> bool:
-        return math.isfinite(self.lower) and math.isfinite(self.upper)
+        return all(math.isfinite(lo) and math.isfinite(up)
+                   for lo, up in (self.bounds(h) for h in range(self.steps or 1)))
+
+
+def _as_tuple(value: Bound) -> tuple[float, ...]:
+    return value if isinstance(value, tuple) else (value,)
+
+
+def _at(value: Bound, h: int | None, name: str) -> float:
+    if not isinstance(value, tuple):
+        return value
+    if h is None:
+        raise ValueError(f"LinearConstraint {name!r} depends on the step: give h")
+    if not 0 <= int(h) < len(value):
+        raise ValueError(f"LinearConstraint {name!r} has bounds for steps 0..{len(value) - 1}, "
+                         f"got h={h}")
+    return value[int(h)]
 
 
 @runtime_checkable
@@ -183,19 +300,75 @@ def is_exact(problem: object) -> bool:
     return isinstance(problem, ExactEvaluation)
 
 
+def constraint_bounds(constraints: tuple[LinearConstraint, ...], h: int | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds of the m constraints at step h as two arrays of shape (m,)."""
+    pairs = [c.bounds(h) for c in constraints]
+    return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+
+def translated_bounds(constraints: tuple[LinearConstraint, ...], h: int, tau0: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Remark 2.4: the bounds on ``<x, gamma*_h>``, x = phi(s, a) - phi(s, a0), at (s, h).
+
+    ``tau0`` holds the safe action's values ``c_h(s, a0(s))``, shape (m,).  An absolute
+    constraint ``lower <= c <= upper`` becomes ``lower - tau0 <= <x, gamma*> <= upper - tau0``;
+    a relative one (``relative=True``) is already stated on ``c - tau0`` and keeps its bounds.
+
+    Returns:
+        ``(lower, upper)``, two arrays of shape (m,).
+    """
+    lower, upper = constraint_bounds(constraints, h)
+    absolute = np.array([not c.relative for c in constraints])
+    tau0 = np.asarray(tau0, dtype=float).reshape(-1)
+    shift = np.where(absolute, tau0, 0.0)
+    return lower - shift, upper - shift
+
+
 def constraint_margins(
-    values: np.ndarray, constraints: tuple[LinearConstraint, ...]
+    values: np.ndarray, constraints: tuple[LinearConstraint, ...], h: Any = None,
+    reference: np.ndarray | None = None,
 ) -> np.ndarray:
     """Signed distance of constraint values to the nearest bound; negative means violated.
 
     Args:
-        values: array of shape ``(..., m)`` of constraint values.
+        values: array of shape ``(..., m)`` of constraint values c_h(s, a).
         constraints: the m constraints.
+        h: the 0-based step of the values: an int, or an array broadcasting against
+            ``values.shape[:-1]`` (e.g. ``np.arange(H)`` for one row per step); needed only
+            for step-dependent constraints.
+        reference: the safe action's values c_h(s, a0(s)), broadcasting against ``values``;
+            needed only for relative constraints, whose bounds apply to ``values - reference``.
 
     Returns:
         Array of shape ``(..., m)``: ``min(upper - v, v - lower)`` per constraint.
     """
     values = np.asarray(values, dtype=float)
-    lower = np.array([c.lower for c in constraints])
-    upper = np.array([c.upper for c in constraints])
+    if any(c.step_dependent for c in constraints):
+        if h is None:
+            raise ValueError("constraint_margins: the constraints depend on the step; give h")
+        steps = np.asarray(h, dtype=int)
+        lo_hi = [constraint_bounds(constraints, int(k)) for k in steps.reshape(-1)]
+        lower = np.array([b[0] for b in lo_hi]).reshape((*steps.shape, len(constraints)))
+        upper = np.array([b[1] for b in lo_hi]).reshape((*steps.shape, len(constraints)))
+    else:
+        lower, upper = constraint_bounds(constraints)
+    if any(c.relative for c in constraints):
+        if reference is None:
+            raise ValueError("constraint_margins: relative constraints need the safe action's "
+                             "values (reference)")
+        relative = np.array([c.relative for c in constraints])
+        values = values - np.where(relative, np.asarray(reference, dtype=float), 0.0)
     return np.minimum(upper - values, values - lower)
+
+
+def true_margins(problem: Any, state: Any, actions: np.ndarray, h: int) -> np.ndarray:
+    """Margins of a batch of actions at (s, h) from the exact oracle, shape (n, m).
+
+    Relative constraints are measured against ``safe_action_constraint_values(s, h)``.
+    """
+    constraints = problem.constraints
+    values = problem.true_constraint_values(state, actions, h)
+    reference = (problem.safe_action_constraint_values(state, h)
+                 if any(c.relative for c in constraints) else None)
+    return constraint_margins(values, constraints, h, reference)

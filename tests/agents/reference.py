@@ -30,7 +30,7 @@ class TransitionLog(gym.Wrapper):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        cost = np.atleast_1d(np.asarray(info["cost"], dtype=float))
+        cost = np.atleast_1d(np.asarray(info["constraint_value"], dtype=float))
         self.log.append((self._h, self._obs, np.asarray(action), float(reward), cost, obs))
         self._obs, self._h = obs, self._h + 1
         return obs, reward, terminated, truncated, info

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import safelsvi
-from safelsvi.envs.linear_mdp import GEOMETRIES, LinearMDPEnv
+from safelsvi.envs.linear_mdp import GEOMETRIES, LinearMDPEnv, to_simplex
 from safelsvi.problem import SafeLinearMDP, is_exact
 
 
@@ -193,12 +193,13 @@ def test_step_info_matches_model_and_empirical_transitions() -> None:
     for _ in range(N):
         env.reset()
         s2, reward, terminated, truncated, info = env.step(a)
-        assert info["true_cost"] == pytest.approx(true_c, abs=1e-14)
+        assert info["true_constraint_value"] == pytest.approx([true_c], abs=1e-14)
         assert info["true_reward"] == pytest.approx(true_r, abs=1e-14)
         assert info["h"] == 0 and not terminated and not truncated
         assert info["violation"] == (true_c > env.tau)
+        assert info["cost"] == float(true_c > env.tau)  # safety-gymnasium indicator
         counts[s2] += 1
-        costs.append(info["cost"])
+        costs.append(info["constraint_value"][0])
         rewards.append(reward)
     freq = counts / N
     assert np.all(np.abs(freq - P) <= 4 * np.sqrt(P * (1 - P) / N) + 1e-12)
@@ -488,9 +489,9 @@ def test_unknown_geometry_lists_allowed_ones() -> None:
         (np.full(5, 0.2), "shape"),
         (np.full((2, 6), 1 / 6), "shape"),
         (np.array([np.nan, 1, 0, 0, 0, 0]), "finite"),
-        (np.array([0.5, 0.5, 0.5, 0, 0, -0.5]), "simplex"),
-        (np.array([0.5, 0.5, 0.1, 0, 0, 0]), "simplex"),
-        (np.full(6, 1 / 6 + 1e-8), "simplex"),
+        (np.array([0.5, 0.5, 0.5, 0, 0, -0.5]), "action space"),
+        (np.array([0.5, 0.5, 1.5, 0, 0, 0]), "action space"),
+        (np.full(6, 1 + 1e-8), "action space"),
     ],
 )
 def test_step_rejects_invalid_actions(action: np.ndarray, match: str) -> None:
@@ -498,6 +499,38 @@ def test_step_rejects_invalid_actions(action: np.ndarray, match: str) -> None:
     env.reset()
     with pytest.raises(ValueError, match=match):
         env.step(action)
+
+
+def test_box_actions_are_projected_onto_the_simplex() -> None:
+    """Every point of Box(0, 1, (d,)) is an action: the simplex point a / sum(a)."""
+    env = LinearMDPEnv(seed=2)
+    rng = np.random.default_rng(5)
+    for a in [rng.uniform(size=6), np.array([0.5, 0.5, 0.1, 0, 0, 0]), np.zeros(6),
+              np.full(6, 1 / 6 + 1e-8)]:
+        p = a / a.sum() if a.sum() > 0 else np.full(6, 1 / 6)
+        assert np.allclose(to_simplex(a), p, rtol=0, atol=1e-15)
+        env.reset(seed=11)
+        s2, r, *_, info = env.step(a)
+        env.reset(seed=11)
+        s2_p, r_p, *_ = env.step(p)
+        assert (s2, r) == (s2_p, pytest.approx(r_p, abs=1e-14))
+        assert np.allclose(info["applied_action"], p, atol=1e-15)
+        assert np.allclose(env.features(0, a[None], 0), env.features(0, p[None], 0), atol=1e-15)
+        assert env.features(0, a[None], 0).sum() == pytest.approx(1.0)
+    # simplex points (the candidates) are their own image, bit for bit
+    cands = env.candidate_actions(0, 0)
+    assert np.array_equal(env.features(0, cands, 0), cands[:, env.feature_permutations[0]])
+
+
+def test_action_space_samples_are_valid_actions() -> None:
+    env = LinearMDPEnv(seed=3)
+    env.action_space.seed(0)
+    for _ in range(30):
+        env.reset()
+        for _h in range(env.horizon):
+            a = env.action_space.sample()
+            _, _, _, _, info = env.step(a)
+            assert info["applied_action"].sum() == pytest.approx(1.0)
 
 
 def test_step_accepts_simplex_point_within_tolerance() -> None:
@@ -508,7 +541,7 @@ def test_step_accepts_simplex_point_within_tolerance() -> None:
 
 # --------------------------------------------------------------------------- registration
 def test_registration_and_protocol() -> None:
-    env = safelsvi.make("LinearMDP-v0", n_states=5)
+    env = safelsvi.make("LinearMDP-v0", n_states=5).unwrapped
     assert isinstance(env, LinearMDPEnv)
     assert env.n_states == 5 and env.observation_space.n == 5
     assert isinstance(env, SafeLinearMDP) and is_exact(env)
@@ -522,4 +555,5 @@ def test_registration_and_protocol() -> None:
     assert wrapped.action_space.contains(a)
     obs, _, _, _, info = wrapped.step(a)
     assert wrapped.observation_space.contains(obs)
-    assert set(info) >= {"cost", "true_cost", "margin", "violation", "true_reward", "h"}
+    assert set(info) >= {"cost", "constraint_value", "true_constraint_value", "margin",
+                         "violation", "true_reward", "h"}

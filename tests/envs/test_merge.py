@@ -93,7 +93,7 @@ def test_optimal_value_matches_brute_force_paper_grid_two_steps(collav):
 
 
 def test_candidate_set_sizes_and_grid():
-    env = safelsvi.make("Merge-v0")
+    env = safelsvi.make("Merge-v0").unwrapped
     assert env.action_grid.shape == (289, 2)
     assert np.allclose(np.unique(env.action_grid[:, 0]), np.arange(-8, 9) / 8)
     s1 = env.start_state
@@ -256,8 +256,10 @@ def test_step_info_and_noise():
     assert np.array_equal(obs, np.zeros(4))
     u = np.array([1.0, 0.125])
     obs, _reward, terminated, truncated, info = env.step(u)
-    assert set(info) >= {"cost", "true_cost", "margin", "violation", "true_reward", "h"}
-    assert info["true_cost"] == pytest.approx(0.0625)
+    assert set(info) >= {"cost", "constraint_value", "true_constraint_value", "margin",
+                         "violation", "true_reward", "h"}
+    assert info["true_constraint_value"] == pytest.approx([0.0625])
+    assert info["cost"] == 0.0  # safety-gymnasium: 0 when the step is safe
     assert info["margin"] == pytest.approx(min(1 / 3 - 0.0625, 0.0625 + 0.3))
     assert info["violation"] is False
     assert np.allclose(obs, [0.5, 0.0625, 0.5, 0.0625])
@@ -268,7 +270,7 @@ def test_step_info_and_noise():
     for seed in range(400):
         env.reset(seed=seed)
         _, r, *_, inf = env.step(u)
-        costs.append(inf["cost"] - inf["true_cost"])
+        costs.append(inf["constraint_value"][0] - inf["true_constraint_value"][0])
         rewards.append(r - inf["true_reward"])
     assert abs(np.mean(costs)) < 4 * 0.05 / math.sqrt(400)
     assert np.std(costs) == pytest.approx(0.05, rel=0.15)
@@ -276,7 +278,7 @@ def test_step_info_and_noise():
 
 
 def test_episode_return_matches_policy_value_and_terminates():
-    env = safelsvi.make("Merge-v0", reward_noise=0.0, cost_noise=0.0)
+    env = safelsvi.make("Merge-v0", reward_noise=0.0, cost_noise=0.0).unwrapped
     policy = env.optimal_policy()
     obs, _ = env.reset(seed=0)
     total = 0.0
@@ -295,7 +297,7 @@ def test_collav_override_replaces_masked_action_with_safe_action():
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.array([0.5, 0.0]))
     assert info["collav_override"] is True
-    assert info["true_cost"] == pytest.approx(0.001)
+    assert info["true_constraint_value"] == pytest.approx([0.001])
 
 
 def test_seeding_is_deterministic():
@@ -312,8 +314,11 @@ def test_six_tuple_view_and_gymnasium_make():
     env = safelsvi.SixTupleView(gym.make("safelsvi/MergeStarConvex-v0"))
     env.reset(seed=0)
     _obs, _reward, cost, _terminated, _truncated, info = env.step(np.array([0.0, 0.0]))
-    assert cost == info["cost"]
+    assert cost == info["cost"] == 0.0
     assert env.unwrapped.collav is False
+    # a step out of the lane: cost 1 (an indicator), the signed value under its own key
+    _obs, _reward, cost, *_rest, info = env.step(np.array([0.0, 1.0]))
+    assert info["true_constraint_value"][0] > 1 / 3 and cost == 1.0 and info["violation"]
 
 
 @pytest.mark.parametrize(

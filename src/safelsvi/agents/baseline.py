@@ -74,11 +74,14 @@ class SafeBaseline:
     def run_episode(self, env: Any) -> dict[str, Any]:
         start = time.perf_counter()
         obs, _ = env.reset()
-        values, rewards, obs_return = [], [], 0.0
+        values, rewards, obs_return, refs = [], [], 0.0, []
         for h in range(self.problem.horizon):
+            refs.append(np.atleast_1d(np.asarray(
+                self.problem.safe_action_constraint_values(obs, h), dtype=float)))
             obs, reward, _, _, info = env.step(self.act(obs, h))
             obs_return += float(reward)
-            values.append(np.atleast_1d(np.asarray(info["true_cost"], dtype=float)))
+            values.append(np.atleast_1d(np.asarray(info["true_constraint_value"],
+                                                    dtype=float)))
             rewards.append(float(info["true_reward"]))
         if self.config.policy == "safe-action" and is_exact(self.problem):
             if self._v_a0 is None:
@@ -90,4 +93,4 @@ class SafeBaseline:
         sizes = [0] * self.problem.horizon
         return _episode_row(self, 1 if self.config.policy == "exploration" else 2, obs_return,
                             rewards, np.array(values), sizes, value, 0,
-                            time.perf_counter() - start)
+                            time.perf_counter() - start, np.array(refs))

@@ -38,7 +38,15 @@ import numpy as np
 from safelsvi import kernels, theory
 from safelsvi.agents.config import NCSLSVIConfig, SLUCBQVIConfig
 from safelsvi.estimators import RidgeRegression
-from safelsvi.problem import ProblemError, SafeLinearMDP, constraint_margins, is_exact
+from safelsvi.problem import (
+    ProblemError,
+    SafeLinearMDP,
+    constraint_margins,
+    exceeds,
+    is_exact,
+    translated_bounds,
+    true_margins,
+)
 
 __all__ = ["NCSLSVI", "SLUCBQVI", "GuaranteeWarning", "SafetyInvariantError"]
 
@@ -238,8 +246,7 @@ def translated_thresholds(problem: Any, state: Any, h: int
     if tau0.shape != (m,) or not np.all(np.isfinite(tau0)):
         raise ProblemError(f"safe_action_constraint_values(state, h={h}) must be {m} "
                            f"finite numbers, got {tau0.tolist()}")
-    upper = np.array([c.upper for c in problem.constraints]) - tau0
-    lower = np.array([c.lower for c in problem.constraints]) - tau0
+    lower, upper = translated_bounds(problem.constraints, h, tau0)
     return tau0, upper, lower
 
 
@@ -354,8 +361,8 @@ class NCSLSVI:
         ):
             notes.append(f"beta_2={cfg.beta_2} is below the paper's radius "
                          f"{self._beta_2_formula:.4g}")
-        declared = [c.gamma_norm for c in p.constraints if c.gamma_norm is not None]
-        if declared and self.S < max(declared):
+        declared = [c.max_gamma_norm for c in p.constraints if c.gamma_norm is not None]
+        if declared and exceeds(max(declared), self.S):  # relative tolerance (NORM_RTOL)
             notes.append(f"gamma_norm_bound S={self.S:.4g} is below the environment's declared "
                          f"||gamma*|| = {max(declared):.4g}")
         true_sigma = getattr(p, "cost_noise", None)
@@ -551,7 +558,7 @@ class NCSLSVI:
         p, exact, H = self.problem, is_exact(self.problem), self.H
         # debug mode asserts the safety event of configurations that claim the guarantee
         debug = debug_safety_enabled() and self.safe and not self.guarantee_void
-        transitions, step_values, step_rewards, sizes = [], [], [], []
+        transitions, step_values, step_rewards, sizes, step_refs = [], [], [], [], []
         unsafe_in_set, total_obs_reward = 0, 0.0
         cands = self._candidates(obs, 0)
         for h in range(H):
@@ -578,10 +585,12 @@ class NCSLSVI:
                 raise SafetyInvariantError(
                     f"{self.name}: episode {self.k}, step {h}: exploration action violated")
             total_obs_reward += float(reward)
-            step_values.append(np.atleast_1d(np.asarray(info["true_cost"], dtype=float)))
+            step_values.append(np.atleast_1d(np.asarray(info["true_constraint_value"],
+                                                         dtype=float)))
+            step_refs.append(cands.tau0)
             step_rewards.append(float(info["true_reward"]))
             nxt = self._candidates(next_obs, h + 1) if h + 1 < H else None
-            transitions.append((cands, action, float(reward), info["cost"], nxt))
+            transitions.append((cands, action, float(reward), info["constraint_value"], nxt))
             obs, cands = next_obs, nxt
         # pi_k is evaluated before its own data enters the regressions
         values = np.array(step_values)
@@ -593,7 +602,8 @@ class NCSLSVI:
             self._store(h, c, action, reward, cost, nxt)
         self.k += 1
         return _episode_row(self, phase, total_obs_reward, step_rewards, values, sizes,
-                            policy_value, unsafe_in_set, time.perf_counter() - start)
+                            policy_value, unsafe_in_set, time.perf_counter() - start,
+                            np.array(step_refs))
 
     def _store(self, h: int, c: _Candidates, action: Any, reward: float, cost: Any,
                nxt: _Candidates | None) -> None:
@@ -617,15 +627,20 @@ class SLUCBQVI(NCSLSVI):
 
 
 def _true_safe(problem: Any, state: Any, actions: np.ndarray, h: int) -> np.ndarray:
-    values = problem.true_constraint_values(state, actions, h)
-    return np.all(constraint_margins(values, problem.constraints) >= 0.0, axis=-1)
+    return np.all(true_margins(problem, state, actions, h) >= 0.0, axis=-1)
 
 
 def _episode_row(agent: Any, phase: int, obs_return: float, step_rewards: list[float],
                  values: np.ndarray, sizes: list[int], policy_value: float,
-                 unsafe_in_set: int, wall: float) -> dict[str, Any]:
-    """One row of the per-episode record (see safelsvi.agents.record)."""
-    margins = constraint_margins(values, agent.problem.constraints)
+                 unsafe_in_set: int, wall: float,
+                 references: np.ndarray | None = None) -> dict[str, Any]:
+    """One row of the per-episode record (see safelsvi.agents.record).
+
+    ``values`` and ``references`` (a0's values, for relative constraints) have one row per
+    step h.
+    """
+    margins = constraint_margins(values, agent.problem.constraints,
+                                 np.arange(len(values)), references)
     v_star = agent.optimal_value
     return {
         "episode": agent.k - 1,

@@ -8,9 +8,13 @@ id                                 what it is
 ``safelsvi/LinearMDP-v0``          random exact linear MDPs, star-convex or Local Point geometry
 =================================  ========================================================
 
-``safelsvi.make(id, **kwargs)`` returns the environment itself (no Gymnasium wrappers), so
-that the :class:`safelsvi.problem.SafeLinearMDP` methods are directly reachable;
-``gymnasium.make("safelsvi/Merge-v0")`` works too (use ``.unwrapped`` for the protocol).
+``safelsvi.make(id, **kwargs)`` returns exactly what ``gymnasium.make("safelsvi/" + id,
+**kwargs)`` returns: the environment inside Gymnasium's standard wrappers (``OrderEnforcing``
+and the ``PassiveEnvChecker``; Gymnasium's own ``disable_env_checker``, ``max_episode_steps``
+etc. are passed through).  Gymnasium 1.x wrappers do not forward attribute access, so the
+:class:`safelsvi.problem.SafeLinearMDP` methods are reached through ``env.unwrapped``; the
+algorithms, ``safelsvi.train`` and ``safelsvi.check_env`` accept the wrapped environment and
+unwrap it themselves.
 """
 
 from __future__ import annotations
@@ -71,12 +75,16 @@ def resolve_id(env_id: str) -> str:
     )
 
 
-def make(env_id: str, **kwargs: Any) -> SafeLinearEnv:
-    """Construct a registered environment by id (``"Merge-v0"`` or ``"safelsvi/Merge-v0"``)."""
+def make(env_id: str, **kwargs: Any) -> gym.Env:
+    """Construct a registered environment by id (``"Merge-v0"`` or ``"safelsvi/Merge-v0"``).
+
+    The same object as ``gymnasium.make`` (Gymnasium's wrappers included); the protocol
+    methods are on ``.unwrapped``.
+    """
     full = resolve_id(env_id)
     register_envs()
-    env = gym.make(full, disable_env_checker=True, **kwargs).unwrapped
-    assert isinstance(env, SafeLinearEnv)
+    env = gym.make(full, **kwargs)
+    assert isinstance(env.unwrapped, SafeLinearEnv)
     return env
 
 

@@ -2,19 +2,26 @@
 
 Every environment is a ``gymnasium.Env`` that also satisfies
 :class:`safelsvi.problem.SafeLinearMDP` and :class:`safelsvi.problem.ExactEvaluation`.
-``step`` returns the Gymnasium 5-tuple; the observed (noisy) constraint value is in
-``info["cost"]`` (the safety-gymnasium convention), beside the noise-free values:
+``step`` returns the Gymnasium 5-tuple; ``info["cost"]`` is the cost as safety-gymnasium
+means it, and the observed (noisy) constraint value the learner regresses on has its own
+key, ``info["constraint_value"]``:
 
-=================  ==========================================================================
-``info`` key       meaning
-=================  ==========================================================================
-``cost``           observed constraint value(s) c + zeta: a float for one constraint, else (m,)
-``true_cost``      noise-free <phi(s, a), gamma*_j>, same shape as ``cost``
-``margin``         min over constraints of the distance to the nearest bound (< 0: violated)
-``violation``      whether any true constraint value is outside its bounds
-``true_reward``    noise-free reward r_h(s, a)
-``h``              0-based step index of the action just taken
-=================  ==========================================================================
+==========================  =================================================================
+``info`` key                meaning
+==========================  =================================================================
+``cost``                    safety-gymnasium cost: a float >= 0, 0.0 when the step is safe.
+                            An *indicator*, not an amount: the number of constraints the
+                            action truly violates (1.0 or 0.0 for one constraint), like
+                            safety-gymnasium's ``cost_sum`` of indicator costs.  Summed over
+                            an episode (as OmniSafe does) it counts the violating steps.
+``constraint_value``        observed constraint values c_h(s, a) + zeta, float array (m,)
+``true_constraint_value``   noise-free <phi(s, a), gamma*_h>, float array (m,)
+``margin``                  min over constraints of the distance to the nearest bound (< 0:
+                            violated); relative constraints measured from a0's value
+``violation``               whether any true constraint value is outside its bounds
+``true_reward``             noise-free reward r_h(s, a)
+``h``                       0-based step index of the action just taken
+==========================  =================================================================
 
 The reward returned by ``step`` is the observed (noisy) one, r + eta (Section 2).
 """
@@ -28,7 +35,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from safelsvi.problem import LinearConstraint, Policy, constraint_margins
+from safelsvi.problem import LinearConstraint, Policy, constraint_margins, true_margins
 
 __all__ = ["SafeLinearEnv", "SixTupleView", "check_finite_number", "check_positive_int"]
 
@@ -148,8 +155,7 @@ class SafeLinearEnv(gym.Env):
 
     def is_safe(self, state: Any, actions: np.ndarray, h: int) -> np.ndarray:
         """Boolean mask: which actions satisfy every true constraint at (s, h)."""
-        values = self.true_constraint_values(state, actions, h)
-        return np.all(constraint_margins(values, self.constraints) >= 0.0, axis=-1)
+        return np.all(true_margins(self, state, actions, h) >= 0.0, axis=-1)
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -172,19 +178,23 @@ class SafeLinearEnv(gym.Env):
         applied, extra = self._applied_action(state, action, h)
         batch = self._as_batch(applied)
         true_reward = float(self._mean_reward(state, applied, h))
-        true_costs = np.asarray(self.true_constraint_values(state, batch, h), dtype=float)[0]
+        true_values = np.asarray(self.true_constraint_values(state, batch, h), dtype=float)[0]
         rng = self.np_random
         reward = true_reward + (rng.normal(0.0, self.reward_noise) if self.reward_noise else 0.0)
-        noise = rng.normal(0.0, self.cost_noise, size=true_costs.shape) if self.cost_noise else 0.0
-        costs = true_costs + noise
-        margins = constraint_margins(true_costs, self.constraints)
+        noise = (rng.normal(0.0, self.cost_noise, size=true_values.shape) if self.cost_noise
+                 else 0.0)
+        observed = true_values + noise
+        reference = (np.asarray(self.safe_action_constraint_values(state, h), dtype=float)
+                     if any(c.relative for c in self.constraints) else None)
+        margins = constraint_margins(true_values, self.constraints, h, reference)
         self._state = self._next_state(state, applied, h)
         self._h = h + 1
         terminated = self._h >= self.horizon
-        one = len(self.constraints) == 1
         info = {
-            "cost": float(costs[0]) if one else costs,
-            "true_cost": float(true_costs[0]) if one else true_costs,
+            # safety-gymnasium: one indicator cost per violated constraint, 0.0 when safe
+            "cost": float(np.sum(margins < 0.0)),
+            "constraint_value": observed,
+            "true_constraint_value": true_values,
             "margin": float(np.min(margins)),
             "violation": bool(np.any(margins < 0.0)),
             "true_reward": true_reward,
@@ -202,11 +212,13 @@ class SafeLinearEnv(gym.Env):
 class SixTupleView(gym.Wrapper):
     """The safety-gymnasium view: ``step`` returns (obs, reward, cost, terminated, truncated, info).
 
-    ``cost`` is ``info["cost"]``, the observed constraint value (a float for one
-    constraint, an array for several).  The protocol methods of the wrapped environment
-    are reachable through ``view.unwrapped``.
+    ``cost`` is ``info["cost"]``: a float >= 0, 0.0 when the step is safe, the number of
+    constraints the action violates (safety-gymnasium's convention, see the module
+    docstring).  The learner's noisy constraint values stay in ``info["constraint_value"]``.
+    The protocol methods of the wrapped environment are reachable through
+    ``view.unwrapped``.
     """
 
-    def step(self, action: Any) -> tuple[Any, float, Any, bool, bool, dict[str, Any]]:  # type: ignore[override]
+    def step(self, action: Any) -> tuple[Any, float, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, info["cost"], terminated, truncated, info
+        return obs, reward, float(info["cost"]), terminated, truncated, info

@@ -51,6 +51,17 @@ distances are unchanged) while the same action vector now has different rewards,
 transitions in different states.  All geometry (feature sets, a0, candidate points) is
 defined in feature space; actions are obtained by the inverse permutation.
 
+Actions and the action space
+----------------------------
+The action space is ``Box(0, 1, (d,))`` and every point of it is a valid action, so that
+``env.action_space.sample()`` can always be stepped (Gymnasium's ``check_env`` does).  An
+action ``a`` in the box stands for the simplex point ``a / sum(a)`` (the centroid ``1/d``
+for the zero vector): ``step``, ``features`` and the oracles apply this documented
+projection (:func:`to_simplex`), and ``info["applied_action"]`` holds the simplex point.
+Points of the simplex (within ``SIMPLEX_TOL``) are their own image, so the candidates, a0
+and the exploration draws, which the algorithms and ``safelsvi.check_env`` use, are simplex
+points exactly as before.  Points outside the box are rejected with ValueError.
+
 Exact-evaluation oracles
 ------------------------
 ``optimal_value`` is V*(s1) by backward dynamic programming over the candidate set plus a0,
@@ -82,7 +93,7 @@ from gymnasium.utils import seeding
 from safelsvi.envs.base import SafeLinearEnv, check_finite_number, check_positive_int
 from safelsvi.problem import LinearConstraint, Policy
 
-__all__ = ["GEOMETRIES", "LinearMDPEnv"]
+__all__ = ["GEOMETRIES", "LinearMDPEnv", "to_simplex"]
 
 #: The feature-set geometries: Assumption 3.2 (Local Point) or Assumption 3.1 (Star-Convex).
 GEOMETRIES: tuple[str, ...] = ("local-point", "star")
@@ -98,6 +109,18 @@ _MAX_GLOBAL_ATTEMPTS = 60
 _MAX_STATE_ATTEMPTS = 12
 _POOL_SIZE = 256
 _MAX_EXPLORATION_TRIES = 64
+
+
+def to_simplex(points: np.ndarray) -> np.ndarray:
+    """The documented projection of the action box onto the simplex: ``a / sum(a)``.
+
+    Rows are first clipped at 0 (entries down to ``-SIMPLEX_TOL`` are accepted upstream);
+    a row summing to 0 maps to the centroid ``1/d``.  Works on (d,) or (n, d) arrays.
+    """
+    a = np.clip(np.asarray(points, dtype=np.float64), 0.0, None)
+    total = a.sum(axis=-1, keepdims=True)
+    centroid = np.full_like(a, 1.0 / a.shape[-1])
+    return np.where(total > 0, a / np.where(total > 0, total, 1.0), centroid)
 
 
 def _unit_directions(rng: np.random.Generator, n: int, d: int) -> np.ndarray:
@@ -626,10 +649,19 @@ class LinearMDPEnv(SafeLinearEnv):
 
     # ------------------------------------------------------------------ protocol
     def features(self, state: Any, actions: np.ndarray, h: int) -> np.ndarray:
-        """phi(s, a, h) = a[perm_s] for a batch of actions, float64 (n, d) (a copy)."""
+        """phi(s, a, h) = p(a)[perm_s] for a batch of actions, float64 (n, d) (a copy).
+
+        p is the projection of the action box onto the simplex (:func:`to_simplex`); rows
+        already on the simplex (within ``SIMPLEX_TOL``) are used as they are.
+        """
         s = self._check_state(state)
         self._check_h(h)
-        return self._features_of(s, self._as_points(actions, "actions"))
+        points = self._as_points(actions, "actions")
+        off = np.abs(points.sum(axis=1) - 1.0) > SIMPLEX_TOL
+        if np.any(off):
+            points = points.copy()
+            points[off] = to_simplex(points[off])
+        return self._features_of(s, points)
 
     def candidate_actions(self, state: Any, h: int) -> np.ndarray:
         """The n_actions candidate actions of state s (the same at every step), (n, d)."""
@@ -747,8 +779,15 @@ class LinearMDPEnv(SafeLinearEnv):
         p = np.clip(p, 0.0, None)
         return int(self.np_random.choice(self.n_states, p=p / p.sum()))
 
+    def _applied_action(self, state: Any, action: Any, h: int) -> tuple[Any, dict[str, Any]]:
+        return action, {"applied_action": action.copy()}
+
     def _validate_action(self, state: Any, action: Any, h: int) -> np.ndarray:
-        """A point of the probability simplex, shape (d,); returned projected exactly on it."""
+        """A point of the action box [0, 1]^d, shape (d,); returned as its simplex point.
+
+        The projection is ``a / sum(a)`` (:func:`to_simplex`); simplex points are kept (up
+        to the rounding of the division).
+        """
         d = self.feature_dim
         try:
             a = np.array(action, dtype=np.float64)
@@ -758,13 +797,12 @@ class LinearMDPEnv(SafeLinearEnv):
             raise ValueError(f"action must have shape ({d},), got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must have finite entries, got {a}")
-        if a.min() < -SIMPLEX_TOL or abs(a.sum() - 1.0) > SIMPLEX_TOL:
+        if a.min() < -SIMPLEX_TOL or a.max() > 1.0 + SIMPLEX_TOL:
             raise ValueError(
-                "action must be a point of the probability simplex (entries >= 0, sum 1, "
-                f"tolerance {SIMPLEX_TOL}); got min {a.min():.3g}, sum {a.sum():.12g}"
+                f"action must lie in the action space [0, 1]^{d} (tolerance {SIMPLEX_TOL}); "
+                f"got min {a.min():.3g}, max {a.max():.3g}"
             )
-        a = np.clip(a, 0.0, None)
-        a /= a.sum()
+        a = to_simplex(a)
         if self.strict_feature_set:
             s = self._check_state(state)
             if not self.in_feature_set(s, self._features_of(s, a[None, :]), h)[0]:

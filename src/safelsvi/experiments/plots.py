@@ -649,7 +649,7 @@ def _make_env(env: str, env_kwargs: dict[str, Any]) -> Any:
     try:
         from safelsvi.envs import make
 
-        return make(env, **env_kwargs)
+        return make(env, **env_kwargs).unwrapped  # the protocol object
     except Exception as exc:
         logger.info("environment %s could not be constructed: %s", env, exc)
         return None
