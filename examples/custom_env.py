@@ -1,11 +1,21 @@
 """Bring your own environment: a small safe linear MDP that passes ``safelsvi.check_env``.
 
 A robot drives around a ring of cells; its action a in [0, 1] is the probability of advancing,
-which earns r_s and costs k_s under the hard constraint c(s, a) = k_s a <= tau (Section 2).
-phi(s, a) = (1 - a) e_s + a e_{n+s} makes it an exact linear MDP (Assumption 2.1); a0 = 1/4 is
-safe with known cost k_s / 4 (Assumption 2.3, translated away as in Remark 2.4); the segment
+which earns r_s and costs c_h(s, a) = g_h k_s a, the wear of the step, growing with the step h
+(g_h = 1 + h/8).  The hard constraint is stated *relative to the safe action* and *per step*:
+the wear may exceed that of the cautious action a0 = 1/4 by at most tau_h,
+
+    c_h(s, a) - c_h(s, a0) <= tau_h,   tau_h = 0.4, 0.35, 0.3, 0.3   (h = 0..3),
+
+``LinearConstraint("wear", upper=TAU, gamma_norm=..., relative=True)``.  The environment
+reports the wear itself, c_h(s, a) = <phi(s, a), gamma*_h>, and a0's wear
+(``safe_action_constraint_values``); the library does the translation of Remark 2.4 (in the
+difference space x = phi(s, a) - phi(s, a0) the threshold is tau_h).
+phi(s, a) = (1 - a) e_s + a e_{n+s} makes it an exact linear MDP (Assumption 2.1, checked
+exactly from ``mu``, ``theta`` and ``gamma(h)``); a0 is safe (Assumption 2.3); the segment
 F_s is star-convex around phi(s, a0) (Assumption 3.1) and holds its eps-ball for
-eps = 0.1 < (tau - k_s / 4) / sqrt(d) (Local Point, Assumption 3.2).  Run this file to check it.
+eps = 0.1 < min_h tau_h / sqrt(d) (Local Point, Assumption 3.2).  Run this file to check it
+and to train NCS-LSVI on it.
 """
 
 from __future__ import annotations
@@ -13,21 +23,29 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+import safelsvi
 from safelsvi import LinearConstraint, check_env
 from safelsvi.envs.base import SafeLinearEnv
 
+TAU = (0.4, 0.35, 0.3, 0.3)  # tau_h, one per step h = 0..H-1
+
 
 class RingRobotEnv(SafeLinearEnv):
-    """A robot on a ring of ``len(rewards)`` cells, speed-limited by ``k_s * a <= tau``."""
+    """A robot on a ring of ``len(rewards)`` cells: c_h(s, a) - c_h(s, a0) <= tau_h."""
 
     declared_assumptions = ("2.1", "2.3", "3.1", "3.2")  # what check_env verifies numerically
     SAFE_A = 0.25
 
-    def __init__(self, rewards=(0.3, 1.0, 0.6), costs=(0.6, 1.0, 0.8), tau=0.5, horizon=4):
+    def __init__(self, rewards=(0.3, 1.0, 0.6), costs=(0.6, 1.0, 0.8), tau=TAU):
         super().__init__()
         self.n = n = len(rewards)
-        self.horizon, self.feature_dim, self.feature_bound = horizon, 2 * n, 1.0
-        self.constraints = (LinearConstraint("speed", upper=tau),)
+        self.horizon, self.feature_dim, self.feature_bound = len(tau), 2 * n, 1.0
+        self.step_factor = 1.0 + np.arange(self.horizon) / 8  # g_h: the wear grows with h
+        # On x = phi(s,a) - phi(s,a0) = (a - a0)(e_{n+s} - e_s), gamma*_h acts as g_h k_s (a - a0):
+        # the smallest representing parameter has norm g_h ||k|| / sqrt(2) (one per step).
+        norms = tuple(float(g * np.linalg.norm(costs) / np.sqrt(2)) for g in self.step_factor)
+        self.constraints = (LinearConstraint("wear", upper=tuple(tau), gamma_norm=norms,
+                                             relative=True),)
         self.exploration_radius, self.reward_noise, self.cost_noise = 0.1, 0.1, 0.1  # eps, sigmas
         # reward and cost only when advancing; "stay" weight -> cell s, "advance" -> s + 1
         self._theta, self._gamma = np.r_[np.zeros(n), rewards], np.r_[np.zeros(n), costs]
@@ -48,14 +66,14 @@ class RingRobotEnv(SafeLinearEnv):
     def theta(self, h):  # (d,): r(s, a) = <phi(s, a), theta>
         return self._theta
 
-    def gamma(self, h):  # (d,): c(s, a) = <phi(s, a), gamma>
-        return self._gamma
+    def gamma(self, h):  # (d,): c_h(s, a) = <phi(s, a), gamma*_h>, step-dependent
+        return self.step_factor[h] * self._gamma
 
     def transition_probabilities(self, state, actions, h):
         return self.features(state, actions, h) @ self._mu  # (n_actions, n_states)
 
-    def true_constraint_values(self, state, actions, h):
-        return (self.features(state, actions, h) @ self._gamma)[:, None]  # (n_actions, m=1)
+    def true_constraint_values(self, state, actions, h):  # the wear itself, not relative
+        return (self.features(state, actions, h) @ self.gamma(h))[:, None]  # (n_actions, m=1)
 
     # ---- what the learner is given
     def candidate_actions(self, state, h):
@@ -64,7 +82,7 @@ class RingRobotEnv(SafeLinearEnv):
     def safe_action(self, state, h):
         return np.array([self.SAFE_A])
 
-    def safe_action_constraint_values(self, state, h):
+    def safe_action_constraint_values(self, state, h):  # a0's wear c_h(s, a0), known
         return self.true_constraint_values(state, self.safe_action(state, h)[None], h)[0]
 
     def sample_exploration_action(self, state, h, eps, rng):
@@ -118,3 +136,6 @@ if __name__ == "__main__":
     env = RingRobotEnv()
     print(check_env(env))
     print(f"V*(s1) = {env.optimal_value():.4f}, V^a0(s1) = {env.policy_value(env.safe_action):.4f}")
+    record = safelsvi.train(env, "ncs-lsvi", episodes=300, seed=0, k_prime=100,
+                            beta_2_form="logdet", beta_1_scale=0.01)
+    print(f"NCS-LSVI, 300 episodes: {record.total_violations} violations")

@@ -151,6 +151,11 @@ class BatchDiffersFromSingle(RingRobotEnv):
 class UnsafeSafeAction(RingRobotEnv):
     SAFE_A = 0.9  # cost 0.9 k_s > tau = 0.5 in every cell
 
+    def __init__(self):
+        super().__init__()
+        # absolute: a0 of a relative constraint is safe by definition
+        self.constraints = (LinearConstraint("speed", upper=0.5),)
+
 
 class WrongKnownSafeValue(RingRobotEnv):
     def safe_action_constraint_values(self, state, h):
@@ -165,7 +170,8 @@ class SamplerOffSphere(RingRobotEnv):
 class SamplerUnsafe(RingRobotEnv):
     def __init__(self):
         super().__init__(costs=(1.0, 1.0, 1.0))
-        self.constraints = (LinearConstraint("speed", upper=0.27),)  # a0 costs 0.25: safe
+        # the draw a0 + 0.0707 costs 0.0707 g_h > 0.05 more than a0
+        self.constraints = (LinearConstraint("speed", upper=0.05, relative=True),)
 
 
 class SamplerMasked(RingRobotEnv):
@@ -255,7 +261,7 @@ class NonStarConvex(RingRobotEnv):
 class LocalPointRadiusTooLarge(RingRobotEnv):
     def __init__(self):
         super().__init__()
-        self.exploration_radius = 0.2  # tau - tau0 >= 0.25, but 0.25 / sqrt(6) = 0.102
+        self.exploration_radius = 0.2  # the translated tau_0 is 0.4, 0.4 / sqrt(6) = 0.163
 
 
 class LocalPointHole(RingRobotEnv):
@@ -337,7 +343,7 @@ BROKEN = [
     (NonStarConvex, r"Assumption 3\.1 \(star-convex feature sets\) fails at state 0 at step h=0: "
                     r"alpha\*x \+ \(1-alpha\)\*phi\(s,a0\) with alpha = .* is not in F_s"),
     (LocalPointRadiusTooLarge, r"Assumption 3\.2 \(Local Point\) fails at state 0 at step h=0: "
-                               r"eps = 0\.2 must be < tau / sqrt\(d\) = 0\.35 / sqrt\(6\)"),
+                               r"eps = 0\.2 must be < tau / sqrt\(d\) = 0\.4 / sqrt\(6\)"),
     (LocalPointHole, r"Assumption 3\.2 \(Local Point\) fails at state 0 at step h=0: the point "
                      r".* at distance .* <= eps = 0\.1 from phi\(s,a0\) .* is not in F_s"),
     (StepRejectsSafeAction, r"step\(\) raised ValueError: a0 is not accepted for the action "
