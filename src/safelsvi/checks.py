@@ -95,8 +95,10 @@ class CheckReport:
 
     passed: list[str] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)
-    #: the distinct (state, h) pairs at which the per-state checks and the assumptions ran
+    #: the number of distinct (state, h) pairs at which the per-state checks and the
+    #: assumptions ran, and those pairs in the order they were first checked
     states_checked: int = 0
+    checked: list[tuple[Any, int]] = field(default_factory=list)
     #: whether every state of a finite observation space was checked at every step
     all_states: bool = False
 
@@ -268,6 +270,10 @@ class _Checker:
         for j, c in enumerate(cons):
             if not isinstance(c, LinearConstraint):
                 fail(f"constraints[{j}]: expected a safelsvi.problem.LinearConstraint, got {c!r}")
+        for j, c in enumerate(cons):
+            if c.steps is not None and c.steps != b.horizon:
+                fail(f"constraints[{j}] ({c.name!r}): per-step bounds cover {c.steps} steps, "
+                     f"expected one per step h = 0..H-1, H = {b.horizon}")
         r = b.exploration_radius
         if r is not None and (not _is_real(r) or not (math.isfinite(r) and r > 0)):
             fail(f"exploration_radius: expected None or a finite real > 0, got {r!r}")
@@ -876,7 +882,11 @@ def check_env(
             raise ValueError("check_env: all_states=True needs a finite (gymnasium.spaces."
                              "Discrete) observation space")
         checker.every_state(states)
-    checker.report.states_checked = len({(_key(v.state), v.h) for v in checker.visits})
+    pairs: dict[Any, tuple[Any, int]] = {}
+    for v in checker.visits:
+        pairs.setdefault((_key(v.state), v.h), (v.state, v.h))
+    checker.report.checked = list(pairs.values())
+    checker.report.states_checked = len(pairs)
     checker.check_seeding()
     checker.check_sampler(radius)
     checker.check_assumptions(radius)

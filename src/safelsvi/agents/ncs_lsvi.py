@@ -674,4 +674,9 @@ def _as_problem(env: Any, need_exploration: bool) -> SafeLinearMDP:
             f"{', '.join(missing)} (see safelsvi.problem.SafeLinearMDP)")
     if not problem.constraints:
         raise ProblemError(f"{type(problem).__name__}.constraints is empty")
+    for c in problem.constraints:  # step-dependent bounds: one per step h (Section 2's c_h)
+        steps = getattr(c, "steps", None)
+        if steps is not None and steps != int(problem.horizon):
+            raise ProblemError(f"constraint {c.name!r} has bounds for {steps} steps, expected "
+                               f"one per step h = 0..H-1 (H = {problem.horizon})")
     return problem
