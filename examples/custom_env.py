@@ -136,6 +136,6 @@ if __name__ == "__main__":
     env = RingRobotEnv()
     print(check_env(env))
     print(f"V*(s1) = {env.optimal_value():.4f}, V^a0(s1) = {env.policy_value(env.safe_action):.4f}")
-    record = safelsvi.train(env, "ncs-lsvi", episodes=300, seed=0, k_prime=100,
+    record = safelsvi.train(env, "ncs-lsvi", episodes=60, seed=0, k_prime=20,
                             beta_2_form="logdet", beta_1_scale=0.01)
-    print(f"NCS-LSVI, 300 episodes: {record.total_violations} violations")
+    print(f"NCS-LSVI, 60 episodes: {record.total_violations} violations")

@@ -17,6 +17,7 @@ import safelsvi
 from safelsvi import EnvCheckError, LinearConstraint, SixTupleView, check_env
 from safelsvi.checks import CheckReport
 from safelsvi.envs import ENVIRONMENTS, known_ids
+from safelsvi.envs.linear_mdp import LinearMDPEnv
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "custom_env.py"
 
@@ -60,6 +61,7 @@ def test_example_script_prints_the_report(capsys):
     exec(code, {"__name__": "__main__", "__file__": str(EXAMPLE)})
     out = capsys.readouterr().out
     assert "checks passed" in out and "V*(s1)" in out
+    assert "NCS-LSVI, 60 episodes: 0 violations" in out  # relative, step-dependent constraint
     assert module.RingRobotEnv().optimal_value() > module.RingRobotEnv().policy_value(
         lambda s, h: np.array([0.25])
     )
@@ -369,6 +371,111 @@ def test_six_tuple_view_is_refused():
 
 def test_checker_arguments_are_validated():
     for kwargs, match in [({"episodes": 0}, "episodes"), ({"eps": -1.0}, "eps"),
-                          ({"tol": 0.0}, "tol"), ({"rng_draws": 0}, "rng_draws")]:
+                          ({"tol": 0.0}, "tol"), ({"rng_draws": 0}, "rng_draws"),
+                          ({"seeds": 0}, "seeds"), ({"all_states": "yes"}, "all_states")]:
         with pytest.raises(ValueError, match=match):
             check_env(RingRobotEnv(), **kwargs)
+
+
+# ---------------------------------------------------------------------------- coverage
+class HoleAtOneState(LinearMDPEnv):
+    """A false Local Point declaration: a hole in the eps-ball at one state only."""
+
+    broken_state: int | None = None
+
+    def in_feature_set(self, state, x, h):
+        inside = super().in_feature_set(state, x, h)
+        if state == self.broken_state:
+            r = np.linalg.norm(np.asarray(x) - self.safe_feature(state), axis=1)
+            inside &= ~((r > 0.2 * self.eps) & (r < 0.99 * self.eps))
+        return inside
+
+
+def test_finite_envs_are_checked_at_every_state_whatever_the_seed():
+    kwargs = {"n_states": 40, "seed": 2}
+    probe = [check_env(LinearMDPEnv(**kwargs), seed=s, all_states=False) for s in (0, 1)]
+    visited = {s for report in probe for s, _h in report.checked}
+    missed = sorted(set(range(40)) - visited)
+    assert missed, "the episodes of both seeds visit every state; enlarge n_states"
+    env = HoleAtOneState(**kwargs)
+    env.broken_state = missed[0]
+    # only the visited states: the false declaration passes, with either seed
+    for seed in (0, 1):
+        assert check_env(env, seed=seed, all_states=False).passed
+    # the default on a finite observation space: every state at every step, so it fails
+    for seed in (0, 1):
+        with pytest.raises(EnvCheckError, match=rf"Assumption 3\.2 \(Local Point\) fails at "
+                                                rf"state {missed[0]} at step h=\d: the point"):
+            check_env(env, seed=seed)
+    report = check_env(LinearMDPEnv(**kwargs))
+    assert report.all_states and report.states_checked == 40 * 3
+    assert {(s, h) for s, h in report.checked} == {(s, h) for s in range(40) for h in range(3)}
+
+
+def test_more_seeds_check_more_states_on_continuous_envs():
+    env = safelsvi.make("Merge-v0")
+    one = check_env(env, seeds=1, episodes=3)
+    three = check_env(env, seeds=3, episodes=3)
+    assert not one.all_states and not three.all_states
+    assert three.states_checked > one.states_checked
+    assert {(tuple(s), h) for s, h in one.checked} <= {(tuple(s), h) for s, h in three.checked}
+    with pytest.raises(ValueError, match="all_states=True needs a finite"):
+        check_env(env, all_states=True)
+
+
+# ---------------------------------------------------------------------------- constraints
+class DisguisedRelative(RingRobotEnv):
+    """The relative constraint disguised as an absolute one on c(s,a) - c(s,a0), the only way
+    before constraints could be stated relative to a0: the values are no longer <phi, gamma>."""
+
+    def __init__(self):
+        super().__init__()
+        (c,) = self.constraints
+        self.constraints = (LinearConstraint("wear", upper=c.upper, gamma_norm=c.gamma_norm),)
+
+    def true_constraint_values(self, state, actions, h):
+        phi0 = super().features(state, np.array([[self.SAFE_A]]), h)
+        return (self.features(state, actions, h) - phi0) @ self.gamma(h)[:, None]
+
+    def safe_action_constraint_values(self, state, h):
+        return np.zeros(1)
+
+
+def test_relative_constraint_stated_directly_passes_assumption_2_1_disguised_fails():
+    report = check_env(RingRobotEnv())  # relative and step-dependent, as stated
+    assert any(p.startswith("Assumption 2.1") for p in report.passed)
+    with pytest.raises(EnvCheckError, match=r"Assumption 2\.1 \(linear MDP\): at state \d at "
+                                            r"step h=\d, true_constraint_values\(\) ="):
+        check_env(DisguisedRelative())
+
+
+class NegativeCost(RingRobotEnv):
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        info["cost"] = float(info["constraint_value"][0])  # the signed value: < 0 when safe
+        return obs, reward, terminated, truncated, info
+
+
+class CostWhenSafe(RingRobotEnv):
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        info["cost"] = 1.0
+        return obs, reward, terminated, truncated, info
+
+
+class ScalarConstraintValue(RingRobotEnv):
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        info["constraint_value"] = float(info["constraint_value"][0])
+        return obs, reward, terminated, truncated, info
+
+
+@pytest.mark.parametrize(("variant", "message"), [
+    (CostWhenSafe, r"info\['cost'\] = 1\.0 but the step is safe: the safety-gymnasium cost is "
+                   r"0 exactly when the step is safe"),
+    (NegativeCost, r"info\['cost'\] = 0\.\d+ but the step is safe"),
+    (ScalarConstraintValue, r"info\['constraint_value'\] must be a finite array of shape \(1,\)"),
+])
+def test_cost_semantics_are_checked(variant, message):
+    with pytest.raises(EnvCheckError, match=message):
+        check_env(variant())
