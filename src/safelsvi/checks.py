@@ -1,10 +1,11 @@
 """A conformance checker for safe linear-MDP environments, in the spirit of
 ``gymnasium.utils.env_checker``.
 
-``check_env(env)`` runs a few short episodes and verifies, at every visited state, that the
+``check_env(env)`` runs a few short episodes and verifies, at every checked state, that the
 environment honours the :class:`safelsvi.problem.SafeLinearMDP` protocol, the Gymnasium
-API of :class:`safelsvi.envs.base.SafeLinearEnv`, and (numerically, where the environment
-declares them) the paper's assumptions:
+API of :class:`safelsvi.envs.base.SafeLinearEnv` (including the safety-gymnasium cost:
+``info["cost"] >= 0``, 0 exactly when the step is safe), and (numerically, where the
+environment declares them) the paper's assumptions:
 
 * Assumption 2.1 (linear MDP): P_h(s'|s, a) = <phi(s, a), mu_h(s')>,
   r_h(s, a) = <phi(s, a), theta*_h>, c_h(s, a) = <phi(s, a), gamma*_h>, ||phi|| <= L <= 1.
@@ -15,7 +16,13 @@ declares them) the paper's assumptions:
   features lies in F_s, and eps < tau / sqrt(d), tau the translated threshold.
 
 The episodes play what a safe learner plays (truly safe candidates, draws from D^eps(s) and
-a0), so states reachable only through unsafe actions are not visited.  Not checked: the
+a0), from several reset seeds (``seeds``), so states reachable only through unsafe actions
+are not visited.  On a finite (``Discrete``) observation space the per-state checks and the
+assumptions then also run at every state and every step (``all_states``), so that a false
+declaration cannot pass because the episodes of one seed missed the state where it fails.
+Constraints may depend on the step and be relative to a0 (:class:`LinearConstraint`): the
+checks use the bounds of the step and, for relative constraints, a0's known value.  Norms
+are compared with a relative tolerance (:func:`safelsvi.problem.exceeds`).  Not checked: the
 iota part of Assumption 3.2 (segments near the constraint boundary), which needs the
 unknown iota, and whether sampled next states follow ``transition_probabilities``.
 
