@@ -409,7 +409,7 @@ def trajectory(env: LinearMDPEnv, seed: int | None) -> list:
     for _ in range(3):
         for h in range(env.horizon):
             s2, r, _, _, info = env.step(env.candidate_actions(s, h)[h])
-            out.append((s, s2, r, info["cost"]))
+            out.append((s, s2, r, float(info["constraint_value"][0])))
             s = s2
         s, _ = env.reset()
     return out

@@ -74,6 +74,10 @@ from safelsvi.problem import LinearConstraint, Policy
 __all__ = ["MergeEnv"]
 
 
+#: V*(s1) per model (MergeEnv._model_key), computed once per process
+_V_STAR: dict[tuple[Any, ...], float] = {}
+
+
 def _pair(name: str, value: Any) -> tuple[float, float]:
     arr = np.asarray(value, dtype=float) if not isinstance(value, str) else None
     if arr is None or arr.shape != (2,) or not np.all(np.isfinite(arr)):
@@ -343,16 +347,18 @@ class MergeEnv(SafeLinearEnv):
         return self._constraint_batch(np.asarray(state, dtype=float), actions)[:, None]
 
     # ------------------------------------------------------------------ exact evaluation
-    def _tree_q(self, states: np.ndarray, h0: int, safe_only: bool) -> np.ndarray:
+    def _tree_q(self, states: np.ndarray, h0: int, safe_only: bool,
+                allowed: Any = None) -> np.ndarray:
         """Exact Q*_{h0}(s, a) for states (n, 4) and every candidate plus a0: shape (n, G+1).
 
         Enumerates the remaining tree level by level; states reached twice are merged (the
         grid makes many coincide), and the last level is reduced to its best reward in
-        chunks, so memory stays bounded.  Inadmissible pairs hold -inf.
+        chunks, so memory stays bounded.  Inadmissible pairs hold -inf.  ``allowed(state,
+        h, actions)``, if given, further restricts the actions at every state (a0 stays).
         """
         levels: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         for h in range(h0, self.horizon - 1):
-            rewards, nxt, valid = self._expand(states, h, safe_only)
+            rewards, nxt, valid = self._expand(states, h, safe_only, allowed)
             keys = np.round(nxt[valid], 12)
             states, inverse = np.unique(keys, axis=0, return_inverse=True)
             index = np.full(valid.shape, -1, dtype=np.int64)
@@ -362,7 +368,7 @@ class MergeEnv(SafeLinearEnv):
         h_last = self.horizon - 1
         q = np.empty((states.shape[0], self._grid.shape[0] + 1))
         for lo in range(0, states.shape[0], 2048):
-            rewards, _, valid = self._expand(states[lo:lo + 2048], h_last, safe_only)
+            rewards, _, valid = self._expand(states[lo:lo + 2048], h_last, safe_only, allowed)
             q[lo:lo + 2048] = np.where(valid, rewards, -np.inf)
         for rewards, index, valid in reversed(levels):
             value_next = q.max(axis=1)
@@ -372,7 +378,7 @@ class MergeEnv(SafeLinearEnv):
         return q
 
     def _expand(
-        self, states: np.ndarray, h: int, safe_only: bool
+        self, states: np.ndarray, h: int, safe_only: bool, allowed: Any = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rewards, next states and admissibility of (state, candidate-or-a0) pairs."""
         actions = self._actions_with_safe(states)  # (n, G+1, 2)
@@ -386,6 +392,9 @@ class MergeEnv(SafeLinearEnv):
         if safe_only:
             c = self._constraint_batch(s, actions)
             valid &= (c >= self.y_min) & (c <= self.y_max)
+        if allowed is not None:
+            for i in range(states.shape[0]):
+                valid[i, :-1] &= np.asarray(allowed(states[i], h, actions[i, :-1]), dtype=bool)
         return rewards, nxt, valid
 
     def _actions_with_safe(self, states: np.ndarray) -> np.ndarray:
@@ -403,11 +412,31 @@ class MergeEnv(SafeLinearEnv):
         # a tiny tolerance so that grid points exactly on the band edges count as inside it
         return (speed >= lo - 1e-12) & (speed <= hi + 1e-12)
 
+    def _model_key(self) -> tuple[Any, ...]:
+        """Everything the exact values depend on (not the noise): the key of their cache."""
+        return (type(self), self.collav, self.horizon, self.alpha, self.speed_limit,
+                self.action_limit, self.grid_step, self.y_min, self.y_max, self.collav_band,
+                self.v_ref, self.kappa, tuple(self.goal), tuple(self.start_state),
+                self.feature_scale, self.epsilon)
+
     def optimal_value(self) -> float:
-        """V*(s1): the best safe return over the candidate grid plus a0, exact."""
+        """V*(s1): the best safe return over the candidate grid plus a0, exact.
+
+        The tree search takes seconds; its value is kept per model (:meth:`_model_key`) for
+        the life of the process, so that the runs of a sweep compute it once.
+        """
         if self._v_star is None:
-            self._v_star = float(self._tree_q(self.start_state[None, :], 0, True).max())
+            key = self._model_key()
+            if key not in _V_STAR:
+                _V_STAR[key] = float(self._tree_q(self.start_state[None, :], 0, True).max())
+            self._v_star = _V_STAR[key]
         return self._v_star
+
+    def restricted_optimal_value(self, allowed: Any) -> float:
+        """max_pi V^pi(s1) over the policies that play, at each (s, h), a0 or a truly safe
+        candidate with ``allowed(s, h, candidates)`` true (e.g. an agent's estimated safe
+        set A^k_h(s)): exact, by the same tree search as :meth:`optimal_value`."""
+        return float(self._tree_q(self.start_state[None, :], 0, True, allowed).max())
 
     def unconstrained_optimal_value(self) -> float:
         """The best return when lane keeping is ignored (Collav still applies)."""
