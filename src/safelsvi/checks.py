@@ -858,7 +858,9 @@ def check_env(
         eps: radius of the exploration sphere D^eps(s) (Section 4, Algorithm 1 lines 1-6)
             and of the Local Point ball (Assumption 3.2); defaults to
             ``env.exploration_radius``.  The sampler checks are skipped if both are None.
-        tol: absolute tolerance (relative for values above 1) of the numerical checks.
+        tol: tolerance of the numerical checks: absolute (relative for values above 1), and
+            relative for the comparisons of norms with their bounds (||phi|| <= L, the
+            sqrt(d) bounds of Assumption 2.1).
         rng_draws: exploration draws per visited state.
 
     Returns:

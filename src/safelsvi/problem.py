@@ -231,7 +231,8 @@ class SafeLinearMDP(Protocol):
         horizon: H, the number of steps of an episode.
         feature_dim: d, the dimension of phi.
         feature_bound: L in (0, 1], a bound on ||phi(s, a)|| (Assumption 2.1).
-        constraints: the m linear constraints (at least one).
+        constraints: the m linear constraints (at least one); bounds may be one per step
+            h (then exactly H of them) and may be relative to a0 (:class:`LinearConstraint`).
         exploration_radius: the epsilon of the Local Point Assumption (Assumption 3.2) for
             which the environment asserts that the eps-ball around phi(s, a0) lies in the
             feature set, or ``None`` when it makes no such claim.  The default radius of

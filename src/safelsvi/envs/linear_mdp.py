@@ -187,8 +187,9 @@ class LinearMDPEnv(SafeLinearEnv):
         start_state: the fixed start state s1, in [0, n_states - 1].
         strict_feature_set: if True, ``step`` (and ``policy_value``) reject actions whose
             feature is not in F_s with ValueError -- F_s then acts as a hard action mask.
-            Default False: any simplex point is accepted (the model is defined on the whole
-            simplex), and F_s is the set the candidate and exploration actions come from.
+            Default False: any point of the action box is accepted, as its simplex point
+            (the model is defined on the whole simplex), and F_s is the set the candidate
+            and exploration actions come from.
 
     Attributes beyond :class:`safelsvi.problem.SafeLinearMDP`:
         n_states, tau, eps, iota, geometry, safe_action_cost, start_state, seed,
@@ -752,7 +753,8 @@ class LinearMDPEnv(SafeLinearEnv):
     def policy_value(self, policy: Policy) -> float:
         """V^pi(s1) by exact backward DP; ``policy`` is called on every state and step.
 
-        The action need not be a candidate (any simplex point is accepted; with
+        The action need not be a candidate (any point of the action box is accepted, as its
+        simplex point; with
         ``strict_feature_set`` it must lie in F_s).  Safety is not checked.
         """
         actions = np.empty((self.horizon, self.n_states, self.feature_dim))
