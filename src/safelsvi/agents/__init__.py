@@ -10,6 +10,7 @@ import numpy as np
 from safelsvi.agents.baseline import SafeBaseline
 from safelsvi.agents.config import (
     HyperparameterError,
+    Hyperparameters,
     LSVIUCBConfig,
     NCSLSVIConfig,
     SafeBaselineConfig,
@@ -45,19 +46,33 @@ def spawn_streams(seed: int | np.random.SeedSequence) -> tuple[int, np.random.Ge
 
 
 def make_agent(env: Any, algorithm: Any, *, episodes: int | None = None,
-               rng: np.random.Generator | None = None, **hyperparameters: Any) -> Any:
-    """An agent from a name, a class or a configured instance (then no overrides allowed)."""
+               rng: np.random.Generator | None = None, config: Hyperparameters | None = None,
+               **hyperparameters: Any) -> Any:
+    """An agent from a name, a class or a configured instance (then no overrides allowed).
+
+    ``config`` is an already validated config of the algorithm (``NCSLSVIConfig`` etc.):
+    it is used as it is (keyword overrides, or ``episodes`` when the config has none, give
+    a validated copy); without it the config is built from ``hyperparameters``.
+    """
     if isinstance(algorithm, (NCSLSVI, SafeBaseline)):
-        if hyperparameters:
+        if hyperparameters or config is not None:
             raise ValueError("hyperparameters cannot be given with a configured agent instance")
         return algorithm
     cls = resolve_algorithm(algorithm) if isinstance(algorithm, str) else algorithm
     if not (isinstance(cls, type) and issubclass(cls, (NCSLSVI, SafeBaseline))):
         raise ValueError(f"algorithm must be a name among {', '.join(ALGORITHMS)}, an agent "
                          f"class or an agent instance; got {algorithm!r}")
-    if episodes is not None and "episodes" not in hyperparameters:
-        hyperparameters["episodes"] = episodes
-    config = cls.Config.from_overrides(**hyperparameters)
+    if config is not None:
+        if not isinstance(config, cls.Config):
+            raise TypeError(f"config must be a {cls.Config.__name__} for {cls.__name__}, got "
+                            f"{type(config).__name__}")
+        if episodes is not None and config.episodes is None:
+            hyperparameters.setdefault("episodes", episodes)
+        config = config.replace(**hyperparameters) if hyperparameters else config
+    else:
+        if episodes is not None and "episodes" not in hyperparameters:
+            hyperparameters["episodes"] = episodes
+        config = cls.Config.from_overrides(**hyperparameters)
     return cls(env, config, rng=rng)
 
 
@@ -87,7 +102,7 @@ def safe_set_snapshot(agent: Any, env: Any, h: int = 0) -> dict[str, np.ndarray]
 def train(env: Any, algorithm: Any, episodes: int = 1000,
           seed: int | np.random.SeedSequence = 0, *,
           snapshot_episodes: tuple[int, ...] = (), callback: Any = None,
-          **hyperparameters: Any) -> TrainingRecord:
+          config: Hyperparameters | None = None, **hyperparameters: Any) -> TrainingRecord:
     """Run ``algorithm`` on ``env`` for ``episodes`` episodes (both phases) from one seed.
 
     Args:
@@ -96,11 +111,14 @@ def train(env: Any, algorithm: Any, episodes: int = 1000,
             agent class, or a configured agent instance.
         episodes: K, the total number of episodes (the paper's K includes the K' of phase 1).
         seed: root seed; the environment's noise and the agent's draws are independent
-            streams spawned from it (numpy SeedSequence).
+            streams spawned from it (numpy SeedSequence), whatever form ``algorithm`` takes
+            (a configured instance draws from this run's stream, not its own).
         snapshot_episodes: 0-based episodes before which the estimated safe set at s1 is
             captured over the action grid (:func:`safe_set_snapshot`), in
             ``record.snapshots``.
         callback: called as ``callback(k, row)`` after each episode (progress bars).
+        config: a validated config of the algorithm (``NCSLSVIConfig`` etc.), used as it
+            is; ``hyperparameters`` then override some of its fields.
         **hyperparameters: fields of the algorithm's config dataclass.
 
     Returns:
@@ -114,27 +132,34 @@ def train(env: Any, algorithm: Any, episodes: int = 1000,
         isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
     ):
         raise ValueError(f"seed must be an integer >= 0 or a SeedSequence, got {seed!r}")
+    episodes = int(episodes)
     env_id = env if isinstance(env, str) else getattr(getattr(env, "spec", None), "id", None)
     if isinstance(env, str):
         env = make(env)
     env_seed, rng = spawn_streams(seed if isinstance(seed, np.random.SeedSequence) else int(seed))
-    agent = make_agent(env, algorithm, episodes=int(episodes), rng=rng, **hyperparameters)
-    if getattr(agent, "rng", None) is not rng and not isinstance(algorithm, (NCSLSVI,
-                                                                              SafeBaseline)):
-        agent.rng = rng
+    agent = make_agent(env, algorithm, episodes=episodes, rng=rng, config=config,
+                       **hyperparameters)
+    # the seed governs every stream whatever form the algorithm took: a configured instance
+    # draws from this run's Generator, not the one it was built with, and an instance built
+    # without K plans for the episodes it is given (its K enters beta_1 and beta_2)
+    agent.rng = rng
+    if agent.config.episodes is None and not getattr(agent, "_resolved", False):
+        agent.config = agent.config.replace(episodes=episodes)
     env.reset(seed=env_seed)
     rows, snapshots = [], {}
     wanted = {int(e) for e in snapshot_episodes}
-    for k in range(int(episodes)):
+    for k in range(episodes):
         if k in wanted:
             snapshots[k] = safe_set_snapshot(agent, env)
         rows.append(agent.run_episode(env))
         if callback is not None:
             callback(k, rows[-1])
     seed_repr = seed.entropy if isinstance(seed, np.random.SeedSequence) else int(seed)
-    config = {"env": env_id, "seed": seed_repr, "episodes": int(episodes),
-              **agent.resolved_config()}
-    record = TrainingRecord(rows, config, agent.optimal_value)
+    resolved = agent.resolved_config()
+    # "episodes": the episodes this call ran; "planned_episodes": the K of the radii
+    config_out = {"env": env_id, "seed": seed_repr, **resolved, "episodes": episodes,
+                  "planned_episodes": resolved.get("episodes")}
+    record = TrainingRecord(rows, config_out, agent.optimal_value)
     record.snapshots = snapshots
     return record
 

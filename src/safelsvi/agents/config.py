@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 __all__ = [
     "UPDATE_SCHEDULES",
     "Hyperparameters",
@@ -37,9 +39,58 @@ class HyperparameterError(ValueError):
     """An invalid or unknown hyperparameter (raised before any episode runs)."""
 
 
+def _plain(value: Any) -> Any:
+    """A numpy scalar as the Python scalar it stands for (np.int64(3) -> 3), else unchanged."""
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if isinstance(value, np.str_):
+        return str(value)
+    return value
+
+
 @dataclass
 class Hyperparameters:
-    """Base class: validation, overrides with did-you-mean, and a printable description."""
+    """Base class: validation at construction, overrides with did-you-mean, a description.
+
+    As scikit-learn's parameter validation, a config is checked once, where it is made:
+    ``__post_init__`` (so also :meth:`from_overrides` and :meth:`replace`) runs
+    :meth:`validate`, and so does assigning a field of a built config, so a bad value fails
+    at the line that wrote it and a config object is valid for as long as it exists.
+    Numpy scalars are accepted wherever Python numbers are, and stored as Python numbers.
+    """
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, _plain(getattr(self, f.name)))
+        self._checked_validate()
+        object.__setattr__(self, "_built", True)
+
+    def _checked_validate(self) -> None:
+        object.__setattr__(self, "_validating", True)
+        try:
+            self.validate()
+        finally:
+            object.__setattr__(self, "_validating", False)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        value = _plain(value)
+        if not self.__dict__.get("_built") or self.__dict__.get("_validating"):
+            object.__setattr__(self, name, value)
+            return
+        old = self.__dict__.get(name, dataclasses.MISSING)
+        object.__setattr__(self, name, value)
+        try:
+            self._checked_validate()
+        except Exception:
+            if old is dataclasses.MISSING:
+                object.__delattr__(self, name)
+            else:
+                object.__setattr__(self, name, old)
+            raise
 
     @classmethod
     def fields(cls) -> list[dataclasses.Field]:
@@ -61,16 +112,15 @@ class Hyperparameters:
                     f"unknown hyperparameter {key!r} for {cls.__name__}{hint}; "
                     f"known: {', '.join(names)}"
                 )
-        obj = cls(**overrides)
-        obj.validate()
-        return obj
+        return cls(**overrides)  # validated by __post_init__
 
     def replace(self, **overrides: Any) -> Hyperparameters:
-        merged = {**dataclasses.asdict(self), **overrides}
+        """A copy with some fields changed, validated (the original is unchanged)."""
+        merged = {**self.to_dict(), **overrides}
         return type(self).from_overrides(**merged)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     @classmethod
     def describe(cls) -> str:

@@ -26,6 +26,7 @@ computed once, when the transition is stored, and the evaluation is batched over
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import time
@@ -223,11 +224,15 @@ def _evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.n
 
 # ----------------------------------------------------------------------------- shared steps
 def configure(cls: Any, config: Any, overrides: dict[str, Any]) -> Any:
-    """The validated config of an agent class from a config instance and keyword overrides."""
+    """The validated config of an agent class from a config instance and keyword overrides.
+
+    A config is validated where it is built (``Hyperparameters.__post_init__``): a given
+    one without overrides is copied, not checked again.
+    """
     base = config if config is not None else cls.Config()
     if not isinstance(base, cls.Config):
         raise TypeError(f"config must be a {cls.Config.__name__}, got {type(base).__name__}")
-    return base.replace(**overrides) if overrides else base.replace()
+    return base.replace(**overrides) if overrides else copy.copy(base)
 
 
 def translated_thresholds(problem: Any, state: Any, h: int

@@ -30,7 +30,7 @@ import numpy as np
 
 from safelsvi.experiments import results
 from safelsvi.experiments.schema import CONFIG_FILE, RUNS_DIR, TABLE_FILE
-from safelsvi.experiments.spec import ExperimentSpec, RunSpec, SpecError, _to_python
+from safelsvi.experiments.spec import ExperimentSpec, RunSpec, SpecError
 
 __all__ = [
     "ResultsDirError",
@@ -64,18 +64,21 @@ def execute_run(task: Mapping[str, Any], callback: Callable[[int, Any], None] | 
     their bytes are returned under ``"payload"`` (a driver on another machine writes them).
     """
     from safelsvi.agents import train
-    from safelsvi.envs import make
 
-    run = RunSpec.from_dict(task["run"])
+    # the validated RunSpec itself (its config and environment are reused, not rebuilt);
+    # a task holding only the run's dict (older callers) is validated here
+    run = task.get("spec")
+    if not isinstance(run, RunSpec):
+        run = RunSpec.from_dict(task["run"])
     root_seed = int(task["root_seed"])
-    env = make(run.env, **_to_python(run.env_kwargs))
+    env = run.environment()
     start = time.perf_counter()
     with warnings.catch_warnings():
         # guarantee warnings are recorded in the config (guarantee_notes)
         warnings.simplefilter("ignore")
         record = train(env, run.algorithm, run.episodes, seed=run.seed_sequence(root_seed),
                        snapshot_episodes=run.snapshot_episodes, callback=callback,
-                       **run.hyperparameters)
+                       config=run.config)
     seconds = time.perf_counter() - start
     run_id = task["run_id"]
     config = {**record.config, "env": run.env, "run_id": run_id, "run_seed": run.seed,
@@ -187,7 +190,8 @@ def make_tasks(spec: ExperimentSpec, runs_dir: str | Path) -> list[dict[str, Any
     swept = spec.swept_hyperparameters
     values = [spec.swept_values(i) for i in range(len(spec.runs))]
     kinds = {name: results.swept_column_types(v[name] for v in values) for name in swept}
-    return [{"run": run.to_dict(), "run_id": run.run_id, "setting": spec.setting(i),
+    return [{"run": run.to_dict(), "spec": run, "run_id": run.run_id,
+             "setting": spec.setting(i),
              "root_seed": spec.root_seed, "runs_dir": str(runs_dir),
              "swept": [[name, kinds[name], values[i][name]] for name in swept],
              "write": True, "return_payload": False}

@@ -272,6 +272,18 @@ def _env_accepts_any(env: str) -> bool:
                for p in inspect.signature(cls.__init__).parameters.values())
 
 
+def _build_config(algorithm: str, hyper: Mapping[str, Any], episodes: int) -> Any:
+    """The algorithm's validated config dataclass, or SpecError naming the problem."""
+    from safelsvi.agents.config import HyperparameterError
+
+    try:
+        return config_class(algorithm).from_overrides(**hyper, episodes=episodes)
+    except HyperparameterError as exc:
+        raise SpecError(f"{algorithm}: {_one_line(exc)}") from None
+    except TypeError as exc:
+        raise SpecError(f"{algorithm}: wrong hyperparameter value: {_one_line(exc)}") from None
+
+
 # ---------------------------------------------------------------------------- RunSpec
 @dataclass(frozen=True)
 class RunSpec:
@@ -280,8 +292,10 @@ class RunSpec:
 
     Normalised on construction: ``env`` becomes the short id (``"Merge-v0"``),
     ``algorithm`` the command-line name, values JSON values, ``snapshot_episodes`` a
-    sorted tuple.  Structural errors raise :class:`SpecError`; the hyperparameter values
-    are checked by :class:`ExperimentSpec`.
+    sorted tuple.  The algorithm's config is built and validated here, once
+    (:attr:`config`, the object the run trains with); the environment is built once, by
+    :class:`ExperimentSpec`'s validation or on the first call of :meth:`environment`, and
+    the run uses that instance.  Errors raise :class:`SpecError`.
     """
 
     env: str
@@ -291,6 +305,8 @@ class RunSpec:
     seed: int
     episodes: int
     snapshot_episodes: tuple[int, ...] = field(default=())
+    #: the validated config dataclass of the algorithm (hyperparameters and episodes)
+    config: Any = field(default=None, init=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         env = _resolve_env(self.env)
@@ -316,10 +332,22 @@ class RunSpec:
         if snaps and snaps[-1] >= episodes:
             raise SpecError(f"snapshot episode {snaps[-1]} is not below episodes={episodes} "
                             f"(0-based)")
+        config = _build_config(algorithm, hyper, episodes)
         for name, value in (("env", env), ("algorithm", algorithm), ("env_kwargs", env_kwargs),
                             ("hyperparameters", hyper), ("seed", seed),
-                            ("episodes", episodes), ("snapshot_episodes", snaps)):
+                            ("episodes", episodes), ("snapshot_episodes", snaps),
+                            ("config", config)):
             object.__setattr__(self, name, value)
+
+    def environment(self) -> Any:
+        """The run's environment, built once (``make(env, **env_kwargs)``) and kept."""
+        env = self.__dict__.get("_env")
+        if env is None:
+            from safelsvi.envs import make
+
+            env = make(self.env, **_to_python(self.env_kwargs))
+            object.__setattr__(self, "_env", env)
+        return env
 
     def to_dict(self) -> dict[str, Any]:
         return {"env": self.env, "env_kwargs": dict(self.env_kwargs),
@@ -448,10 +476,13 @@ class ExperimentSpec:
 
 # ------------------------------------------------------------------------- validation
 def _validate_values(runs: Sequence[RunSpec]) -> None:
-    """Every environment and agent is constructible (config dataclasses validate)."""
+    """Every environment and agent is constructible.
+
+    The configs were validated when each run was built; here each distinct environment is
+    built once and handed to its runs (:meth:`RunSpec.environment`), and each distinct
+    agent is built once from the run's config (no second validation).
+    """
     from safelsvi.agents import make_agent
-    from safelsvi.agents.config import HyperparameterError
-    from safelsvi.envs import make
 
     envs: dict[str, Any] = {}
     agents: set[str] = set()
@@ -468,27 +499,21 @@ def _validate_values(runs: Sequence[RunSpec]) -> None:
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    envs[env_key] = make(run.env, **_to_python(run.env_kwargs))
+                    envs[env_key] = run.environment()
             except Exception as exc:  # any failure to construct is a bad argument
                 raise SpecError(f"{run.env} env_kwargs: {_one_line(exc) or type(exc).__name__}"
                                 ) from None
+        elif "_env" not in run.__dict__:
+            object.__setattr__(run, "_env", envs[env_key])
         agent_key = canonical_json([env_key, run.algorithm, run.hyperparameters,
                                     run.episodes])
         if agent_key in agents:
             continue
-        cls = config_class(run.algorithm)
-        try:
-            cls.from_overrides(**{**run.hyperparameters, "episodes": run.episodes})
-        except HyperparameterError as exc:
-            raise SpecError(f"{run.algorithm}: {_one_line(exc)}") from None
-        except TypeError as exc:
-            raise SpecError(f"{run.algorithm}: wrong hyperparameter value: "
-                            f"{_one_line(exc)}") from None
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                make_agent(envs[env_key], run.algorithm, episodes=run.episodes,
-                           rng=np.random.default_rng(0), **run.hyperparameters)
+                make_agent(envs[env_key], run.algorithm, rng=np.random.default_rng(0),
+                           config=run.config)
         except Exception as exc:  # the agent cannot be built from this configuration
             raise SpecError(f"{run.algorithm} on {run.env}: "
                             f"{_one_line(exc) or type(exc).__name__}") from None
