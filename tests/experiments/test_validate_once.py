@@ -1,0 +1,74 @@
+"""One run validates its config once and builds its environment once (counted)."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from safelsvi.agents import LSVIUCBConfig, NCSLSVIConfig
+from safelsvi.cli import main
+from safelsvi.envs.linear_mdp import LinearMDPEnv
+from safelsvi.experiments import ExperimentSpec, RunSpec, SpecError, run_experiment
+
+
+@pytest.fixture
+def counts(monkeypatch):
+    """Calls of NCSLSVIConfig.validate and LinearMDPEnv.__init__."""
+    seen = {"validate": 0, "env": 0}
+    validate, init = NCSLSVIConfig.validate, LinearMDPEnv.__init__
+
+    def counting_validate(self):
+        seen["validate"] += 1
+        return validate(self)
+
+    def counting_init(self, *args, **kwargs):
+        seen["env"] += 1
+        return init(self, *args, **kwargs)
+
+    monkeypatch.setattr(NCSLSVIConfig, "validate", counting_validate)
+    monkeypatch.setattr(LinearMDPEnv, "__init__", counting_init)
+    return seen
+
+
+def test_one_run_validates_once_and_builds_its_environment_once(counts, tmp_path):
+    run = RunSpec("LinearMDP-v0", {}, "ncs-lsvi", {"k_prime": 2}, 0, 4)
+    assert counts == {"validate": 1, "env": 0}
+    assert isinstance(run.config, NCSLSVIConfig)
+    assert run.config.k_prime == 2 and run.config.episodes == 4
+    spec = ExperimentSpec("once", [run])
+    run_experiment(spec, tmp_path / "out", backend="serial", quiet=True)
+    assert counts == {"validate": 1, "env": 1}
+
+
+def test_the_command_line_validates_once_per_run(counts, tmp_path, capsys):
+    code = main(["run", "LinearMDP-v0", "ncs-lsvi", "--episodes", "4", "--k-prime", "2",
+                 "--seeds", "0-1", "--backend", "serial", "--quiet",
+                 "--out", str(tmp_path / "out")])
+    assert code == 0, capsys.readouterr().err
+    # two runs, one environment configuration: two configs validated, one environment
+    assert counts == {"validate": 2, "env": 1}
+
+
+def test_a_pickled_task_keeps_its_validated_config_and_environment(counts):
+    spec = ExperimentSpec("once", [RunSpec("LinearMDP-v0", {}, "ncs-lsvi", {"k_prime": 2}, 0, 4)])
+    run = pickle.loads(pickle.dumps(spec.runs[0]))  # what a process-pool worker receives
+    assert run.config == spec.runs[0].config
+    assert run.environment() is not None
+    assert counts == {"validate": 1, "env": 1}
+
+
+def test_bad_values_fail_when_the_run_is_built():
+    with pytest.raises(SpecError, match=r"ncs-lsvi: k_prime must be an integer >= 0"):
+        RunSpec("LinearMDP-v0", {}, "ncs-lsvi", {"k_prime": -5}, 0, 4)
+    with pytest.raises(SpecError, match=r"did you mean 'k_prime'"):
+        RunSpec("LinearMDP-v0", {}, "ncs-lsvi", {"kprime": 5}, 0, 4)
+
+
+def test_numpy_values_in_a_run_spec_match_python_values():
+    a = RunSpec("Merge-v0", {}, "lsvi-ucb", {"lam": np.float32(0.5), "refactor_every":
+                                            np.int64(64)}, np.int64(1), np.int32(3))
+    b = RunSpec("Merge-v0", {}, "lsvi-ucb", {"lam": 0.5, "refactor_every": 64}, 1, 3)
+    assert a == b and a.run_id == b.run_id
+    assert a.config == b.config == LSVIUCBConfig(lam=0.5, refactor_every=64, episodes=3)
