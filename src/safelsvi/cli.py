@@ -138,7 +138,25 @@ class _PostProcessError(Exception):
 
 
 def _post_process(out_dir: Any, args: argparse.Namespace) -> None:
-    """Figures then the report, each skipped with a message if its module is absent."""
+    """Figures then the report, each skipped with a message if its module is absent.
+
+    Written under the directory's writer lock (another writer there: exit 2).
+    """
+    from safelsvi.experiments.lock import DirectoryLock, LockHeldError, describe_holder
+
+    lock = DirectoryLock(out_dir)
+    try:
+        lock.acquire()
+    except LockHeldError as exc:
+        raise _UsageError(f"another process is writing {out_dir} "
+                          f"({describe_holder(exc.holder)})") from None
+    try:
+        _write_figures_and_report(out_dir, args)
+    finally:
+        lock.release()
+
+
+def _write_figures_and_report(out_dir: Any, args: argparse.Namespace) -> None:
     for module_name, function in (("safelsvi.experiments.plots", "make_figures"),
                                   ("safelsvi.experiments.report", "write_report")):
         try:

@@ -9,7 +9,10 @@ merges the run tables into ``episodes.parquet`` and writes ``summary.json``
 Resuming: running the same spec into the same directory again skips the runs whose
 parquet is readable (with the right run id, rows and columns) and whose JSON (and
 snapshot file, if requested) is readable; a truncated or corrupt run is deleted and run
-again, with a message.  Every run draws its randomness from
+again, with a message.  One process writes a directory at a time: the writer holds
+``DIR/.safelsvi.lock`` (:mod:`safelsvi.experiments.lock`) and a second one refuses at once
+with "another process is writing DIR" (:class:`ResultsDirBusyError`), touching nothing;
+a lock left by a killed writer is taken over.  Every run draws its randomness from
 ``SeedSequence(root_seed, spawn_key=(seed,))`` only, so the merged table of an
 interrupted and resumed experiment equals that of an uninterrupted one in every column
 but :data:`~safelsvi.experiments.schema.NONDETERMINISTIC_COLUMNS`.
@@ -29,10 +32,18 @@ from typing import Any
 import numpy as np
 
 from safelsvi.experiments import results
+from safelsvi.experiments.lock import (
+    LOCK_FILE,
+    DirectoryLock,
+    LockHeldError,
+    describe_holder,
+    live_holder,
+)
 from safelsvi.experiments.schema import CONFIG_FILE, RUNS_DIR, TABLE_FILE
 from safelsvi.experiments.spec import ExperimentSpec, RunSpec, SpecError
 
 __all__ = [
+    "ResultsDirBusyError",
     "ResultsDirError",
     "RunFailedError",
     "check_out_dir",
@@ -48,6 +59,10 @@ SEEDING = "numpy.random.SeedSequence(root_seed, spawn_key=(seed,))"
 
 class ResultsDirError(ValueError):
     """The output directory cannot take this experiment's results (nothing was written)."""
+
+
+class ResultsDirBusyError(ResultsDirError):
+    """Another process is writing the output directory (none of its files was touched)."""
 
 
 class RunFailedError(RuntimeError):
@@ -156,7 +171,7 @@ def check_out_dir(out_dir: str | Path, spec: ExperimentSpec) -> bool:
                 _probe_writable(runs)
             return True
         try:
-            nonempty = any(out.iterdir())
+            nonempty = any(p.name != LOCK_FILE for p in out.iterdir())
         except OSError as exc:
             raise ResultsDirError(f"cannot read {str(out)!r}: {exc.strerror or exc}") from None
         if nonempty:
@@ -261,11 +276,12 @@ def run_experiment(spec: ExperimentSpec, out_dir: str | Path, backend: str = "lo
 
     Raises:
         SpecError: an invalid spec; ResultsDirError: an unusable directory (both before
-        anything is written); BackendError: an unknown or unavailable backend;
-        RunFailedError: a run raised.
+        anything is written); ResultsDirBusyError (a ResultsDirError): another process is
+        writing ``out_dir`` (it holds the directory's lock, :mod:`safelsvi.experiments.lock`;
+        a lock left by a killed process is taken over); BackendError: an unknown or
+        unavailable backend; RunFailedError: a run raised.
     """
     from safelsvi.experiments import backends
-    from safelsvi.experiments.progress import make_progress
 
     if not isinstance(spec, ExperimentSpec):
         raise SpecError(f"spec must be an ExperimentSpec, got {type(spec).__name__}")
@@ -274,10 +290,51 @@ def run_experiment(spec: ExperimentSpec, out_dir: str | Path, backend: str = "lo
                                 or workers < 1):
         raise backends.BackendError(f"workers must be an integer >= 1, got {workers!r}")
     out = Path(out_dir)
-    resume = check_out_dir(out, spec)
+    holder = live_holder(out) if out.is_dir() else None
+    if holder is not None:  # before anything else reads or probes the directory
+        raise _busy(out, holder)
+    check_out_dir(out, spec)
+    lock, taken_over = _lock(out)
+    try:
+        return _run_locked(spec, out, runner, workers, ray_address, quiet, taken_over)
+    finally:
+        lock.release()
+
+
+def _busy(out: Path, holder: Mapping[str, Any]) -> ResultsDirBusyError:
+    return ResultsDirBusyError(f"another process is writing {out} "
+                               f"({describe_holder(dict(holder))})")
+
+
+def _lock(out: Path) -> tuple[DirectoryLock, dict[str, Any] | None]:
+    """Create ``out`` if needed and take its writer lock; check it again under the lock."""
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    lock = DirectoryLock(out)
+    try:
+        taken_over = lock.acquire()
+    except LockHeldError as exc:
+        if created:
+            _remove_if_empty(out)
+        raise _busy(out, exc.holder) from None
+    return lock, taken_over
+
+
+def _remove_if_empty(directory: Path) -> None:
+    try:
+        directory.rmdir()
+    except OSError:
+        pass
+
+
+def _run_locked(spec: ExperimentSpec, out: Path, runner: Any, workers: int | None,
+                ray_address: str | None, quiet: bool, taken_over: dict[str, Any] | None
+                ) -> Path:
+    from safelsvi.experiments.progress import make_progress
+
+    resume = check_out_dir(out, spec)  # again: another writer may have finished meanwhile
     runs_dir = out / RUNS_DIR
     if not resume:  # config.json first: a directory killed after this point is resumable
-        out.mkdir(parents=True, exist_ok=True)
         results.atomic_write_bytes(out / CONFIG_FILE, results.json_bytes(config_document(spec)))
     runs_dir.mkdir(exist_ok=True)
     for stale in runs_dir.glob(".*.tmp"):  # leftovers of killed writers
@@ -292,6 +349,9 @@ def run_experiment(spec: ExperimentSpec, out_dir: str | Path, backend: str = "lo
             messages.append(f"run {task['run_id']}: {status}; deleted, running it again")
             _remove_run(runs_dir, task["run_id"])
         pending.append(task)
+    if taken_over is not None:
+        messages.insert(0, f"{out}: took over the lock of {describe_holder(taken_over)}, "
+                           f"which no longer runs")
     with make_progress(len(tasks), len(tasks) - len(pending), quiet) as progress:
         for text in messages:
             progress.message(text)
