@@ -10,6 +10,7 @@ import numpy as np
 
 from safelsvi.agents.config import SafeBaselineConfig
 from safelsvi.agents.ncs_lsvi import (
+    RadiusShrinks,
     _as_problem,
     _episode_row,
     configure,
@@ -65,13 +66,22 @@ class SafeBaseline:
             return p.safe_action(state, h)
         _, upper, lower = translated_thresholds(p, state, h)
         return explore_action(p, state, h, self.epsilon, self.S, upper, lower,
-                              p.safe_action(state, h), self.rng)
+                              p.safe_action(state, h), self.rng, self._shrinks())
+
+    def _shrinks(self) -> RadiusShrinks:
+        if not hasattr(self, "_radius_shrinks"):
+            self._radius_shrinks = RadiusShrinks()
+        return self._radius_shrinks
 
     def resolved_config(self) -> dict[str, Any]:
-        return {"algorithm": self.name, **self.config.to_dict(), "epsilon": self.epsilon,
-                "gamma_norm_bound": self.S, "guarantee_void": False, "guarantee_notes": []}
+        out = {"algorithm": self.name, **self.config.to_dict(), "epsilon": self.epsilon,
+               "gamma_norm_bound": self.S, "guarantee_void": False, "guarantee_notes": []}
+        if self.config.policy == "exploration":
+            out.update(self._shrinks().summary(self.epsilon))
+        return out
 
     def run_episode(self, env: Any) -> dict[str, Any]:
+        self._shrinks().new_episode()
         start = time.perf_counter()
         obs, _ = env.reset()
         values, rewards, obs_return = [], [], 0.0

@@ -41,7 +41,7 @@ from safelsvi.agents.config import NCSLSVIConfig, SLUCBQVIConfig
 from safelsvi.estimators import RidgeRegression
 from safelsvi.problem import ProblemError, SafeLinearMDP, constraint_margins, is_exact
 
-__all__ = ["NCSLSVI", "SLUCBQVI", "GuaranteeWarning", "SafetyInvariantError"]
+__all__ = ["NCSLSVI", "SLUCBQVI", "GuaranteeWarning", "RadiusShrinks", "SafetyInvariantError"]
 
 #: Environment variable that turns on the debug assertion of the safety event at every step.
 DEBUG_ENV_VAR = "SAFELSVI_DEBUG_SAFETY"
@@ -248,17 +248,64 @@ def translated_thresholds(problem: Any, state: Any, h: int
     return tau0, upper, lower
 
 
+class RadiusShrinks:
+    """How often the per-state shrink min(eps, threshold(s)/S) of the phase-1 radius binds.
+
+    Counted per episode (the record's columns) and over the agent's life (its config).
+    """
+
+    def __init__(self) -> None:
+        self.steps = self.shrunk = 0  # this episode: exploration draws, shrunk radii
+        self.smallest = math.inf  # this episode's smallest radius
+        self.total_steps = self.total_shrunk = 0
+        self.total_smallest = math.inf
+
+    def new_episode(self) -> None:
+        self.steps = self.shrunk = 0
+        self.smallest = math.inf
+
+    def add(self, radius: float, eps: float) -> None:
+        radius = max(radius, 0.0)  # no slack at all: radius 0, a0 is played
+        shrunk = int(radius < eps)
+        self.steps, self.shrunk = self.steps + 1, self.shrunk + shrunk
+        self.total_steps, self.total_shrunk = self.total_steps + 1, self.total_shrunk + shrunk
+        self.smallest = min(self.smallest, radius)
+        self.total_smallest = min(self.total_smallest, radius)
+
+    def row(self) -> dict[str, Any]:
+        return {"exploration_steps": self.steps, "exploration_radius_shrunk": self.shrunk,
+                "min_exploration_radius": self.smallest}  # inf: no draw (min over none)
+
+    def summary(self, eps: float) -> dict[str, Any]:
+        """The run config's entries: totals and a one-line note."""
+        smallest = self.total_smallest if self.total_steps else None
+        if not self.total_steps:
+            note = "no phase-1 exploration step"
+        elif not self.total_shrunk:
+            note = f"the phase-1 radius was eps = {eps:.4g} at all {self.total_steps} steps"
+        else:
+            note = (f"the per-state shrink min(eps, threshold(s)/S) bound the phase-1 radius "
+                    f"at {self.total_shrunk} of {self.total_steps} steps (eps = {eps:.4g}, "
+                    f"smallest radius {smallest:.4g})")
+        return {"exploration_steps": self.total_steps,
+                "exploration_radius_shrunk": self.total_shrunk,
+                "min_exploration_radius": smallest, "exploration_radius_note": note}
+
+
 def explore_action(problem: Any, state: Any, h: int, eps: float, norm_bound: float,
                    upper: np.ndarray, lower: np.ndarray, a0: Any,
-                   rng: np.random.Generator) -> Any:
+                   rng: np.random.Generator, shrinks: RadiusShrinks | None = None) -> Any:
     """Lines 3-5 of Algorithm 1: an action drawn uniformly from D^eps(s), else a0.
 
     The radius is min(eps, threshold(s) / S): by Cauchy-Schwarz |<x, gamma*>| <= eps S,
     so D^eps(s) is safe when eps S <= tau - tau0(s) (Section 4, below Eq. D^eps; the
-    paper's eps < tau / sqrt(d) with a state-dependent threshold).
+    paper's eps < tau / sqrt(d) with a state-dependent threshold).  ``shrinks`` counts
+    how often the second term binds.
     """
     slack = float(np.min(np.minimum(upper, -lower)))
     radius = min(eps, slack / norm_bound) if norm_bound > 0 else eps
+    if shrinks is not None:
+        shrinks.add(radius, eps)
     if not radius > 0:
         return a0
     action = problem.sample_exploration_action(state, h, radius, rng)
@@ -411,6 +458,8 @@ class NCSLSVI:
                    feature_bound=float(self.problem.feature_bound))
         out["guarantee_void"] = self.guarantee_void
         out["guarantee_notes"] = list(self.guarantee_notes)
+        if self._needs_exploration:  # the per-state shrink of the phase-1 radius (Section 4)
+            out.update(self._shrinks().summary(getattr(self, "epsilon", math.nan)))
         return out
 
     # ---------------------------------------------------------------- problem access
@@ -514,7 +563,12 @@ class NCSLSVI:
     def _explore(self, state: Any, cands: _Candidates, h: int) -> Any:
         """Lines 3-5: an action drawn uniformly from D^eps(s) (see :func:`explore_action`)."""
         return explore_action(self.problem, state, h, self.epsilon, self.S, cands.upper,
-                              cands.lower, cands.actions[0], self.rng)
+                              cands.lower, cands.actions[0], self.rng, self._shrinks())
+
+    def _shrinks(self) -> RadiusShrinks:
+        if not hasattr(self, "_radius_shrinks"):
+            self._radius_shrinks = RadiusShrinks()
+        return self._radius_shrinks
 
     def act(self, state: Any, h: int) -> Any:
         """The current greedy action at (s, h) (phase-2 policy), without learning."""
@@ -546,6 +600,7 @@ class NCSLSVI:
 
     def run_episode(self, env: Any) -> dict[str, Any]:
         """Play one episode (Algorithm 1, lines 2-6 or 8-17), learn from it, and record it."""
+        self._shrinks().new_episode()
         start = time.perf_counter()
         obs, _ = env.reset()
         if not self._resolved:
@@ -579,6 +634,8 @@ class NCSLSVI:
             else:
                 sizes.append(0)
             next_obs, reward, _, _, info = env.step(action)
+            # phi and x of the action applied, which the reward and cost observed belong to
+            action = info.get("applied_action", action)
             if debug and phase == 1 and info["violation"]:
                 raise SafetyInvariantError(
                     f"{self.name}: episode {self.k}, step {h}: exploration action violated")
@@ -647,6 +704,8 @@ def _episode_row(agent: Any, phase: int, obs_return: float, step_rewards: list[f
         "step_margins": margins,
         "safe_set_size": np.array(sizes),
         "step_rewards": np.array(step_rewards),
+        # phase-1 draws of this episode and how often threshold(s)/S shrank their radius
+        **(agent._shrinks().row() if hasattr(agent, "_shrinks") else {}),
     }
 
 

@@ -25,6 +25,11 @@ EPISODE_COLUMNS = {
     "unsafe_in_safe_set": "candidate actions in the estimated safe set A^k_h(s) that are truly "
                           "unsafe, summed over the visited states (the safety event says 0)",
     "wall_time_s": "wall-clock seconds of the episode, planning included",
+    "exploration_steps": "steps of the episode whose action was drawn from D^eps(s) (phase 1)",
+    "exploration_radius_shrunk": "of those, the steps where the per-state shrink "
+                                 "min(eps, threshold(s)/S) bound the radius below eps "
+                                 "(Section 4; a radius of 0 plays a0)",
+    "min_exploration_radius": "the smallest radius of the episode's draws (inf: no draw)",
 }
 
 #: Per-step columns: arrays of shape (episodes, H) or (episodes, H, m).

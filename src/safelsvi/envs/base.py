@@ -101,7 +101,12 @@ class SafeLinearEnv(gym.Env):
         """Return the action as the environment stores it, or raise ValueError."""
 
     def _applied_action(self, state: Any, action: Any, h: int) -> tuple[Any, dict[str, Any]]:
-        """The action the system actually applies (a hook for supervisory masks)."""
+        """The action the system actually applies (a hook for supervisory masks).
+
+        ``step`` reports it in ``info["applied_action"]``: a learner takes phi(s, a) and
+        x = phi(s, a) - phi(s, a0) from the action that produced the observed reward and
+        constraint value, not from the one it requested (a Collav override, say).
+        """
         return action, {}
 
     # ------------------------------------------------------------------ protocol
@@ -170,6 +175,7 @@ class SafeLinearEnv(gym.Env):
         h, state = self._h, self._state
         action = self._validate_action(state, action, h)
         applied, extra = self._applied_action(state, action, h)
+        extra = {"applied_action": self._copy_state(np.asarray(applied)), **extra}
         batch = self._as_batch(applied)
         true_reward = float(self._mean_reward(state, applied, h))
         true_costs = np.asarray(self.true_constraint_values(state, batch, h), dtype=float)[0]
