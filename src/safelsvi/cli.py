@@ -91,6 +91,14 @@ def _algos(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------------ experiments
+def _value(text: str) -> Any:
+    """A command-line value: JSON if it parses (3, 0.5, null, true), else the string."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
 def _parse_assignments(items: Sequence[str] | None, flag: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in items or ():
@@ -98,22 +106,79 @@ def _parse_assignments(items: Sequence[str] | None, flag: str) -> dict[str, Any]
         name = name.strip()
         if not sep or not name:
             raise _UsageError(f"{flag} expects name=value, got {item!r}")
-        try:
-            value = json.loads(text)
-        except ValueError:
-            value = text
-        out[name] = value
+        out[name] = _value(text)
     return out
+
+
+# ------------------------------------------------------- flags from the config dataclasses
+_FLAG_PREFIX = "hp_"  # argparse dest of a generated hyperparameter flag
+
+
+def hyperparameter_fields() -> dict[str, tuple[Any, dict[str, Any]]]:
+    """Every hyperparameter of the algorithms' config dataclasses (``episodes`` aside).
+
+    name -> (the dataclass field of the first algorithm that has it, {algorithm: default}).
+    """
+    import dataclasses
+
+    from safelsvi.agents import ALGORITHMS
+
+    out: dict[str, tuple[Any, dict[str, Any]]] = {}
+    for algorithm, cls in ALGORITHMS.items():
+        for f in dataclasses.fields(cls.Config):
+            if f.name == "episodes":
+                continue
+            default = None if f.default is dataclasses.MISSING else f.default
+            out.setdefault(f.name, (f, {}))[1][algorithm] = default
+    return out
+
+
+def add_hyperparameter_flags(parser: argparse.ArgumentParser) -> None:
+    """One ``--name`` flag per hyperparameter, its help and defaults from the dataclasses.
+
+    The value is read as ``--set`` reads it (JSON, else a string) and checked by the
+    algorithm's config, so a flag accepts exactly what the config accepts.  A flag that
+    the parser already has is left to it.
+    """
+    from safelsvi.agents import ALGORITHMS
+
+    group = parser.add_argument_group(
+        "hyperparameters", "fields of the algorithm's config dataclass (see 'safelsvi algos "
+        "-v'); the same as --set NAME=VALUE")
+    for name, (f, defaults) in hyperparameter_fields().items():
+        flag = "--" + name.replace("_", "-")
+        if flag in parser._option_string_actions:
+            continue
+        by_value: dict[str, list[str]] = {}
+        for algorithm, default in defaults.items():
+            by_value.setdefault(json.dumps(default), []).append(algorithm)
+        if len(by_value) == 1 and len(defaults) == len(ALGORITHMS):
+            shown = f"default {next(iter(by_value))}"
+        else:
+            shown = "default " + ", ".join(f"{v} ({', '.join(a)})" for v, a in by_value.items())
+        text = f"{f.metadata.get('help', '')} [{shown}]".replace("%", "%%")
+        group.add_argument(flag, dest=_FLAG_PREFIX + name, type=_value,
+                           default=argparse.SUPPRESS,  # absent unless given ("null" is None)
+                           metavar=str(f.type).split("|")[0].strip().upper(), help=text)
+
+
+def hyperparameter_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The hyperparameters given on the command line: ``--set`` and the generated flags."""
+    hyper = _parse_assignments(getattr(args, "set", None), "--set")
+    for dest, value in sorted(vars(args).items()):
+        if not dest.startswith(_FLAG_PREFIX):
+            continue
+        name = dest[len(_FLAG_PREFIX):]
+        if name in hyper and hyper[name] != value:
+            raise _UsageError(f"--{name.replace('_', '-')} and --set {name}= disagree")
+        hyper[name] = value
+    return hyper
 
 
 def _run_spec(args: argparse.Namespace) -> Any:
     from safelsvi.experiments.spec import ExperimentSpec, RunSpec, parse_seeds
 
-    hyper = _parse_assignments(args.set, "--set")
-    if args.k_prime is not None:
-        if "k_prime" in hyper and hyper["k_prime"] != args.k_prime:
-            raise _UsageError("--k-prime and --set k_prime= disagree")
-        hyper["k_prime"] = args.k_prime
+    hyper = hyperparameter_overrides(args)
     env_kwargs = _parse_assignments(args.env_set, "--env-set")
     seeds = parse_seeds(args.seeds, "--seeds")
     runs = [RunSpec(args.env, env_kwargs, args.algorithm, hyper, seed, args.episodes)
@@ -240,8 +305,6 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("algorithm", help="ncs-lsvi, slucb-qvi, lsvi-ucb or safe-baseline")
     run.add_argument("--episodes", type=int, required=True, metavar="N",
                      help="K, episodes per run (both phases)")
-    run.add_argument("--k-prime", type=int, default=None, metavar="K",
-                     help="K' (same as --set k_prime=K)")
     run.add_argument("--seeds", default="0", help="seed indices: 0-9 or 0,3,5 (default 0)")
     run.add_argument("--root-seed", type=int, default=0, metavar="S",
                      help="root of the SeedSequences (default 0)")
@@ -250,6 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--env-set", action="append", metavar="NAME=VALUE",
                      help="an environment constructor argument; repeatable")
     _add_common(run)
+    add_hyperparameter_flags(run)  # --k-prime, --lam, --beta-2-form, ...
     run.set_defaults(func=_run)
 
     sweep = sub.add_parser("sweep", help="run a sweep file (TOML)")
