@@ -72,3 +72,11 @@ def test_numpy_values_in_a_run_spec_match_python_values():
     b = RunSpec("Merge-v0", {}, "lsvi-ucb", {"lam": 0.5, "refactor_every": 64}, 1, 3)
     assert a == b and a.run_id == b.run_id
     assert a.config == b.config == LSVIUCBConfig(lam=0.5, refactor_every=64, episodes=3)
+
+
+def test_numpy_counts_are_accepted_by_the_runner(tmp_path):
+    spec = ExperimentSpec("np", [RunSpec("LinearMDP-v0", {}, "lsvi-ucb", {}, np.int64(0), 3)],
+                          root_seed=np.int64(4))
+    out = run_experiment(spec, tmp_path / "out", backend="serial", workers=np.int64(1),
+                         quiet=True)
+    assert (out / "episodes.parquet").is_file() and spec.root_seed == 4

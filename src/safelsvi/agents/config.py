@@ -120,7 +120,7 @@ class Hyperparameters:
         return type(self).from_overrides(**merged)
 
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return dataclasses.asdict(self)
 
     @classmethod
     def describe(cls) -> str:

@@ -286,9 +286,10 @@ def run_experiment(spec: ExperimentSpec, out_dir: str | Path, backend: str = "lo
     if not isinstance(spec, ExperimentSpec):
         raise SpecError(f"spec must be an ExperimentSpec, got {type(spec).__name__}")
     runner = backends.get_backend(backend)
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
-                                or workers < 1):
+    if workers is not None and (isinstance(workers, bool) or not isinstance(
+            workers, (int, np.integer)) or workers < 1):
         raise backends.BackendError(f"workers must be an integer >= 1, got {workers!r}")
+    workers = None if workers is None else int(workers)
     out = Path(out_dir)
     holder = live_holder(out) if out.is_dir() else None
     if holder is not None:  # before anything else reads or probes the directory
