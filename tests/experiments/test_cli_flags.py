@@ -31,6 +31,8 @@ def test_every_hyperparameter_has_a_flag_with_the_dataclass_help_and_default():
             if f.name == "episodes":  # --episodes is the run's K
                 continue
             action = actions[f"--{f.name.replace('_', '-')}"]
+            if not action.dest.startswith("hp_"):  # a hand-written flag (--preset)
+                continue
             assert action.default is argparse.SUPPRESS  # not given: the dataclass default
             text = " ".join(action.help.split())
             help_text = first_help.setdefault(f.name, " ".join(f.metadata["help"].split()))
