@@ -7,6 +7,7 @@
 * :mod:`~safelsvi.experiments.spec`: :class:`RunSpec`, :class:`ExperimentSpec`, the sweep
   TOML format, settings, fingerprints;
 * :mod:`~safelsvi.experiments.runner`: :func:`run_experiment` (resume, atomic files);
+* :mod:`~safelsvi.experiments.lock`: one writer per results directory;
 * :mod:`~safelsvi.experiments.backends`: ``serial``, ``local``, ``ray``;
 * :mod:`~safelsvi.experiments.results`: tables, merging, summary.json;
 * :mod:`~safelsvi.experiments.progress`: progress output;
@@ -15,6 +16,7 @@
 
 from safelsvi.experiments.backends import BACKENDS, BackendError
 from safelsvi.experiments.runner import (
+    ResultsDirBusyError,
     ResultsDirError,
     RunFailedError,
     execute_run,
@@ -33,6 +35,7 @@ __all__ = [
     "BACKENDS",
     "BackendError",
     "ExperimentSpec",
+    "ResultsDirBusyError",
     "ResultsDirError",
     "RunFailedError",
     "RunSpec",

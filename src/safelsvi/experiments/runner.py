@@ -144,7 +144,8 @@ def check_out_dir(out_dir: str | Path, spec: ExperimentSpec) -> bool:
 
     Returns True if the directory already holds this experiment (a resume).  Raises
     :class:`ResultsDirError` if it holds another experiment (another fingerprint), is
-    not empty without a config.json, is not a directory, or is not writable.
+    not empty without a config.json, is not a directory, or is not writable.  The writer
+    lock's file (:data:`~safelsvi.experiments.lock.LOCK_FILE`) does not count as content.
     """
     out = Path(out_dir)
     if out.exists() or out.is_symlink():
