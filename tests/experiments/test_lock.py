@@ -155,3 +155,21 @@ def test_liveness_of_a_recorded_holder(tmp_path):
     assert live_holder(tmp_path) is None  # cannot be judged from here: the flock decides
     lock_file.write_text("not json")
     assert live_holder(tmp_path) is None
+
+
+def test_the_api_raises_a_typed_error_and_writes_nothing(tmp_path):
+    from safelsvi.experiments import ResultsDirBusyError, RunSpec, run_experiment
+    from safelsvi.experiments.spec import ExperimentSpec
+
+    out = tmp_path / "held"
+    out.mkdir()
+    holder = _holder(out)
+    try:
+        before = _tree(out)
+        spec = ExperimentSpec("x", [RunSpec("LinearMDP-v0", {}, "lsvi-ucb", {}, 0, 2)])
+        with pytest.raises(ResultsDirBusyError, match=f"another process is writing {out} "):
+            run_experiment(spec, out, backend="serial", quiet=True)
+        assert _tree(out) == before
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
