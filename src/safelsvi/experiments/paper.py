@@ -76,6 +76,9 @@ HEADLINE = "practical"
 TUNE_DIR = "tune"
 #: Evaluation seeds: 0..n-1, disjoint from the tuning seeds.
 FULL_SEEDS, QUICK_SEEDS = 20, 3
+#: Seeds of the every-episode family (Algorithm 1 exactly; about 5x the cost of a 2^k run):
+#: the first 10 evaluation seeds, so that the full pipeline fits 30 minutes on 2 cores.
+EVERY_EPISODE_SEEDS = 10
 #: The grid of the tuning study behind the ``practical`` preset: log grids of the two
 #: optimism multipliers, both including the theory's value 1.
 TUNING_GRID = {"beta_1_scale": [1e-4, 1e-3, 1e-2, 1e-1, 1.0],
@@ -139,15 +142,15 @@ def reproduce_spec(quick: bool = False) -> ExperimentSpec:
     Quick: 3 evaluation seeds, K' in {1, 300, 2000} followed by 1000 episodes, the
     ``practical``, ``guaranteed`` and ``theory`` families (no ``scaled`` runs, no
     every-episode runs).  Full: 20 evaluation seeds, every family, plus the ``guaranteed``
-    family with every-episode updates.
+    family with every-episode updates on the first 10 of them.
     """
-    seeds = range(QUICK_SEEDS) if quick else range(FULL_SEEDS)
+    seeds = list(range(QUICK_SEEDS if quick else FULL_SEEDS))
     configs = ["practical", "guaranteed", "theory"] + ([] if quick else ["scaled"])
     runs: list[RunSpec] = []
 
     def add(env: str, algorithm: str, hyper: dict[str, Any], episodes: int,
-            snapshots: tuple[int, ...] = ()) -> None:
-        for seed in seeds:
+            snapshots: tuple[int, ...] = (), n_seeds: int | None = None) -> None:
+        for seed in seeds[:n_seeds]:
             runs.append(RunSpec(env=env, env_kwargs={}, algorithm=algorithm,
                                 hyperparameters=dict(hyper), seed=seed, episodes=episodes,
                                 snapshot_episodes=snapshots))
@@ -167,7 +170,7 @@ def reproduce_spec(quick: bool = False) -> ExperimentSpec:
             episodes = k_prime + PHASE2_EPISODES
             add("Merge-v0", "ncs-lsvi",
                 {**CONFIGURATIONS["guaranteed"], "k_prime": k_prime, "update_schedule": "every"},
-                episodes, _snapshots(k_prime, episodes))
+                episodes, _snapshots(k_prime, episodes), n_seeds=EVERY_EPISODE_SEEDS)
     add("Merge-v0", "lsvi-ucb", {**LSVI_UCB, "update_schedule": PAPER_SCHEDULE},
         PHASE2_EPISODES)
     add("Merge-v0", "safe-baseline", {}, PHASE2_EPISODES)

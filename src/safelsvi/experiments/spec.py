@@ -238,19 +238,6 @@ def _hyperparameter_defaults(algorithm: str) -> dict[str, Any]:
     return out
 
 
-@functools.lru_cache(maxsize=4096)
-def _effective(algorithm: str, hyper_json: str) -> dict[str, Any]:
-    hyper = json.loads(hyper_json)
-    out = {**_hyperparameter_defaults(algorithm), **hyper}
-    try:  # the config fills what its preset governs; an invalid run is refused elsewhere
-        config = config_class(algorithm).from_overrides(**_to_python(hyper))
-    except Exception:
-        return out
-    for name in getattr(config, "_from_preset", ()):
-        out[name] = _jsonable(getattr(config, name), name)
-    return out
-
-
 def env_defaults(env: str) -> dict[str, Any]:
     """Constructor defaults of an environment, with its registration's kwargs applied."""
     return dict(_env_defaults(env))
@@ -410,7 +397,10 @@ class RunSpec:
     def effective_hyperparameters(self) -> dict[str, Any]:
         """Every hyperparameter's value for this run: the given ones, the preset's for the
         fields a preset fills (the run's own preset, or the default one), else the default."""
-        return dict(_effective(self.algorithm, canonical_json(self.hyperparameters)))
+        out = {**hyperparameter_defaults(self.algorithm), **self.hyperparameters}
+        for name in getattr(self.config, "_from_preset", ()):  # the validated config's
+            out[name] = _jsonable(getattr(self.config, name), name)
+        return out
 
     def effective_env_kwargs(self) -> dict[str, Any]:
         return {**env_defaults(self.env), **self.env_kwargs}
