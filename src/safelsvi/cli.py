@@ -207,6 +207,17 @@ def _add_common(p: argparse.ArgumentParser, out: bool = True) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
+def _k_prime_arg(text: str) -> int | str:
+    """--k-prime: an integer or 'auto' (range checks are the config's)."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expects an integer >= 0 or 'auto', got {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="safelsvi", description=__doc__.splitlines()[0],
                      formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -222,8 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("algorithm", help="ncs-lsvi, slucb-qvi, lsvi-ucb or safe-baseline")
     run.add_argument("--episodes", type=int, required=True, metavar="N",
                      help="K, episodes per run (both phases)")
-    run.add_argument("--k-prime", type=int, default=None, metavar="K",
-                     help="K' (same as --set k_prime=K)")
+    run.add_argument("--k-prime", type=_k_prime_arg, default=None, metavar="K",
+                     help="K', an integer or 'auto' (same as --set k_prime=K; with auto, "
+                          "--set iota=... and --set k_prime_cap=...)")
     run.add_argument("--seeds", default="0", help="seed indices: 0-9 or 0,3,5 (default 0)")
     run.add_argument("--root-seed", type=int, default=0, metavar="S",
                      help="root of the SeedSequences (default 0)")

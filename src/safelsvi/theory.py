@@ -8,6 +8,8 @@
 * :func:`beta_lsvi_ucb`  LSVI-UCB's radius (Jin et al. 2020, Theorem 3.1)
 * :func:`nu_paper`       nu = 2 / tau (Theorems 5.1 and 5.4)
 * :func:`k_prime_lower_bound`        the K' condition of Theorem 5.4
+* :func:`iota_default`               the iota of the safe-set lemma when none is given
+* :func:`safe_set_certificate`       the data's own check of that lemma's hypothesis
 * :func:`regret_bound_local_point`   Theorem 5.4's regret bound
 * :func:`regret_bound_star_convex`   Theorem 5.1's regret bound
 """
@@ -16,16 +18,21 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 __all__ = [
     "C_BETA_DEFAULT",
+    "IOTA_FRACTION",
     "beta_1_paper",
     "beta_2_logdet",
     "beta_2_paper",
     "beta_lsvi_ucb",
+    "iota_default",
     "k_prime_lower_bound",
     "nu_paper",
     "regret_bound_local_point",
     "regret_bound_star_convex",
+    "safe_set_certificate",
 ]
 
 #: c_beta of Theorems 5.1 and 5.4.  The paper proves "there exists a constant c_beta > 0"
@@ -102,6 +109,77 @@ def k_prime_lower_bound(d: int, horizon: int, epsilon: float, iota: float, beta_
     first = 8.0 * d / epsilon**2 * math.log(d * horizon / delta)
     second = 2.0 * d / epsilon**2 * (16.0 * beta_2**2 / iota**2 - lam)
     return math.ceil(max(first, second, 0.0))
+
+
+#: iota of the safe-set lemma when none is given, as a fraction of tau: iota = tau / 10,
+#: the same default as ``LinearMDPEnv`` uses for the iota of Assumption 3.2.  iota < tau is
+#: the assumption's own range; a larger iota certifies sooner but only promises the
+#: actions whose margin is at least iota / 2.
+IOTA_FRACTION = 0.1
+
+
+def iota_default(tau: float) -> float:
+    """iota = IOTA_FRACTION * tau (the safe-set lemma needs 0 < iota < tau)."""
+    if not tau > 0:
+        raise ValueError(f"tau must be > 0, got {tau}")
+    return IOTA_FRACTION * tau
+
+
+def safe_set_certificate(beta_2: float, gram_inverse: np.ndarray, moment: np.ndarray,
+                         radius: float, lam: float, rtol: float = 1e-9) -> float:
+    """A certified upper bound on beta_2 max_x ||x||_{(Lambda^gamma_h)^-1} over a set X.
+
+    The hypothesis of the lemma "safe set after pure exploration" (stated in Appendix C,
+    proved in Appendix D; the lemma behind Theorem 5.4's K') is
+    ``beta_2 ||x||_{(Lambda^{k,gamma}_h)^-1} <= iota / 4`` for the differences
+    x = phi(s,a) - phi(s,a0_s) that matter.  Its proof then runs, on the
+    event E that every gamma^k_h lies in its beta_2 ellipsoid,
+    ``<x, gamma^k_h> + beta_2 ||x|| <= <x, gamma*_h> + 2 beta_2 ||x|| <= <x, gamma*_h> + iota/2``,
+    so every action whose true margin is at least iota / 2 passes the test of A^k_h(s):
+    A^{iota/2}_h(s) ⊂ A^k_h(s) (the lower side of a two-sided constraint is symmetric).
+    Theorem 5.4 reaches the hypothesis through lambda_min of the exploration covariance,
+    which needs K' of order d beta_2^2 / (eps^2 iota^2); this function checks it on the
+    data instead.
+
+    X is given by its second moment ``moment`` M = sum_{x in X} x x^T and its largest norm
+    ``radius`` r = max_{x in X} ||x||.  With U the eigenvectors of M whose eigenvalues
+    exceed ``rtol`` times the largest (the subspace the differences span; on Merge-v0 only
+    the action part of phi moves, so it is 2 of the 6 dimensions), P = U U^T and
+    rho^2 = tr((I - P) M), every x in X has x x^T <= M, so ||(I - P) x||^2 <= rho^2 and
+    ||P x|| <= r; with Lambda >= lam I and the triangle inequality,
+
+        ||x||_{Lambda^-1} <= r sqrt(lambda_max(U^T Lambda^-1 U)) + rho / sqrt(lam).
+
+    The value returned is beta_2 times the right-hand side: an eigenvalue bound on the
+    subspace, never below the exact maximum over X (up to floating-point rounding), and
+    valid as well for every x of that subspace with ||x|| <= r, at states not in X.  On the
+    full space lambda_min(Lambda) stays lam in the directions no difference moves, so the
+    full-space bound r / sqrt(lambda_min) would never certify.
+
+    Probability: the value is a deterministic function of the data; the lemma's conclusion
+    needs only the event E of beta_2, the very event of the safety guarantee (probability
+    >= 1 - H m delta by the union bound of Appendix D).  The log-determinant and the
+    paper's beta_2 hold for every k simultaneously, so stopping phase 1 at a data-dependent
+    episode leaves the guarantee untouched.
+
+    Args:
+        beta_2: the safety radius at step h (as the estimated safe set uses it).
+        gram_inverse: (Lambda^{k,gamma}_h)^-1, shape (d, d).
+        moment: M, shape (d, d), symmetric positive semi-definite.
+        radius: r >= 0.
+        lam: the ridge regulariser lambda (Lambda >= lambda I).
+        rtol: relative eigenvalue threshold of the subspace.
+    """
+    moment = np.asarray(moment, dtype=float)
+    if radius <= 0 or not np.any(moment):
+        return 0.0
+    mu, vecs = np.linalg.eigh(0.5 * (moment + moment.T))
+    keep = mu > rtol * mu[-1]
+    u = vecs[:, keep]
+    rho_sq = max(0.0, float(np.trace(moment)) - float(np.sum(mu[keep])))
+    compressed = u.T @ np.asarray(gram_inverse, dtype=float) @ u
+    top = float(np.linalg.eigvalsh(0.5 * (compressed + compressed.T))[-1])
+    return float(beta_2 * (radius * math.sqrt(max(top, 0.0)) + math.sqrt(rho_sq / lam)))
 
 
 def regret_bound_local_point(episodes: int, k_prime: int, horizon: int, d: int, delta: float,

@@ -126,11 +126,25 @@ def _common(cfg: Any) -> None:
 class NCSLSVIConfig(Hyperparameters):
     """NCS-LSVI (Algorithm 1).  Defaults follow Theorem 5.4 unless stated."""
 
-    k_prime: int = _help(
+    k_prime: int | str = _help(
         "K', episodes of pure safe exploration before phase 2 (Algorithm 1, lines 1-6); the "
         "paper's experiment uses 1, 300 and 2000; theory.k_prime_lower_bound gives Theorem "
-        "5.4's condition",
+        "5.4's condition.  'auto': phase 1 ends after the first episode at which the data "
+        "certify the hypothesis of the safe-set lemma at every step, beta_2 max_x "
+        "||x||_{(Lambda^gamma_h)^-1} <= iota/4 (theory.safe_set_certificate), or at "
+        "k_prime_cap",
         default=300,
+    )
+    iota: float | None = _help(
+        "iota of the safe-set lemma (Appendix C) used by k_prime='auto': once certified, "
+        "every action with true margin >= iota/2 is in the estimated safe set; in (0, tau); "
+        "None: tau / 10 (theory.IOTA_FRACTION)",
+        default=None,
+    )
+    k_prime_cap: int = _help(
+        "largest K' of k_prime='auto' (>= 1): phase 1 ends there if the certificate has not "
+        "held before (recorded as phase1_end_reason='cap')",
+        default=2000,
     )
     episodes: int | None = _help(
         "K, the planned total number of episodes (both phases) used in beta_1 and the "
@@ -188,7 +202,13 @@ class NCSLSVIConfig(Hyperparameters):
         "exact refactorisation period of the incremental inverses", default=256)
 
     def validate(self) -> None:
-        _integer("k_prime", self.k_prime, 0)
+        if self.k_prime != "auto":
+            try:
+                _integer("k_prime", self.k_prime, 0)
+            except HyperparameterError:
+                raise HyperparameterError(f"k_prime must be an integer >= 0 or 'auto', got "
+                                          f"{self.k_prime!r}") from None
+        _integer("k_prime_cap", self.k_prime_cap, 1)
         _common(self)
         _positive("epsilon", self.epsilon, allow_none=True)
         _positive("sigma", self.sigma, allow_none=True, allow_zero=True)
@@ -198,6 +218,17 @@ class NCSLSVIConfig(Hyperparameters):
         _positive("nu", self.nu, allow_none=True, allow_zero=True)
         _positive("tau", self.tau, allow_none=True)
         _choice("beta_2_form", self.beta_2_form, BETA_2_FORMS)
+        _iota(self.iota, self.tau)
+
+
+def _iota(iota: Any, tau: Any) -> None:
+    """0 < iota < tau (Assumption 3.2); with tau=None the upper side is checked at s1."""
+    if iota is None:
+        return
+    top = "tau" if tau is None else f"tau = {tau!r}"
+    ok = isinstance(iota, (int, float)) and not isinstance(iota, bool) and math.isfinite(iota)
+    if not (ok and iota > 0 and (tau is None or iota < tau)):
+        raise HyperparameterError(f"iota must be a number in (0, {top}), got {iota!r}")
 
 
 @dataclass

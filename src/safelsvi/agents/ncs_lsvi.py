@@ -36,7 +36,8 @@ from typing import Any
 import numpy as np
 
 from safelsvi import kernels, theory
-from safelsvi.agents.config import NCSLSVIConfig, SLUCBQVIConfig
+from safelsvi.agents.certificate import SafeSetCertificate
+from safelsvi.agents.config import HyperparameterError, NCSLSVIConfig, SLUCBQVIConfig
 from safelsvi.estimators import RidgeRegression
 from safelsvi.problem import ProblemError, SafeLinearMDP, constraint_margins, is_exact
 
@@ -292,6 +293,13 @@ class NCSLSVI:
         self._planned_logdet = [-math.inf] * self.H
         self._resolved = False
         self.guarantee_notes: list[str] = []
+        # the safe-set lemma's hypothesis checked on the data (k_prime="auto", diagnostics)
+        self.certificate = SafeSetCertificate(self.H, self.d)
+        self.phase1_end: int | None = None  # K' once known: episodes of phase 1
+        self.phase1_end_reason: str | None = None  # "certified", "cap" or "fixed"
+        s1 = getattr(p, "start_state", None)
+        if self.safe and getattr(self.config, "iota", None) is not None and s1 is not None:
+            self._check_iota(translated_thresholds(p, s1, 0))  # bad iota fails here, early
 
     # ---------------------------------------------------------------- configuration
     _needs_exploration = True
@@ -306,7 +314,33 @@ class NCSLSVI:
 
     @property
     def k_prime(self) -> int:
+        """K': fixed, or with k_prime="auto" the episode phase 1 ended at (the cap before)."""
+        if self.config.k_prime == "auto":
+            return int(self.config.k_prime_cap if self.phase1_end is None else self.phase1_end)
         return int(self.config.k_prime)
+
+    def _in_phase_one(self) -> bool:
+        """Algorithm 1, line 1 (k <= K'); with k_prime="auto" until certified or the cap."""
+        auto = getattr(self.config, "k_prime", None) == "auto"
+        if self.phase1_end is None and self.k >= self.k_prime:
+            self.phase1_end, self.phase1_end_reason = self.k, ("cap" if auto else "fixed")
+        return self.phase1_end is None
+
+    def _update_certificate(self, visited: list[_Candidates], phase: int) -> np.ndarray:
+        """Per step h, beta_2 max_x ||x||_{(Lambda^gamma_h)^-1} bounded over the differences
+        at every state visited so far (:func:`safelsvi.theory.safe_set_certificate`), under
+        the data the next episode's safe set uses; ends an auto phase 1 once <= iota/4 at
+        every h (the safe-set lemma's hypothesis, Appendix C)."""
+        if not self.safe:
+            return np.full(self.H, np.nan)
+        for h, cands in enumerate(visited):
+            self.certificate.observe(h, cands.phi)
+        values = np.array([self.certificate.value(h, self._beta_2(h), self.steps[h].g_reg.inverse,
+                                                  self._lam) for h in range(self.H)])
+        if (phase == 1 and self.config.k_prime == "auto" and self.phase1_end is None
+                and np.all(values <= self.iota / 4.0)):
+            self.phase1_end, self.phase1_end_reason = self.k, "certified"
+        return values
 
     def _resolve(self, s1: Any) -> None:
         """Fill in the theory's defaults once s1 is known (tau needs a0's value at s1)."""
@@ -340,9 +374,28 @@ class NCSLSVI:
             raise ProblemError("epsilon is not set and the environment declares no "
                              "exploration_radius (Assumption 3.2)")
         self.epsilon = float(eps) if eps is not None else float("nan")
+        self.iota = self._resolve_iota()
         self._check_guarantee()
         self._resolved = True
         self._beta_2_start = self._beta_2(0)  # before any data (log-det form: smallest)
+
+    def _resolve_iota(self) -> float:
+        """iota of the safe-set lemma: the config's, else tau / 10; in (0, tau)."""
+        iota = getattr(self.config, "iota", None)
+        if iota is None:
+            return theory.iota_default(self.tau) if self.tau > 0 else float("nan")
+        self._check_iota(None)
+        return float(iota)
+
+    def _check_iota(self, s1_thresholds: Any) -> None:
+        """0 < iota < tau, tau the config's or (None) the translated threshold at s1."""
+        tau = self.config.tau
+        if tau is None:
+            tau = self.tau if s1_thresholds is None else float(
+                np.min(np.minimum(s1_thresholds[1], -s1_thresholds[2])))
+        if not float(self.config.iota) < tau:
+            raise HyperparameterError(f"iota must be a number in (0, tau = {tau:.6g}), got "
+                                      f"{self.config.iota!r}")
 
     def _check_guarantee(self) -> None:
         """Record (and warn about) any setting that voids the safety guarantee."""
@@ -401,7 +454,9 @@ class NCSLSVI:
                 sigma=self.sigma, gamma_norm_bound=self.S, epsilon=self.epsilon,
                 # the safety lemma's union bound over H steps and m constraints
                 safety_probability=max(0.0, 1.0 - self.H * self.m * float(self.config.delta)),
+                iota=self.iota, certificate_threshold=self.iota / 4.0,
             )
+        out.update(phase1_end=self.phase1_end, phase1_end_reason=self.phase1_end_reason)
         out.update(feature_dim=self.d, horizon=self.H,
                    feature_bound=float(self.problem.feature_bound))
         out["guarantee_void"] = self.guarantee_void
@@ -545,7 +600,7 @@ class NCSLSVI:
         obs, _ = env.reset()
         if not self._resolved:
             self._resolve(obs)
-        phase = 1 if self.k < self.k_prime else 2
+        phase = 1 if self._in_phase_one() else 2
         if phase == 2 and self._should_plan():
             self._plan()
         p, exact, H = self.problem, is_exact(self.problem), self.H
@@ -592,8 +647,11 @@ class NCSLSVI:
         for h, (c, action, reward, cost, nxt) in enumerate(transitions):
             self._store(h, c, action, reward, cost, nxt)
         self.k += 1
-        return _episode_row(self, phase, total_obs_reward, step_rewards, values, sizes,
-                            policy_value, unsafe_in_set, time.perf_counter() - start)
+        certificate = self._update_certificate([t[0] for t in transitions], phase)
+        row = _episode_row(self, phase, total_obs_reward, step_rewards, values, sizes,
+                           policy_value, unsafe_in_set, time.perf_counter() - start)
+        row["certificate"] = certificate
+        return row
 
     def _store(self, h: int, c: _Candidates, action: Any, reward: float, cost: Any,
                nxt: _Candidates | None) -> None:
