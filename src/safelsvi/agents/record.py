@@ -34,6 +34,10 @@ STEP_COLUMNS = {
     "safe_set_size": "(K, H) candidates in the estimated safe set at the visited state "
                      "(a0 not counted unless it is a candidate; all candidates for LSVI-UCB)",
     "step_rewards": "(K, H) noise-free rewards",
+    "certificate": "(K, H) after the episode's data: beta_2 max_x ||x||_{(Lambda^gamma_h)^-1} "
+                   "bounded over the candidate differences at the states visited so far "
+                   "(theory.safe_set_certificate); the safe-set lemma holds once <= iota/4 "
+                   "(record.config['certificate_threshold']); NaN for LSVI-UCB",
 }
 
 
