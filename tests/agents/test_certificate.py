@@ -325,3 +325,14 @@ def test_cli_accepts_auto_and_refuses_bad_values(tmp_path):
         assert bad.returncode == 2 and word in bad.stderr
         assert len(bad.stderr.strip().splitlines()) == 1
         assert not (tmp_path / "bad").exists()
+
+
+def test_sweep_with_phase2_episodes_gives_auto_its_cap_plus_phase_2(tmp_path):
+    from safelsvi.experiments.spec import load_sweep
+
+    path = tmp_path / "s.toml"
+    path.write_text('name = "a"\nphase2_episodes = 4\nseeds = "0"\n[[grid]]\n'
+                    'env = ["Merge-v0"]\nalgorithm = ["ncs-lsvi"]\n[grid.hyperparameters]\n'
+                    'k_prime = [2, "auto"]\nk_prime_cap = [3]\n')
+    spec = load_sweep(path)
+    assert sorted(run.episodes for run in spec.runs) == [6, 7]

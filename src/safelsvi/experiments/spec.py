@@ -43,7 +43,8 @@ Sweep files (TOML)
     name = "merge-kprime"       # required
     root_seed = 0               # default 0
     episodes = 300              # K per run (both phases), or ...
-    # phase2_episodes = 1000    # ... K = k_prime + this (k_prime: 0 without phase 1)
+    # phase2_episodes = 1000    # ... K = k_prime + this (k_prime: 0 without phase 1;
+    #                           #     k_prime = "auto": k_prime_cap + this)
     seeds = "0-4"               # "0-4" (inclusive), "0,3,5", 3, or [0, 3, 5]; default "0"
     snapshot_episodes = [0, 10] # optional: safe-set snapshots before these episodes
 
@@ -636,7 +637,10 @@ def spec_from_dict(data: Mapping[str, Any], source: str = "sweep") -> Experiment
                     hp = dict(zip(names, combo, strict=True))
                     k = episodes
                     if k is None:
-                        k_prime = {**hyperparameter_defaults(algorithm), **hp}.get("k_prime", 0)
+                        merged = {**hyperparameter_defaults(algorithm), **hp}
+                        k_prime = merged.get("k_prime", 0)
+                        if k_prime == "auto":  # phase 1 ends at the latest at the cap
+                            k_prime = merged.get("k_prime_cap", 0)
                         k_prime = k_prime if isinstance(k_prime, int) else 0
                         k = k_prime + int(phase2 or 0)
                         if k < 1:
