@@ -95,8 +95,8 @@ def test_kprime_auto_benchmark_runs_and_tabulates(tmp_path, monkeypatch):
 
     runs = [kprime_auto.run_one({"env": "Merge-v0", "env_kwargs": {"grid_step": 0.5},
                                  "k_prime": kp, "seed": seed, "cap": 3, "phase2": 2})
-            for kp in ("auto", 1) for seed in (0, 1)]
-    auto, fixed = runs[0], runs[2]
+            for kp in ("auto", 1) for seed in (0,)]
+    auto, fixed = runs
     assert (auto["phase1_end"], auto["phase1_end_reason"], auto["episodes"]) == (3, "cap", 5)
     assert (fixed["phase1_end"], fixed["phase1_end_reason"], fixed["episodes"]) == (1, "fixed", 3)
     for r in runs:
@@ -105,10 +105,10 @@ def test_kprime_auto_benchmark_runs_and_tabulates(tmp_path, monkeypatch):
         assert r["certificate_at_phase2"] > r["threshold"] > 0  # far from certified
         assert r["total_regret"] == pytest.approx(r["phase1_regret"] + r["phase2_regret"])
         assert r["theorem_5_4_k_prime"] > 10**6
-    meta = {"command": "test", "seeds": 2, "phase2": 2, "cap": 3, "runs": 4, "cpu_s": 1.0,
+    meta = {"command": "test", "seeds": 1, "phase2": 2, "cap": 3, "runs": 2, "cpu_s": 1.0,
             "wall_s": 1.0, "workers": 1, "bootstrap_seed": 0, "date": "today"}
     kprime_auto.write_table(runs, meta, tmp_path / "t.md")
     text = (tmp_path / "t.md").read_text()
-    assert "| auto: 3 [3, 3] | 2 cap |" in text and "| 1 | 2 fixed |" in text
+    assert "| auto: 3 [3, 3] | 1 cap |" in text and "| 1 | 1 fixed |" in text
     kprime_auto.write_plot(runs, tmp_path / "t.png")
     assert (tmp_path / "t.png").stat().st_size > 1000

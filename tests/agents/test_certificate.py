@@ -290,6 +290,7 @@ def test_fixed_k_prime_records_the_certificate_for_diagnosis():
         ({"k_prime": "auto", "k_prime_cap": 0}, "k_prime_cap must be an integer >= 1, got 0"),
         ({"k_prime": "auto", "k_prime_cap": 2.5}, "k_prime_cap must be an integer >= 1"),
         ({"k_prime": "often"}, "k_prime must be an integer >= 0 or 'auto', got 'often'"),
+        ({"k_prime": "auto", "iota": 0.1, "tau": -1.0}, "tau must be a finite number > 0"),
     ],
 )
 def test_bad_auto_input_is_one_line_naming_the_argument_and_range(kw, match):

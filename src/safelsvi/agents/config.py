@@ -107,6 +107,18 @@ def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
         raise HyperparameterError(f"{name} must be one of {allowed}, got {value!r}")
 
 
+def _iota(iota: Any, tau: Any) -> None:
+    """0 < iota < tau (Assumption 3.2); with tau=None the upper side is checked at s1."""
+    if iota is None:
+        return
+    if not (isinstance(tau, (int, float)) and not isinstance(tau, bool) and tau > 0):
+        tau = None  # unset, or invalid (tau's own check reports it)
+    top = "tau" if tau is None else f"tau = {tau!r}"
+    ok = isinstance(iota, (int, float)) and not isinstance(iota, bool) and math.isfinite(iota)
+    if not (ok and iota > 0 and (tau is None or iota < tau)):
+        raise HyperparameterError(f"iota must be a number in (0, {top}), got {iota!r}")
+
+
 def _common(cfg: Any) -> None:
     """Checks shared by the LSVI-based configs: K, delta, lambda, beta_1, schedule."""
     _integer("episodes", cfg.episodes, 1, allow_none=True)
@@ -209,6 +221,7 @@ class NCSLSVIConfig(Hyperparameters):
                 raise HyperparameterError(f"k_prime must be an integer >= 0 or 'auto', got "
                                           f"{self.k_prime!r}") from None
         _integer("k_prime_cap", self.k_prime_cap, 1)
+        _iota(self.iota, self.tau)
         _common(self)
         _positive("epsilon", self.epsilon, allow_none=True)
         _positive("sigma", self.sigma, allow_none=True, allow_zero=True)
@@ -218,17 +231,6 @@ class NCSLSVIConfig(Hyperparameters):
         _positive("nu", self.nu, allow_none=True, allow_zero=True)
         _positive("tau", self.tau, allow_none=True)
         _choice("beta_2_form", self.beta_2_form, BETA_2_FORMS)
-        _iota(self.iota, self.tau)
-
-
-def _iota(iota: Any, tau: Any) -> None:
-    """0 < iota < tau (Assumption 3.2); with tau=None the upper side is checked at s1."""
-    if iota is None:
-        return
-    top = "tau" if tau is None else f"tau = {tau!r}"
-    ok = isinstance(iota, (int, float)) and not isinstance(iota, bool) and math.isfinite(iota)
-    if not (ok and iota > 0 and (tau is None or iota < tau)):
-        raise HyperparameterError(f"iota must be a number in (0, {top}), got {iota!r}")
 
 
 @dataclass
