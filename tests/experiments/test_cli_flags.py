@@ -61,9 +61,9 @@ def test_a_flag_is_the_same_as_set():
     ("argv", "message"),
     [
         (["--lam", "0.5", "--set", "lam=0.1"], "--lam and --set lam= disagree"),
-        (["--k-prime", "-2"], "k_prime must be an integer >= 0, got -2"),
+        (["--k-prime", "-2"], "k_prime must be an integer >= 0 or 'auto', got -2"),
         # the flag hands the config whatever it is given: the config decides
-        (["--k-prime", "many"], "k_prime must be an integer >= 0, got 'many'"),
+        (["--k-prime", "many"], "k_prime must be an integer >= 0 or 'auto', got 'many'"),
         (["--lam", "0"], "lam must be a finite number > 0"),
     ],
 )
