@@ -53,6 +53,20 @@ PRACTICAL_PROVENANCE: dict[str, Any] = {
             "of the paper's experiment (NCS-LSVI K' in {1, 300, 2000} on Merge-v0, SLUCB-QVI "
             "on Merge-v0 and MergeStarConvex-v0)",
     "fixed": {"beta_2_form": "logdet", "lam": 0.05, "update_schedule": "doubling"},
+    "ties": "the first point in grid order (the smaller multipliers)",
+    # what the study found (625 trials, 0 violations; benchmarks/results/tune_paper/)
+    "selected": {"beta_1_scale": 1e-4, "nu_scale": float(10 ** -2.25)},
+    "selected_pooled_objective": 0.202,
+    "best_per_configuration": {
+        "ncs-lsvi K'=1 Merge-v0": {"beta_1_scale": 1e-3, "nu_scale": 1e-3},
+        "ncs-lsvi K'=300 Merge-v0": {"beta_1_scale": 1e-4, "nu_scale": 1e-3},
+        "ncs-lsvi K'=2000 Merge-v0": {"beta_1_scale": 1e-4, "nu_scale": 1e-3},
+        "slucb-qvi Merge-v0": {"beta_1_scale": 1e-4, "nu_scale": float(10 ** -2.25)},
+        "slucb-qvi MergeStarConvex-v0": {"beta_1_scale": 1e-2, "nu_scale": float(10 ** -0.75)},
+    },
+    "caveat": "beta_1_scale = 1e-4 is the grid's smallest value: the optimum may lie below "
+              "it; the pooled point costs SLUCB-QVI on the star-convex problem (0.34 of V* "
+              "per episode against 0.06 at its own best, nu_scale = 0.18)",
 }
 
 PRESETS: dict[str, Preset] = {
@@ -60,7 +74,7 @@ PRESETS: dict[str, Preset] = {
                                 "nu_scale": 1.0},
                      {"source": "Section 4 (beta_2), Theorems 5.1 and 5.4 (beta_1, nu)"}),
     "practical": Preset("practical", {"beta_2_form": "logdet", "lam": 0.05,
-                                      "beta_1_scale": 1e-3, "nu_scale": 10 ** -1.5},
+                                      "beta_1_scale": 1e-4, "nu_scale": float(10 ** -2.25)},
                         PRACTICAL_PROVENANCE),
 }
 

@@ -386,6 +386,7 @@ def summarize_trials(study: TuningStudy, rows: Sequence[Mapping[str, Any]]
                             if arr.size > 1 else math.nan,
                             "n": int(arr.size), "violations": int(viol)})
         per[c.name] = entries
+    # min() keeps the first of equal values: ties go to the earlier point in grid order
     best = {name: min(entries, key=lambda e: e["mean"]) for name, entries in per.items()}
     pooled = []
     for j, point in enumerate(study.points):

@@ -27,9 +27,15 @@ def _axes_keys(grid: Mapping[str, Any]) -> tuple[str, str | None]:
     return keys[0], (keys[1] if len(keys) > 1 else None)
 
 
+_MARKS = {"selected": ("#D50000", "-", 3.0), "best": ("white", "--", 2.0),
+          "theory": ("black", ":", 2.0)}
+
+
 def _mark(ax: Any, axes: tuple[list, list, str, str | None, dict[str, Any]],
-          point: Mapping[str, Any], marker: str, label: str) -> None:
-    """Circle the cell of ``point`` (if it is on the drawn slice of the grid)."""
+          point: Mapping[str, Any], kind: str, label: str, inset: float) -> None:
+    """Outline the cell of ``point`` (if it is on the drawn slice of the grid)."""
+    from matplotlib.patches import Rectangle
+
     xs, ys, x_key, y_key, fixed = axes
     if any(point.get(k) != v for k, v in fixed.items()):
         return
@@ -37,8 +43,10 @@ def _mark(ax: Any, axes: tuple[list, list, str, str | None, dict[str, Any]],
         return
     j = xs.index(point[x_key])
     i = ys.index(point[y_key]) if y_key else 0
-    ax.scatter([j], [i], marker=marker, s=260, facecolors="none", edgecolors="red",
-               linewidths=2, label=label, zorder=3)
+    colour, style, width = _MARKS[kind]
+    ax.add_patch(Rectangle((j - 0.5 + inset, i - 0.5 + inset), 1 - 2 * inset, 1 - 2 * inset,
+                           fill=False, edgecolor=colour, linestyle=style, linewidth=width,
+                           label=label, zorder=3))
 
 
 def plot_sensitivity(study: Any, selection: Mapping[str, Any], fig_dir: Path) -> list[Path]:
@@ -81,10 +89,10 @@ def plot_sensitivity(study: Any, selection: Mapping[str, Any], fig_dir: Path) ->
 
             axes = (xs, ys, x_key, y_key, fixed)
             if selected:
-                _mark(ax, axes, selected, "*", "selected (pooled rule)")
-            _mark(ax, axes, best, "s", "best for this configuration")
-            _mark(ax, axes, {"beta_1_scale": 1.0, "nu_scale": 1.0, **fixed}, "o",
-                  "theory (both multipliers 1)")
+                _mark(ax, axes, selected, "selected", "selected (pooled rule)", 0.04)
+            _mark(ax, axes, best, "best", "best for this configuration", 0.12)
+            _mark(ax, axes, {"beta_1_scale": 1.0, "nu_scale": 1.0, **fixed}, "theory",
+                  "theory (both multipliers 1)", 0.12)
             ax.set_xticks(range(len(xs)), [f"{v:.3g}" for v in xs])
             ax.set_xlabel(f"{x_key} (multiplier of 2/tau)" if x_key == "nu_scale" else x_key)
             if y_key:
@@ -97,8 +105,9 @@ def plot_sensitivity(study: Any, selection: Mapping[str, Any], fig_dir: Path) ->
             ax.set_title(f"{name}: mean over {seeds} tuning seeds"
                          + (f" ({', '.join(f'{k}={v:g}' for k, v in fixed.items())})"
                             if fixed else ""), fontsize=9)
-            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=3, fontsize=7,
-                      frameon=False)
+            legend = ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3,
+                               fontsize=7, frameon=True, facecolor="#BBBBBB")
+            legend.get_frame().set_linewidth(0)
             png, svg = _save(fig, fig_dir, f"tune_{_slug(name)}")
             written += [png, svg]
     return written
