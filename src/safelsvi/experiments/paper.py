@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from safelsvi.agents.presets import PRESETS
 from safelsvi.experiments.spec import ExperimentSpec, RunSpec
 
 __all__ = [
@@ -62,13 +63,12 @@ PAPER_SCHEDULE = "doubling"
 #: names its preset and every value it fixes, so that a run's resolved config tells its
 #: family.
 CONFIGURATIONS: dict[str, dict[str, Any]] = {
-    "practical": {"preset": "practical", "beta_2_scale": 1.0},
+    "practical": {"preset": "practical", **PRESETS["practical"].values, "beta_2_scale": 1.0},
     "guaranteed": {"preset": "theory", "beta_2_form": "logdet", "lam": 0.05,
-                   "beta_1_scale": 0.01, "beta_2_scale": 1.0},
-    "theory": {"preset": "theory", "beta_2_form": "paper", "lam": 1.0, "beta_1_scale": 1.0,
-               "beta_2_scale": 1.0},
+                   "beta_1_scale": 0.01, "nu_scale": 1.0, "beta_2_scale": 1.0},
+    "theory": {"preset": "theory", **PRESETS["theory"].values, "beta_2_scale": 1.0},
     "scaled": {"preset": "theory", "beta_2_form": "paper", "lam": 1.0, "beta_1_scale": 0.01,
-               "beta_2_scale": 0.3},
+               "nu_scale": 1.0, "beta_2_scale": 0.3},
 }
 #: The headline family of the figures and the README.
 HEADLINE = "practical"
