@@ -116,7 +116,8 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
             rows["regret"].append(v_star - v_pi)
             rows["price_of_safe_set"].append(v_star - v_safe)
             rows["cost_of_learning"].append(v_safe - v_pi)
-            rows["clipped_fraction"].append(float(np.nanmean(prof["clipped_fraction"])))
+            finite = [c for c in prof["clipped_fraction"] if math.isfinite(c)]
+            rows["clipped_fraction"].append(float(np.mean(finite)) if finite else math.nan)
             rows["q_bonus_median"].append(prof.get("q_bonus_median", math.nan))
             rows["safety_bonus_median"].append(prof.get("safety_bonus_median", math.nan))
         agent.run_episode(env)
@@ -137,6 +138,19 @@ def _cases() -> list[tuple[str, str, str, dict[str, Any], int]]:
         out.append((f"SLUCB-QVI MergeStarConvex-v0, {family}", "MergeStarConvex-v0",
                     "slucb-qvi", radii, PHASE2_EPISODES))
     return out
+
+
+def _pct(x: float) -> str:
+    return "—" if not math.isfinite(x) else f"{x:.0%}"
+
+
+READING = """
+How to read it: the regret of the greedy policy pi_k is split exactly into the price of
+the safe set (V* minus the best value inside the current estimated safe sets) and the
+cost of learning Q (the rest); "V clipped at H" is the fraction of stored next states at
+which the backward induction's V^k_{h+1} = min(max Q, H) is clipped (no data enter it);
+the bonuses are medians over the candidates of A^k_1(s1), against rewards in [0, 1].
+"""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -161,12 +175,13 @@ def main(argv: Sequence[str] | None = None) -> int:
              "| configuration | phase-2 episode | regret V*−V^π | price of the safe set | "
              "cost of learning Q | V clipped at H | Q bonus at s1 | safety bonus at s1 |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines[2:2] = [*READING.strip().splitlines(), ""]
     for name, r in results.items():
         start = 300 if "K'=300" in name else 0
         for i in range(len(r["episode"])):
             lines.append(f"| {name} | {int(r['episode'][i]) - start} | {r['regret'][i]:.3f} | "
                          f"{r['price_of_safe_set'][i]:.3f} | {r['cost_of_learning'][i]:.3f} | "
-                         f"{r['clipped_fraction'][i]:.0%} | {r['q_bonus_median'][i]:.3g} | "
+                         f"{_pct(r['clipped_fraction'][i])} | {r['q_bonus_median'][i]:.3g} | "
                          f"{r['safety_bonus_median'][i]:.3g} |")
     (out / "learning.md").write_text("\n".join(lines) + "\n")
     try:
