@@ -305,7 +305,10 @@ def _reproduce(args: argparse.Namespace) -> int:
         selection = run_study(study, Path(args.out) / TUNE_DIR, backend=args.backend,
                               workers=args.workers, ray_address=args.ray_address,
                               quiet=args.quiet)
-        _note(args, compare_with_preset(selection))
+        verdict = compare_with_preset(selection)
+        with open(Path(args.out) / TUNE_DIR / "tuning.md", "a", encoding="utf-8") as f:
+            f.write(f"**{verdict}.**\n")
+        _note(args, verdict)
     out = _execute(spec, args)
     _post_process(out, args)
     _note(args, f"results in {out}")

@@ -216,3 +216,19 @@ def test_a_users_module_env_id_runs(tmp_path):
                str(tmp_path / "x"), "--quiet")
     assert res.returncode == 2 and "cannot import module" in res.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_the_report_carries_a_tuning_study_beside_the_experiment(tmp_path):
+    """``reproduce --tune`` writes the study into OUT/tune; report.md embeds its section."""
+    from safelsvi.experiments import report, run_experiment
+    from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+
+    out = tmp_path / "exp"
+    spec = ExperimentSpec("e", [RunSpec("LinearMDP-v0", TINY_ENV, "ncs-lsvi", {"k_prime": 2},
+                                        0, 6)])
+    run_experiment(spec, out, backend="serial", quiet=True)
+    sel = run_study(_tiny_study(), out / "tune", backend="serial", quiet=True)
+    text = report.write_report(out, make_plots=False).read_text()
+    assert "## Tuning study `tiny`" in text
+    assert f"{sel['trials']} trials, **0 violations**" in text
+    assert "](tune/figures/tune_lp" in text

@@ -622,6 +622,25 @@ def _figures_current(out: Path) -> bool:
     return all(index.stat().st_mtime_ns >= p.stat().st_mtime_ns for p in sources if p.exists())
 
 
+#: A tuning study run beside the experiment (``reproduce --tune``) lives in this folder.
+TUNE_SUBDIR = "tune"
+
+
+def _tuning_section(out: Path) -> list[str]:
+    """The section of a tuning study in ``OUT/tune`` (its tuning.md, links rebased)."""
+    from safelsvi.experiments.tune import SELECTION_FILE, TUNING_MD, tuning_section
+
+    folder = out / TUNE_SUBDIR
+    if not (folder / SELECTION_FILE).is_file():
+        return []
+    if (folder / TUNING_MD).is_file():  # as written by the study (and its caller)
+        text = (folder / TUNING_MD).read_text(encoding="utf-8")
+        return [*text.replace("](figures/", f"]({TUNE_SUBDIR}/figures/").splitlines(), ""]
+    selection = json.loads((folder / SELECTION_FILE).read_text())
+    figures = sorted((folder / "figures").glob("*.png"))
+    return tuning_section(selection, figures, out)
+
+
 def write_report(out_dir: str | Path, *, make_plots: bool | None = None) -> Path:
     """Write ``out_dir/report.md`` and return its path.
 
@@ -662,6 +681,7 @@ def write_report(out_dir: str | Path, *, make_plots: bool | None = None) -> Path
     lines += _kprime_section(data)
     lines += ["## Figures", "", f"Band of the regret figures: {plots.BAND_DESCRIPTION}.", ""]
     lines += _figure_section(infos)
+    lines += _tuning_section(out)
     lines += ["## Run configuration", ""]
     lines += _config_section(data)
     lines += ["## Consistency", ""]
