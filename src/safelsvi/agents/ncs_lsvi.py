@@ -349,9 +349,8 @@ class NCSLSVI:
         cfg, p, notes = self.config, self.problem, self.guarantee_notes
         if cfg.beta_2_scale < 1:
             notes.append(f"beta_2_scale={cfg.beta_2_scale} < 1 shrinks the safety radius")
-        if cfg.beta_2 is not None and cfg.beta_2 * cfg.beta_2_scale < self._beta_2_formula and (
-            cfg.beta_2_form == "paper"
-        ):
+        # an explicit beta_2 replaces either form; the paper's radius bounds both over K
+        if cfg.beta_2 is not None and cfg.beta_2 * cfg.beta_2_scale < self._beta_2_formula:
             notes.append(f"beta_2={cfg.beta_2} is below the paper's radius "
                          f"{self._beta_2_formula:.4g}")
         declared = [c.gamma_norm for c in p.constraints if c.gamma_norm is not None]
