@@ -13,9 +13,13 @@ KERNELS = ["numpy"] + (["numba"] if kernels._numba is not None else [])
 
 
 def _direct_values(phi, valid, upper, lower, inv_q, inv_g, w, gamma, beta_1, beta_2, nu, H):
-    """One pair at a time, with the exact inverses (the obvious computation)."""
+    """One pair at a time, with the exact inverses (the obvious computation).
+
+    Returns the values and the admissibility of each pair (a0 always admissible).
+    """
     k, _, n = phi.shape
     out = np.empty(k)
+    admissible = np.zeros((k, n), dtype=bool)
     for r in range(k):
         best = -np.inf
         p0 = phi[r, :, 0]
@@ -28,22 +32,38 @@ def _direct_values(phi, valid, upper, lower, inv_q, inv_g, w, gamma, beta_1, bet
             pred = x @ gamma
             ok = valid[r, a] and np.all(pred + width <= upper[r]) and np.all(
                 pred - width >= lower[r])
+            admissible[r, a] = ok or a == 0
             if (ok or a == 0) and q > best:
                 best = q
         out[r] = min(best, H)
-    return out
+    return out, admissible
+
+
+def _quantile_thresholds(phi, inv_g, gamma, beta_2, rng):
+    """Per-row thresholds at random quantiles of the data's confidence bounds, so that each
+    row's admissible set is neither empty nor full (both sides of each constraint act)."""
+    x = phi - phi[:, :, :1]
+    pred = np.einsum("kdn,dc->knc", x, gamma)
+    width = beta_2 * np.sqrt(np.maximum(np.einsum("kdn,de,ken->kn", x, inv_g, x), 0))
+    hi, lo = pred + width[..., None], pred - width[..., None]
+    k, _, m = pred.shape
+    upper, lower = np.empty((k, m)), np.empty((k, m))
+    for r in range(k):
+        for c in range(m):
+            upper[r, c] = np.quantile(hi[r, 1:, c], rng.uniform(0.75, 0.95))
+            lower[r, c] = np.quantile(lo[r, 1:, c], rng.uniform(0.05, 0.25))
+    return upper, lower
 
 
 @pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("j", [0, 1, 3])
 def test_kernel_matches_direct_computation_with_woodbury_updates(kernel, j):
     rng = np.random.default_rng(j)
-    k, d, n, m, lam = 7, 5, 9, 2, 0.3
+    k, d, n, m, lam = 12, 5, 15, 2, 0.3
+    beta_1, beta_2, nu, H = 0.05, 0.3, 1.5, 5.0
     phi = rng.normal(size=(k, d, n)) * 0.3
     valid = rng.random((k, n)) < 0.9
     valid[:, 0] = True
-    upper = rng.uniform(0.05, 0.4, size=(k, m))
-    lower = -rng.uniform(0.05, 0.4, size=(k, m))
     base_q = rng.normal(size=(20, d)) * 0.4
     base_g = rng.normal(size=(20, d)) * 0.4
     gram_q = lam * np.eye(d) + base_q.T @ base_q
@@ -56,18 +76,57 @@ def test_kernel_matches_direct_computation_with_woodbury_updates(kernel, j):
     mq = np.linalg.inv(np.eye(j) + uq @ vq)
     vg = inv_g0 @ ug.T
     mg = np.linalg.inv(np.eye(j) + ug @ vg)
-    w, gamma = rng.normal(size=d), rng.normal(size=(d, m))
-    got = kernels.next_state_values(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg,
-                                    0.7, 0.2, 3.0, 3.0, True, kernel=kernel)
+    w, gamma = rng.normal(size=d) * 0.5, rng.normal(size=(d, m))
     inv_q1 = np.linalg.inv(gram_q + uq.T @ uq)
     inv_g1 = np.linalg.inv(gram_g + ug.T @ ug)
-    expected = _direct_values(phi, valid, upper, lower, inv_q1, inv_g1, w, gamma, 0.7, 0.2,
-                              3.0, 3.0)
+    upper, lower = _quantile_thresholds(phi, inv_g1, gamma, beta_2, rng)
+    got = kernels.next_state_values(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg,
+                                    beta_1, beta_2, nu, H, True, kernel=kernel)
+    expected, admissible = _direct_values(phi, valid, upper, lower, inv_q1, inv_g1, w, gamma,
+                                          beta_1, beta_2, nu, H)
+    # the case exercises what it checks: every row's admissible set is a proper subset of its
+    # valid candidates with more than a0, the safety bonus decides most maxima, the min(., H)
+    # clips few of them
+    real = valid.copy()
+    real[:, 0] = False
+    assert np.all((admissible & real).sum(axis=1) >= 1)
+    assert np.all((~admissible & real).sum(axis=1) >= 1)
+    no_bonus, _ = _direct_values(phi, valid, upper, lower, inv_q1, inv_g1, w, gamma, beta_1,
+                                 beta_2, 0.0, H)
+    assert np.sum(np.abs(no_bonus - expected) > 1e-3) >= k // 2
+    assert np.sum(expected < H) >= 3 * k // 4
     assert np.allclose(got, expected, rtol=0, atol=1e-10)
     assert np.allclose(qq, kernels.exact_quadratic_forms(phi, inv_q1, False), atol=1e-12)
     mask = np.broadcast_to(valid, qg.shape)
     assert np.allclose(qg[mask], kernels.exact_quadratic_forms(phi, inv_g1, True)[mask],
                        atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_kernel_admissibility_decides_the_maximum(kernel):
+    """One row, closed form: three candidates beside a0 (phi(a0) = 0, so Q(a0) = 0)."""
+    d = 2
+    phi = np.zeros((1, d, 4))
+    phi[0, :, 1] = [1.0, 0.0]  # pred 0.5, Q 1.0
+    phi[0, :, 2] = [0.0, 1.0]  # pred 0.25, Q 2.0 (+ nu H width when ||x||^2 > 0)
+    phi[0, :, 3] = [0.5, 0.5]  # pred 0.375, Q 1.5
+    w, gamma = np.array([1.0, 2.0]), np.array([[0.5], [0.25]])
+    valid = np.ones((1, 4), dtype=bool)
+    none_v, none_m = np.zeros((d, 0)), np.zeros((0, 0))
+    cases = [  # (upper, lower, ||x_2||^2, V); dyadic numbers, so the bounds are exact
+        (0.5, -1.0, 0.0, 2.0), (0.5, 0.25 + 1e-9, 0.0, 1.5), (0.375, 0.3, 0.0, 1.5),
+        (0.375 - 1e-9, 0.3, 0.0, 0.0), (0.5, 0.4, 0.0, 1.0), (0.25, -1.0, 0.0, 2.0),
+        # width 0.25 at candidate 2: bounds [0, 0.5] and Q = 2 + nu H 0.25 = 3
+        (0.5, -1.0, 0.0625, 3.0), (0.5 - 1e-9, -1.0, 0.0625, 1.5), (0.5, 0.0, 0.0625, 3.0),
+        (0.5, 1e-9, 0.0625, 1.5),
+    ]
+    for upper, lower, x2, value in cases:
+        qg = np.zeros((1, 4))
+        qg[0, 2] = x2
+        out = kernels.next_state_values(phi, valid, np.array([[upper]]), np.array([[lower]]),
+                                        np.zeros((1, 4)), qg, w, gamma, none_v, none_m,
+                                        none_v, none_m, 0.0, 1.0, 1.0, 4.0, True, kernel=kernel)
+        assert out[0] == pytest.approx(value, abs=1e-12), (upper, lower)
 
 
 def test_kernels_agree_with_each_other():
