@@ -20,19 +20,23 @@ rejects when P(Binomial(n, delta) >= X_h) < alpha / H (alpha = 0.01, Bonferroni 
 steps).  It must not reject at the radius beta_2, and must reject at 0.5 beta_2.
 
 Power (which radius error the default size detects with probability 0.95): from the
-distribution of the per-seed sup_k ||.|| / beta_2 measured by the slow test (400 seeds),
-power(c) = P(Binomial(n, p(c)) >= x_crit) with p(c) the fraction of seeds whose ratio
-exceeds c; :func:`detectable_fraction` gives the largest c with power >= 0.95.  At the
-default sizes below, every step h of each configuration detects a radius of
+distribution of the per-seed sup_k ||.|| / beta_2 measured by the slow test (400 seeds, the
+default K), power(c) = P(Binomial(n, p(c)) >= x_crit), with p(c) the fraction of seeds
+whose ratio exceeds c and x_crit the smallest count the test rejects at n seeds;
+:func:`detectable_fraction` gives the largest c (on a 0.01 grid) with power >= 0.95.  At
+the default sizes below (Merge-v0 20 seeds x 30 episodes, LinearMDP-v0 60 seeds x 40
+episodes), every step h detects a radius c beta_2 with probability >= 0.95 for
 
-* Merge-v0, guaranteed radii (log-det, lambda = 0.05, S = sqrt(d)): c <= 0.49,
-* LinearMDP-v0 (local-point), guaranteed radii: c <= 0.58,
-* LinearMDP-v0 (local-point), tightest valid radii (lambda = 1e-3, S = ||P gamma*||):
-  c <= 0.38,
+* Merge-v0, guaranteed radii (log-det, lambda = 0.05, S = sqrt(d)): c <= 0.50.  This one
+  is decided at k = 0, where the error is exactly sqrt(lambda) ||P gamma*|| = 0.5005 beta_2
+  on every seed; after data the largest ratio seen in 400 seeds is 0.555;
+* LinearMDP-v0 (local-point), guaranteed radii: c <= 0.55 (0.64 at h = 0, 0.63 at h = 1);
+* LinearMDP-v0 (local-point), tightest valid radii (lambda = 1e-3, S = ||P gamma*||): c <=
+  0.60, decided by the noise (the k = 0 error is 0.28 beta_2 there).
 
-with probability >= 0.95, i.e. a radius 2.6x too small or worse is caught with
-probability 0.95 everywhere, and 2x on the first two configurations; the 0.5x radius is
-rejected by the fixed seeds of the default run.
+So a radius too small by a factor 2 is caught with probability >= 0.95 in each
+configuration, by a factor 1.67 in the last.  At beta_2 itself no seed of the 400 breaks
+the event (largest ratio 0.94), within delta = 0.05 as the lemma says.
 """
 
 from __future__ import annotations
@@ -180,13 +184,14 @@ def test_confidence_event_holds_within_delta_and_half_radius_is_rejected(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_confidence_event_full_size_and_power(name):
-    """400 seeds of the default K per configuration; about 4 minutes for Merge-v0, 30 s for
-    each LinearMDP-v0 case on one core.  Checks the event at beta_2 with 400 seeds and that
-    the default size detects the radius fractions stated in the module docstring."""
+    """400 seeds of the default K per configuration: 12,000 Merge-v0 episodes (about 3 min of
+    one idle core, 8 min on a loaded one), 16,000 LinearMDP-v0 episodes (about 1 min) per
+    LinearMDP case.  Checks the event at beta_2 over 400 seeds and that the default size
+    detects the radius fractions stated in the module docstring."""
     make_env, _, seeds, episodes = CONFIGS[name]
     horizon = make_env().horizon
     ratios = _measure(name, 400, episodes)
-    stated = {"merge-guaranteed": 0.49, "linear-guaranteed": 0.58, "linear-tightest": 0.38}
+    stated = {"merge-guaranteed": 0.50, "linear-guaranteed": 0.55, "linear-tightest": 0.60}
     for h in range(horizon):
         assert not rejects(int(np.sum(ratios[:, h] > 1.0)), 400, horizon), (name, h)
         c95 = detectable_fraction(ratios[:, h], seeds, horizon)

@@ -8,8 +8,12 @@ S = sqrt(d), which bounds every environment's declared ||gamma*||) over many see
 * the fraction of seeds with any violation must pass a one-sided binomial test against
   the guarantee's failure probability (the paper's safety lemma: 1 - H m delta over the H
   regressions and m constraints);
-* LSVI-UCB on the same seeds must violate, and fail the same test: the test is seen to
-  catch missing safety.
+* LSVI-UCB on the same seeds must violate, and fail the same test (in the default run too:
+  4 seeds can reject a failure probability of 0.15 when all four violate): the test is
+  seen to catch missing safety.
+
+The confidence event behind the guarantee is tested directly, with stated power, in
+``tests/test_confidence_event.py``.
 
 The default run uses a reduced number of seeds and episodes; ``pytest -m slow`` runs the
 full size (50 seeds).
@@ -54,16 +58,21 @@ def check(env_id, env_kwargs, algorithm, hyper, seeds, episodes):
     env = safelsvi.make(env_id, **env_kwargs)
     failure = min(1.0, env.horizon * len(env.constraints) * 0.05)  # 1 - H m delta
     safe = run_seeds(env_id, env_kwargs, algorithm, {**GUARANTEED, **hyper}, seeds, episodes)
-    assert sum(safe) == 0, f"{algorithm} on {env_id}: violating steps per seed {safe}"
     bad_seeds = sum(v > 0 for v in safe)
-    assert binomial_tail(seeds, failure, bad_seeds) > 0.01
-    # the same test flags the unconstrained learner
+    # the guarantee as the lemma states it: seeds with any violation no more frequent than
+    # H m delta allows (fails when too many seeds violate, whatever the counts per seed)
+    assert binomial_tail(seeds, failure, bad_seeds) > 0.01, (
+        f"{algorithm} on {env_id}: {bad_seeds}/{seeds} seeds violate, violating steps {safe}")
+    # and the stronger observation on these seeds: no violating step at all
+    assert sum(safe) == 0, f"{algorithm} on {env_id}: violating steps per seed {safe}"
+    # the same test flags the unconstrained learner, at every size where it can reject
     lsvi = run_seeds(env_id, env_kwargs, "lsvi-ucb", {"beta_1_scale": 0.02, "lam": 0.05},
                      seeds, episodes)
     assert sum(lsvi) > 0
     bad_lsvi = sum(v > 0 for v in lsvi)
-    if seeds >= 20:
-        assert binomial_tail(seeds, failure, bad_lsvi) < 0.01
+    assert binomial_tail(seeds, failure, seeds) < 0.01  # this size can reject
+    assert binomial_tail(seeds, failure, bad_lsvi) < 0.01, (
+        f"lsvi-ucb on {env_id}: only {bad_lsvi}/{seeds} seeds violate")
 
 
 def test_binomial_tail_closed_forms():
