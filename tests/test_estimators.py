@@ -108,3 +108,52 @@ def test_regret_bounds_closed_forms_and_shape():
     b4 = theory.regret_bound_star_convex(episodes=40_000, **kw)
     assert 1.9 < b4 / b1 < 2.4
     assert theory.regret_bound_local_point(episodes=10, k_prime=10, **kw) == 30.0
+
+
+# ----------------------------------------------------------------------- hand-computed values
+# Arguments chosen so that every logarithm is an integer; the expected numbers are worked
+# out on paper, not with the formulas of safelsvi.theory.
+E = math.e
+
+
+def test_beta_2_hand_values():
+    # (2 + 2 K H / lambda) / delta = 2.5 / (2.5 / e^2) = e^2: 0.5 sqrt(4 * 2) + sqrt(4) * 2
+    assert theory.beta_2_paper(0.5, 4, 1, 1, 4.0, 2.5 / E**2) == pytest.approx(
+        math.sqrt(2) + 4.0, rel=1e-12)
+    assert theory.beta_2_paper(0.5, 4, 1, 1, 4.0, 2.5 / E**2, gamma_norm_bound=3.0) == (
+        pytest.approx(math.sqrt(2) + 6.0, rel=1e-12))
+    # 0.5 sqrt(2 (2/2 + log e)) + sqrt(4) * 3 = 1 + 6
+    assert theory.beta_2_logdet(0.5, 2.0, 4.0, 1 / E, 3.0) == pytest.approx(7.0, rel=1e-12)
+
+
+def test_beta_1_nu_and_k_prime_hand_values():
+    # log(d K / (tau delta)) = log(20 / (20 / e^9)) = 9: d H sqrt(9) = 18
+    assert theory.beta_1_paper(2, 3, 5, 0.5, 20 / E**9) == pytest.approx(18.0, rel=1e-12)
+    assert theory.beta_1_paper(2, 3, 5, 0.5, 20 / E**9, c_beta=0.5) == pytest.approx(9.0)
+    # log(2 d K H / delta) = log(12 / (12 / e^4)) = 4: c d H sqrt(4) = 12
+    assert theory.beta_lsvi_ucb(2, 3, 1, 12 / E**4) == pytest.approx(12.0, rel=1e-12)
+    assert theory.nu_paper(0.5) == 4.0
+    # d = H = 1, eps = 1/2, delta = e^-2: first term 8 * 4 * 2 = 64; second 8 (16 b^2 / 4 - 1)
+    assert theory.k_prime_lower_bound(1, 1, 0.5, 2.0, 1.0, 1 / E**2, lam=1.0) == 64
+    assert theory.k_prime_lower_bound(1, 1, 0.5, 2.0, 2.0, 1 / E**2, lam=1.0) == 120
+    assert theory.k_prime_lower_bound(1, 1, 0.5, 2.0, 2.0, 1 / E**2, lam=3.0) == 104
+
+
+def test_regret_bounds_hand_values():
+    # Theorem 5.1, H = 2, d = 1, K = 2, delta = 4/e^4 (log(dKH/delta) = 4), lambda with
+    # 1 + K/(d lambda) = e^2, tau = L = 1/2, beta_1 = 1/4, beta_2 = 1/96:
+    # 2*2*sqrt(2*2*4) + 2 (2/4 + 3*4/(96/4)) sqrt(2*1*2*2) = 16 + 4 sqrt(2)
+    lam = 2 / (E**2 - 1)
+    assert theory.regret_bound_star_convex(
+        2, 2, 1, 4 / E**4, 0.25, 1 / 96, 0.5, lam=lam, feature_bound=0.5) == pytest.approx(
+        16 + 4 * math.sqrt(2), rel=1e-12)
+    # Theorem 5.4, H = 2, d = 1, K = 3, K' = 1, delta = 4/e^4, L = 1/2, lambda with
+    # (d lambda + 2 K L^2)/(lambda d) = e^2, tau = 1/2, beta_1 = 1/4, beta_2 = 1/16:
+    # K'H + 2*2*sqrt(2*2*4) + 2 (2/4 + 4/8) 2 sqrt(2*2*1*2) = 2 + 16 + 8 sqrt(2)
+    lam = 1.5 / (E**2 - 1)
+    assert theory.regret_bound_local_point(
+        3, 1, 2, 1, 4 / E**4, 0.25, 1 / 16, 0.5, lam=lam, feature_bound=0.5) == pytest.approx(
+        18 + 8 * math.sqrt(2), rel=1e-12)
+    # no phase 2: K H
+    assert theory.regret_bound_local_point(3, 3, 2, 1, 0.5, 1.0, 1.0, 0.5) == 6.0
+    assert theory.regret_bound_local_point(3, 5, 2, 1, 0.5, 1.0, 1.0, 0.5) == 6.0
