@@ -43,12 +43,15 @@ class ReferencePlanner:
         problem: the environment (protocol methods).
         log: transitions (h, s, a, r, c, s') of all episodes so far (both phases).
         lam, beta_1, nu: the agent's resolved constants.
-        beta_2: callable h -> beta_2 at step h, or None to use the log-determinant form
-            with (sigma, delta, S) given in ``logdet``.
+        beta_2: callable h -> beta_2 at step h, or None to compute it here: the
+            log-determinant form with (sigma, delta, S) given in ``logdet``, or the paper's
+            form of Section 4 with (sigma, K, delta, S) given in ``paper``.
+        beta_2_scale: multiplier on the computed beta_2.
         safe: False for LSVI-UCB.
     """
 
-    def __init__(self, problem, log, lam, beta_1, nu, beta_2=None, logdet=None, safe=True):
+    def __init__(self, problem, log, lam, beta_1, nu, beta_2=None, logdet=None, safe=True,
+                 paper=None, beta_2_scale=1.0):
         self.p, self.lam, self.beta_1, self.nu, self.safe = problem, lam, beta_1, nu, safe
         self.H, self.d = problem.horizon, problem.feature_dim
         self.by_h = [[t for t in log if t[0] == h] for h in range(self.H)]
@@ -74,6 +77,11 @@ class ReferencePlanner:
                 ratio = np.linalg.slogdet(g_gram)[1] - self.d * math.log(self.lam)
                 self.beta_2[h] = sigma * math.sqrt(2 * (0.5 * ratio + math.log(1 / delta))) + (
                     math.sqrt(self.lam) * s_bound)
+            elif paper is not None:
+                sigma, episodes, delta, s_bound = paper
+                self.beta_2[h] = sigma * math.sqrt(self.d * math.log(
+                    (2 + 2 * episodes * self.H / self.lam) / delta)) + math.sqrt(self.lam) * s_bound
+            self.beta_2[h] *= beta_2_scale
         for h in reversed(range(self.H)):
             gram = self.lam * np.eye(self.d)
             rhs = np.zeros(self.d)

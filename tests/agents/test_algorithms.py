@@ -50,17 +50,32 @@ def _run(agent, env, episodes):
 )
 def test_fast_path_matches_slow_reference(make_env, algo, kw):
     env = TransitionLog(make_env())
-    env.reset(seed=7)
+    s1, _ = env.reset(seed=7)
     agent = algo(env, rng=np.random.default_rng(3), episodes=40, **kw)
     _run(agent, env, 12)
     agent._plan()
-    cfg = agent.config
-    if agent.safe and cfg.beta_2_form == "logdet":
-        ref = ReferencePlanner(env.unwrapped, env.log, cfg.lam, agent.beta_1, agent.nu,
-                               logdet=(agent.sigma, cfg.delta, agent.S))
+    # the reference's constants come from the theory's formulas, not from the agent
+    p = env.unwrapped
+    d, H, K, delta, lam = p.feature_dim, p.horizon, 40, 0.05, kw.get("lam", 1.0)
+    scale_1 = kw.get("beta_1_scale", 1.0)
+    if agent.safe:
+        tau0 = np.asarray(p.safe_action_constraint_values(s1, 0)).reshape(-1)
+        tau = min(min(c.upper - t, t - c.lower) for c, t in zip(p.constraints, tau0,
+                                                                 strict=True))
+        beta_1 = scale_1 * d * H * math.sqrt(math.log(d * K / (tau * delta)))
+        nu = 2 / tau
+        constants = (p.cost_noise, delta, math.sqrt(d))
+        if kw.get("beta_2_form") == "logdet":
+            ref = ReferencePlanner(p, env.log, lam, beta_1, nu, logdet=constants)
+        else:
+            ref = ReferencePlanner(p, env.log, lam, beta_1, nu,
+                                   paper=(p.cost_noise, K, delta, math.sqrt(d)),
+                                   beta_2_scale=kw.get("beta_2_scale", 1.0))
+        assert agent.nu == pytest.approx(nu, rel=1e-12)
     else:
-        ref = ReferencePlanner(env.unwrapped, env.log, cfg.lam, agent.beta_1, agent.nu,
-                               beta_2=agent._beta_2, safe=agent.safe)
+        beta_1 = scale_1 * d * H * math.sqrt(math.log(2 * d * K * H / delta))
+        ref = ReferencePlanner(p, env.log, lam, beta_1, 0.0, safe=False)
+    assert agent.beta_1 == pytest.approx(beta_1, rel=1e-12)
     for h in range(agent.H):
         assert np.allclose(agent._w[h], ref.w[h], rtol=0, atol=1e-10)
         assert agent._beta_2(h) == pytest.approx(ref.beta_2[h], abs=1e-10)
