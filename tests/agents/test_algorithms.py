@@ -228,6 +228,42 @@ def test_optimism_holds_with_the_theory_radii():
     assert v_k >= env.optimal_value() - 1e-12
 
 
+def test_optimism_q_dominates_q_star_pointwise_with_nothing_clipped():
+    """Q^k_h(s, a) >= Q*_h(s, a) at every (h, s, a), with radii small enough that no value
+    reaches H.  Deterministic one-hot problem, noise-free data: the regression error is the
+    ridge bias lambda phi^T Lambda^-1 w, at most sqrt(lambda) ||w|| ||phi||_{Lambda^-1}, and
+    ||w|| <= 2 H (four entries, each r + V <= H), so beta_1 = 2 H sqrt(lambda) suffices
+    (the theory's beta_1 bounds the noise on top of this; here there is none)."""
+    env = _Tabular()
+    lam = 1e-4
+    beta_1 = 2 * env.horizon * math.sqrt(lam)
+    agent = SLUCBQVI(env, beta_1=beta_1, lam=lam, beta_2_form="logdet", episodes=10)
+    agent._resolve(0)
+    assert agent.sigma == 0.0  # noise-free costs: beta_2 = sqrt(lambda) S
+    for h in range(env.horizon):  # (s, a) seen 1 to 5 times at step h, noise-free targets
+        for s in (0, 1):
+            for a in (0, 1):
+                c = agent._candidates(s, h)
+                s2 = int(env.NEXT[s, a])
+                nxt = agent._candidates(s2, h + 1) if h + 1 < env.horizon else None
+                for _ in range(1 + (2 * s + a + h) % 5):
+                    agent._store(h, c, a, float(env.R[s, a]), 0.0, nxt)
+    agent._plan()
+    _, q_star = env._vi()
+    gaps = []
+    for h in range(env.horizon):
+        for s in (0, 1):
+            q, adm = agent._greedy_arrays(agent._candidates(s, h), h)
+            assert np.all(adm)  # zero costs, tiny radius: every action estimated safe
+            assert q.max() < env.horizon - 0.5  # nothing near the clip at H
+            gaps.extend(q[1:] - q_star[h][s])  # candidates are [a0, 0, 1]
+    gaps = np.array(gaps)
+    assert np.all(gaps >= 0.0), gaps
+    # the optimism is the bonuses' and nothing more: beta_1 / sqrt(n) + the safety bonus per
+    # step, summed over at most H steps
+    assert gaps.max() < env.horizon * (beta_1 + 2 * agent.nu * agent._beta_2(0) * env.horizon)
+
+
 def test_estimated_safe_set_is_inside_the_true_safe_set_in_test_runs():
     for env_id, algo, kw in [
         ("Merge-v0", "ncs-lsvi", {"k_prime": 30, **FAST}),
