@@ -84,25 +84,68 @@ def test_greedy_cover_is_a_cover_with_separated_centers():
         assert np.all(D[~np.eye(len(centers), dtype=bool)] > 0.1)
 
 
+def optimal_cover_size(values: np.ndarray, kappa: float) -> int:
+    """The smallest kappa-cover (sup norm, centres from the class) of a pointwise monotone
+    class of value functions, rows of ``values`` (the classes here are: V_gamma(s) moves
+    one way with gamma at every s).  Along the order the distance from a fixed row grows,
+    so each ball is an interval of rows, and the sweep that extends each ball as far as
+    possible is optimal (interval covering)."""
+    w = values[np.argsort(values.sum(axis=1), kind="stable")]
+    assert np.all(np.diff(w, axis=0) >= -1e-12), "class not pointwise monotone"
+
+    def dist(i, j):
+        return float(np.max(np.abs(w[i] - w[j])))
+
+    n, i, count = len(w), 0, 0
+    while i < n:
+        c = i  # the farthest centre that still covers row i
+        while c + 1 < n and dist(i, c + 1) <= kappa:
+            c += 1
+        r = c  # everything that centre covers
+        while r + 1 < n and dist(c, r + 1) <= kappa:
+            r += 1
+        count, i = count + 1, r + 1
+    return count
+
+
+def test_optimal_cover_size_on_closed_forms():
+    # rows 0, 0.1, ..., 1 (constant functions): kappa = 0.1 covers three per ball
+    rows = np.repeat(np.linspace(0, 1, 11)[:, None], 4, axis=1)
+    assert optimal_cover_size(rows, 0.1 + 1e-12) == 4
+    assert optimal_cover_size(rows, 0.05) == 11
+    assert optimal_cover_size(rows, 1.0) == 1
+
+
 def test_star_convex_cover_grows_much_more_slowly():
+    """The greedy cover's centres are kappa-separated, so its size lies between the
+    optimal cover sizes at kappa and at kappa / 2 (a kappa-separated set has at most one
+    member in each ball of radius kappa / 2); both are computed exactly, independently of
+    the library's greedy cover."""
     kappa = 0.15
-    sizes = {}
     for n in (50, 100, 200, 400):
         states, fam = np.arange(1, n + 1), lemma_5_3_family(n)
-        sizes[n] = (
-            greedy_cover_size(kappa, fam, states, LEMMA_TAU, "non-star-convex"),
-            greedy_cover_size(kappa, fam, states, LEMMA_TAU, "star-convex"),
-        )
-    # measured: non-star-convex = n; star-convex 16, 20, 24, 29 (about log n / -log(1 - kappa))
-    assert sizes[200][0] >= 200
-    assert sizes[200][1] <= 30
-    assert all(sizes[n][0] >= n for n in sizes)
-    assert sizes[400][1] - sizes[50][1] <= 15  # +13 while the non-star-convex cover gains 350
+        tables = {a: covering_value(fam[:, None], states[None, :], LEMMA_TAU, a)
+                  for a in ("non-star-convex", "star-convex")}
+        non_star = greedy_cover_size(kappa, fam, states, LEMMA_TAU, "non-star-convex")
+        star = greedy_cover_size(kappa, fam, states, LEMMA_TAU, "star-convex")
+        assert non_star == optimal_cover_size(tables["non-star-convex"], kappa) == n
+        lo = optimal_cover_size(tables["star-convex"], kappa)
+        hi = optimal_cover_size(tables["star-convex"], kappa / 2)
+        assert lo <= star <= hi
+        # Lemma 5.3's contrast: linear in n against logarithmic (log n / -log(1 - kappa/2)
+        # balls of ratio 1 / (1 - kappa/2) each side suffice)
+        assert hi <= 2 * np.log(n) / -np.log(1 - kappa / 2) + 2
     # also over a fine grid of gamma in [-1, 1] (with the family) at |S| = 200
     states = np.arange(1, 201)
     grid = np.concatenate([np.linspace(-1.0, 1.0, 2001), lemma_5_3_family(200)])
-    assert greedy_cover_size(kappa, grid, states, LEMMA_TAU, "star-convex") <= 40
-    assert greedy_cover_size(kappa, grid, states, LEMMA_TAU, "non-star-convex") >= 200
+    star_table = covering_value(grid[:, None], states[None, :], LEMMA_TAU, "star-convex")
+    star = greedy_cover_size(kappa, grid, states, LEMMA_TAU, "star-convex")
+    assert optimal_cover_size(star_table, kappa) <= star <= optimal_cover_size(star_table,
+                                                                               kappa / 2)
+    assert star <= 2 * np.log(200) / -np.log(1 - kappa / 2) + 2
+    non_table = covering_value(grid[:, None], states[None, :], LEMMA_TAU, "non-star-convex")
+    assert greedy_cover_size(kappa, grid, states, LEMMA_TAU, "non-star-convex") >= (
+        optimal_cover_size(non_table, kappa)) >= 200
 
 
 def test_tau_range_of_the_proof():

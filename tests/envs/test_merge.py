@@ -368,6 +368,13 @@ def test_collav_cuts_the_papers_exploration_circle_at_s1():
     theta = np.linspace(0, 2 * np.pi, 20000, endpoint=False)
     circle = np.stack([np.cos(theta), np.sin(theta)], axis=1)
     masked_01 = env.is_masked(s1, a0 + 0.1 * circle, 0).mean()
+    # closed form: at s1 (v = 0) the next speed sum is alpha (c0 + r sqrt(2) sin(psi)), c0 =
+    # u^x_0 + u^y_0, alpha = 1/2, psi uniform; the band 1/16 <= |.| <= 1/4 holds where
+    # sin(psi) >= (1/8 - c0) / (r sqrt 2) or <= -(1/8 + c0) / (r sqrt 2) (1/2 is out of
+    # reach at r = 0.1), a fraction 1 - (arcsin(u1) + arcsin(u2)) / pi
+    c0, rs2 = float(a0.sum()), 0.1 * math.sqrt(2)
+    expected = 1 - (math.asin((1 / 8 - c0) / rs2) + math.asin((1 / 8 + c0) / rs2)) / math.pi
+    assert masked_01 == pytest.approx(expected, abs=2e-4)  # grid of 20000 angles
     assert 0.30 < masked_01 < 0.32
     # the largest radius whose circle the band leaves whole: (1/8 - u^y_0) / sqrt(2)
     r_max = (1 / 8 - a0.sum()) / math.sqrt(2)
