@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -53,6 +54,34 @@ def test_smoke_benchmark_writes_expected_json(tmp_path):
                             "speedup_same_data"], "reference")
         assert q["max_abs_w_difference"] < 1e-8  # the reference computes the same w
         assert q["max_relative_cached_norm_error"] < 1e-8  # and the same per-pair norms
+
+    # relations between the numbers that a wrong count or a wrong timing would break
+    for block in data["plan"]:
+        horizon = {"Merge-v0": 3, "LinearMDP-v0": 3}[block["env"]]
+        by_algo = {}
+        for r in block["results"]:
+            # every stored next state of steps h < H-1 carries the same candidate columns
+            # here: pairs = (H - 1) rows n_candidates, rows = one per stored episode
+            assert r["pairs"] == (horizon - 1) * r["rows_at_last_timed_call"] * (
+                r["n_candidates"]), r
+            assert r["rows_at_last_timed_call"] == r["k"] + r["reps"] + 1
+            if "reference" in r:  # the reference evaluates exactly the pairs we time
+                assert r["reference"]["pairs"] == r["pairs"]
+                assert r["reference"]["rows"] == r["rows_at_last_timed_call"]
+            by_algo.setdefault(r["algorithm"], []).append(r)
+        for rows_of in by_algo.values():
+            rows_of.sort(key=lambda r: r["k"])
+            for small, big in itertools.pairwise(rows_of):
+                # a plan over more pairs does not take less time (half of it, for timing
+                # noise): ns/pair of the bigger k >= 0.5 pairs_small / pairs_big of the
+                # smaller one's
+                assert big["pairs"] > small["pairs"]
+                assert big["ns_per_pair"] * big["pairs"] >= 0.5 * (
+                    small["ns_per_pair"] * small["pairs"]), (small, big)
+    # the table is the blocks' rows
+    assert sorted((r["kernel"], r["algorithm"], r["k"], r["pairs"]) for r in rows) == sorted(
+        (b["kernel"], r["algorithm"], r["k"], r["pairs"]) for b in data["plan"]
+        for r in b["results"])
 
     assert data["rlberry"]["status"] in ("ok", "skipped", "failed")
 
