@@ -41,28 +41,33 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = Path(__file__).resolve().parent / "results"
 PYTEST = "python -m pytest -q -x -p no:cacheprovider"
+CAP = "tests/agents/test_exploration_cap.py"
+ALGO = "tests/agents/test_algorithms.py"
 
 TARGETS: dict[str, dict] = {
     # the exploration draw and its cap, the safe-set test, the bonuses (Algorithm 1)
     "safe-set": {
         "module": "src/safelsvi/agents/ncs_lsvi.py",
-        "functions": ["explore_action", "translated_thresholds", "_evaluate", "_true_safe"],
-        "tests": ["tests/agents/test_exploration_cap.py",
-                  "tests/agents/test_algorithms.py::test_fast_path_matches_slow_reference",
-                  "tests/agents/test_algorithms.py::test_exact_gamma_and_zero_radius_give_the_"
-                  "true_safe_set",
-                  "tests/agents/test_algorithms.py::test_debug_mode_catches_a_truly_unsafe_"
-                  "action_in_the_safe_set"],
+        "functions": ["explore_action", "translated_thresholds", "_evaluate"],
+        "tests": ["tests/agents/test_safe_set.py",
+                  CAP + "::test_explore_action_draws_at_the_cauchy_schwarz_radius",
+                  CAP + "::test_explore_action_plays_a0_without_slack",
+                  CAP + "::test_explore_action_plays_a0_when_the_sampler_finds_nothing",
+                  ALGO + "::test_exact_gamma_and_zero_radius_give_the_true_safe_set",
+                  ALGO + "::test_fast_path_matches_slow_reference",
+                  CAP + "::test_phase_one_on_drift_lane_never_violates",
+                  CAP + "::test_the_cap_binds_at_every_reachable_state_and_the_uncapped_draw_"
+                  "is_unsafe",
+                  ALGO + "::test_debug_mode_catches_a_truly_unsafe_action_in_the_safe_set"],
     },
     # the radii as the agent resolves them, and the guarantee bookkeeping
     "radii": {
         "module": "src/safelsvi/agents/ncs_lsvi.py",
         "functions": ["NCSLSVI._beta_2", "NCSLSVI._check_guarantee"],
-        "tests": ["tests/agents/test_algorithms.py::test_defaults_follow_the_theory",
-                  "tests/agents/test_algorithms.py::test_scaled_radius_warns_and_is_recorded",
-                  "tests/agents/test_algorithms.py::test_fast_path_matches_slow_reference",
-                  "tests/agents/test_exploration_cap.py",
-                  "tests/agents/test_radii.py"],
+        "tests": ["tests/agents/test_radii.py",
+                  ALGO + "::test_defaults_follow_the_theory",
+                  ALGO + "::test_scaled_radius_warns_and_is_recorded",
+                  ALGO + "::test_fast_path_matches_slow_reference"],
     },
     "theory": {
         "module": "src/safelsvi/theory.py",
