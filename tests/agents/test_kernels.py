@@ -127,6 +127,13 @@ def test_kernel_admissibility_decides_the_maximum(kernel):
                                         np.zeros((1, 4)), qg, w, gamma, none_v, none_m,
                                         none_v, none_m, 0.0, 1.0, 1.0, 4.0, True, kernel=kernel)
         assert out[0] == pytest.approx(value, abs=1e-12), (upper, lower)
+    # V = min(max Q, H): with H = 1.5 the best admissible Q (2) is clipped, and a0's 0 is not
+    for upper, lower, value in [(0.5, -1.0, 1.5), (0.375 - 1e-9, 0.3, 0.0)]:
+        out = kernels.next_state_values(phi, valid, np.array([[upper]]), np.array([[lower]]),
+                                        np.zeros((1, 4)), np.zeros((1, 4)), w, gamma, none_v,
+                                        none_m, none_v, none_m, 0.0, 1.0, 1.0, 1.5, True,
+                                        kernel=kernel)
+        assert out[0] == pytest.approx(value, abs=1e-12), upper
 
 
 def test_kernels_agree_with_each_other():
