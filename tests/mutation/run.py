@@ -84,11 +84,8 @@ TARGETS: dict[str, dict] = {
     "accounting": {
         "module": "src/safelsvi/agents/ncs_lsvi.py",
         "functions": ["_episode_row"],
-        "tests": ["tests/agents/test_algorithms.py::test_record_columns_and_regret_definition",
-                  "tests/agents/test_algorithms.py::test_safe_baseline_has_constant_regret_and_"
-                  "no_violation",
-                  "tests/agents/test_algorithms.py::test_lsvi_ucb_leaves_the_lane_on_merge",
-                  "tests/agents/test_exploration_cap.py"],
+        "tests": ["tests/agents/test_accounting.py",
+                  ALGO + "::test_record_columns_and_regret_definition"],
     },
     # ridge regression, Sherman-Morrison and the log-determinant
     "ridge": {
