@@ -80,6 +80,8 @@ class _Recorder:
         (0.3, 2.0, [1.0], [-0.1], 0.05),  # lower threshold binds: 0.1 / 2
         (0.3, 4.0, [0.8, 0.6], [-0.9, -2.0], 0.15),  # the smallest of m constraints
         (0.3, 0.0, [0.01], [-0.01], 0.3),  # S = 0: no cap needed
+        (0.3, 0.5, [0.1], [-1.0], 0.2),  # S < 1 divides: 0.1 / 0.5
+        (0.3, 1.0, [0.1], [-1.0], 0.1),  # S = 1
     ],
 )
 def test_explore_action_draws_at_the_cauchy_schwarz_radius(eps, s_bound, upper, lower,
