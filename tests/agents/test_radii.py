@@ -65,8 +65,10 @@ def _notes(**kw):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", GuaranteeWarning)
         _, agent = _agent(**kw)
-    warned = [str(w.message) for w in caught if issubclass(w.category, GuaranteeWarning)]
+    warned = [w for w in caught if issubclass(w.category, GuaranteeWarning)]
     assert len(warned) == len(agent.guarantee_notes)
+    # attributed to the line that played the first episode (here, in this file)
+    assert all(w.filename == __file__ for w in warned), [w.filename for w in warned]
     return agent.guarantee_notes
 
 
@@ -75,6 +77,7 @@ def test_guarantee_notes_name_each_voiding_setting_and_only_those():
     formula = _paper(env.cost_noise, 5, 50, 3, 1.0, 0.05, math.sqrt(5))
     declared = env.constraints[0].gamma_norm
     assert _notes() == []
+    assert _notes(beta_2_scale=1.7) == []  # a larger radius keeps the guarantee
     assert _notes(beta_2_scale=1.0, beta_2=formula * 1.001) == []
     assert _notes(gamma_norm_bound=declared) == []
     assert _notes(sigma=env.cost_noise) == []
