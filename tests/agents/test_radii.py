@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from safelsvi import theory
 from safelsvi.agents import NCSLSVI, GuaranteeWarning
 from safelsvi.envs.linear_mdp import LinearMDPEnv
 from safelsvi.envs.merge import MergeEnv
@@ -19,8 +21,13 @@ def _agent(env=None, episodes=50, **kw):
     env.reset(seed=0)
     agent = NCSLSVI(env, k_prime=8, episodes=episodes, rng=np.random.default_rng(0), **kw)
     for _ in range(10):
-        agent.run_episode(env)
+        agent.run_episode(env)  # the first episode resolves the radii
     return env, agent
+
+
+#: the line that plays the first episode, where guarantee warnings must point
+RUN_LINE = next(i for i, line in enumerate(Path(__file__).read_text().splitlines(), 1)
+                if "the first episode resolves the radii" in line)
 
 
 def _paper(sigma, d, K, H, lam, delta, s):
@@ -44,7 +51,8 @@ def test_paper_form(scale):
 @pytest.mark.parametrize(("scale", "s_bound"), [(1.0, None), (2.5, 3.0)])
 def test_log_determinant_form_follows_each_steps_gram_matrix(scale, s_bound):
     kw = {} if s_bound is None else {"gamma_norm_bound": s_bound}
-    env, agent = _agent(beta_2_form="logdet", lam=0.05, delta=0.1, beta_2_scale=scale, **kw)
+    form = "".join(["log", "det"])  # a string built at run time, as a parsed config's is
+    env, agent = _agent(beta_2_form=form, lam=0.05, delta=0.1, beta_2_scale=scale, **kw)
     s = math.sqrt(5) if s_bound is None else s_bound
     values = []
     for h in range(3):
@@ -67,8 +75,9 @@ def _notes(**kw):
         _, agent = _agent(**kw)
     warned = [w for w in caught if issubclass(w.category, GuaranteeWarning)]
     assert len(warned) == len(agent.guarantee_notes)
-    # attributed to the line that played the first episode (here, in this file)
-    assert all(w.filename == __file__ for w in warned), [w.filename for w in warned]
+    # attributed to the line that played the first episode
+    assert all((w.filename, w.lineno) == (__file__, RUN_LINE) for w in warned), [
+        (w.filename, w.lineno) for w in warned]
     return agent.guarantee_notes
 
 
@@ -78,6 +87,10 @@ def test_guarantee_notes_name_each_voiding_setting_and_only_those():
     declared = env.constraints[0].gamma_norm
     assert _notes() == []
     assert _notes(beta_2_scale=1.7) == []  # a larger radius keeps the guarantee
+    assert _notes(beta_2=formula / 5, beta_2_scale=6.0) == []  # the product is what counts
+    exact = theory.beta_2_paper(env.cost_noise, 5, 50, 3, 1.0, 0.05, math.sqrt(5))
+    assert _notes(beta_2=exact) == []  # equal to the paper's radius keeps it
+    assert _notes(sigma=env.cost_noise * 2) == []  # a larger sigma keeps it
     assert _notes(beta_2_scale=1.0, beta_2=formula * 1.001) == []
     assert _notes(gamma_norm_bound=declared) == []
     assert _notes(sigma=env.cost_noise) == []
