@@ -178,3 +178,24 @@ def test_cached_quadratic_forms_stay_within_1e9_of_exact_after_many_updates():
         rel_g = np.abs(data.qg.view - exact_g)[moved] / exact_g[moved]
         assert rel_q.max() < 1e-9
         assert rel_g.max() < 1e-9
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_downdated_forms_below_zero_are_clipped_at_zero(kernel):
+    """Cached forms that a downdate takes below zero (rounding drift) count as 0, so the
+    bonuses and widths vanish instead of turning into NaN."""
+    rng = np.random.default_rng(7)
+    k, d, n, m, j = 4, 3, 5, 1, 2
+    phi = rng.normal(size=(k, d, n))
+    valid = np.ones((k, n), dtype=bool)
+    upper, lower = np.full((k, m), 10.0), np.full((k, m), -10.0)
+    w, gamma = rng.normal(size=d), rng.normal(size=(d, m))
+    u = rng.normal(size=(j, d))
+    v = u.T.copy()  # L^-1 = I
+    mm = np.linalg.inv(np.eye(j) + u @ v)
+    qq, qg = np.zeros((k, n)), np.zeros((k, n))  # stale caches: every downdate goes negative
+    got = kernels.next_state_values(phi, valid, upper, lower, qq, qg, w, gamma, v, mm, v, mm,
+                                    0.5, 0.5, 2.0, 100.0, True, kernel=kernel)
+    assert np.all(qq == 0.0) and np.all(qg == 0.0)
+    # with zero forms: Q = <phi, w>, every candidate admissible (|pred| < 10)
+    assert np.allclose(got, np.max(np.einsum("kdn,d->kn", phi, w), axis=1), rtol=0, atol=1e-12)
