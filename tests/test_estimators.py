@@ -157,3 +157,20 @@ def test_regret_bounds_hand_values():
     # no phase 2: K H
     assert theory.regret_bound_local_point(3, 3, 2, 1, 0.5, 1.0, 1.0, 0.5) == 6.0
     assert theory.regret_bound_local_point(3, 5, 2, 1, 0.5, 1.0, 1.0, 0.5) == 6.0
+
+
+def test_out_of_range_arguments_are_refused_by_every_formula():
+    for tau in (0.0, -0.5, float("nan")):
+        with pytest.raises(ValueError, match="tau must be > 0"):
+            theory.nu_paper(tau)
+    for bad in (0.0, 1.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match="delta"):
+            theory.beta_2_logdet(0.1, 1.0, 1.0, bad, 1.0)
+        with pytest.raises(ValueError, match="delta"):
+            theory.beta_1_paper(2, 3, 10, 0.5, bad)
+    # the edges of the open interval (0, 1) are accepted just inside
+    assert math.isfinite(theory.beta_2_logdet(0.1, 1.0, 1.0, 1 - 1e-12, 1.0))
+    assert math.isfinite(theory.beta_2_logdet(0.1, 1.0, 1.0, 1e-300, 1.0))
+    for eps, iota in ((0.0, 1.0), (1.0, 0.0), (-1.0, 1.0)):
+        with pytest.raises(ValueError, match="epsilon and iota"):
+            theory.k_prime_lower_bound(2, 3, eps, iota, 1.0, 0.1)
