@@ -184,10 +184,10 @@ def test_confidence_event_holds_within_delta_and_half_radius_is_rejected(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_confidence_event_full_size_and_power(name):
-    """400 seeds of the default K per configuration: 12,000 Merge-v0 episodes (about 3 min of
-    one idle core, 8 min on a loaded one), 16,000 LinearMDP-v0 episodes (about 1 min) per
-    LinearMDP case.  Checks the event at beta_2 over 400 seeds and that the default size
-    detects the radius fractions stated in the module docstring."""
+    """400 seeds of the default K per configuration: 12,000 Merge-v0 episodes (494 s
+    measured on a shared 2-core machine at load average 8), 16,000 LinearMDP-v0 episodes
+    per LinearMDP case (56 s and 54 s there).  Checks the event at beta_2 over 400 seeds and
+    that the default size detects the radius fractions stated in the module docstring."""
     make_env, _, seeds, episodes = CONFIGS[name]
     horizon = make_env().horizon
     ratios = _measure(name, 400, episodes)
