@@ -20,7 +20,7 @@ call and are killed by any test, so they would only inflate the score.
 The run happens in a temporary copy of ``src/``, ``tests/``, ``benchmarks/`` and
 ``pyproject.toml``: the working tree is never modified, and an interrupted run leaves
 nothing behind.  The result of each target (score, and every surviving mutant with its
-diff) is written to ``tests/mutation/results/<target>.json``; ``tests/MUTATION.md``
+diff) is written to ``tests/mutation/reports/<target>.json``; ``tests/MUTATION.md``
 holds the analysed report.
 """
 
@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-RESULTS = Path(__file__).resolve().parent / "results"
+RESULTS = Path(__file__).resolve().parent / "reports"
 PYTEST = "python -m pytest -q -x -p no:cacheprovider"
 CAP = "tests/agents/test_exploration_cap.py"
 ALGO = "tests/agents/test_algorithms.py"
@@ -278,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         workdir = Path(tmp)
         for part in ("src", "tests", "benchmarks"):
             shutil.copytree(ROOT / part, workdir / part,
-                            ignore=shutil.ignore_patterns("__pycache__", "results"))
+                            ignore=shutil.ignore_patterns("__pycache__", "results", "reports"))
         shutil.copy(ROOT / "pyproject.toml", workdir / "pyproject.toml")
         for name in args.targets or list(TARGETS):
             out = run_target(name, workdir, count_only=args.count)
