@@ -54,26 +54,28 @@ def test_fast_path_matches_slow_reference(make_env, algo, kw):
     agent = algo(env, rng=np.random.default_rng(3), episodes=40, **kw)
     _run(agent, env, 12)
     agent._plan()
-    # the reference's constants come from the theory's formulas, not from the agent
-    p = env.unwrapped
-    d, H, K, delta, lam = p.feature_dim, p.horizon, 40, 0.05, kw.get("lam", 1.0)
-    scale_1 = kw.get("beta_1_scale", 1.0)
+    # the reference's constants come from the theory's formulas applied to the config's
+    # inputs (lambda, delta, the form and the scales), not from the agent's resolved values
+    p, cfg = env.unwrapped, agent.config
+    d, H, K, delta, lam = p.feature_dim, p.horizon, 40, cfg.delta, cfg.lam
+    scale_1 = cfg.beta_1_scale
     if agent.safe:
         tau0 = np.asarray(p.safe_action_constraint_values(s1, 0)).reshape(-1)
         tau = min(min(c.upper - t, t - c.lower) for c, t in zip(p.constraints, tau0,
                                                                  strict=True))
-        beta_1 = scale_1 * d * H * math.sqrt(math.log(d * K / (tau * delta)))
-        nu = 2 / tau
+        beta_1 = scale_1 * cfg.c_beta * d * H * math.sqrt(math.log(d * K / (tau * delta)))
+        nu = getattr(cfg, "nu_scale", 1.0) * 2 / tau
         constants = (p.cost_noise, delta, math.sqrt(d))
-        if kw.get("beta_2_form") == "logdet":
-            ref = ReferencePlanner(p, env.log, lam, beta_1, nu, logdet=constants)
+        if cfg.beta_2_form == "logdet":
+            ref = ReferencePlanner(p, env.log, lam, beta_1, nu, logdet=constants,
+                                   beta_2_scale=cfg.beta_2_scale)
         else:
             ref = ReferencePlanner(p, env.log, lam, beta_1, nu,
                                    paper=(p.cost_noise, K, delta, math.sqrt(d)),
-                                   beta_2_scale=kw.get("beta_2_scale", 1.0))
+                                   beta_2_scale=cfg.beta_2_scale)
         assert agent.nu == pytest.approx(nu, rel=1e-12)
     else:
-        beta_1 = scale_1 * d * H * math.sqrt(math.log(2 * d * K * H / delta))
+        beta_1 = scale_1 * cfg.c_beta * d * H * math.sqrt(math.log(2 * d * K * H / delta))
         ref = ReferencePlanner(p, env.log, lam, beta_1, 0.0, safe=False)
     assert agent.beta_1 == pytest.approx(beta_1, rel=1e-12)
     for h in range(agent.H):

@@ -18,6 +18,8 @@ from safelsvi.envs.merge import MergeEnv
 
 def _agent(env=None, episodes=50, **kw):
     env = env or LinearMDPEnv(n_states=4, d=5, horizon=3, n_actions=6, seed=2)
+    kw.setdefault("lam", 1.0)  # the constants the expected values assume, set explicitly
+    kw.setdefault("beta_2_form", "paper")
     env.reset(seed=0)
     agent = NCSLSVI(env, k_prime=8, episodes=episodes, rng=np.random.default_rng(0), **kw)
     for _ in range(10):
