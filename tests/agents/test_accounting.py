@@ -60,13 +60,16 @@ def test_merge_safe_baseline_regret_uses_the_noise_free_return_of_a0():
 
 
 class _StepLog(gym.Wrapper):
-    """Keeps every step's info."""
+    """Keeps every step's info and the noise-free constraint value of the step's action."""
 
     def __init__(self, env):
         super().__init__(env)
-        self.infos = []
+        self.infos, self.costs = [], []
 
     def step(self, action):
+        p = self.env.unwrapped
+        s, h = p.state, p.step_index
+        self.costs.append(float(p.true_constraint_values(s, np.asarray(action)[None], h)[0, 0]))
         out = self.env.step(action)
         self.infos.append(out[4])
         return out
@@ -82,7 +85,7 @@ def test_violations_and_margins_match_the_environments_own_step_info(algorithm, 
     H = env.unwrapped.horizon
     per_step = np.array([i["violation"] for i in env.infos]).reshape(30, H)
     margins = np.array([i["margin"] for i in env.infos]).reshape(30, H)
-    costs = np.array([i["true_cost"] for i in env.infos]).reshape(30, H)
+    costs = np.array(env.costs).reshape(30, H)
     assert np.array_equal(rec["violations"], per_step.sum(axis=1))
     assert np.allclose(rec["min_true_margin"], margins.min(axis=1), rtol=0, atol=1e-12)
     assert np.allclose(rec["step_constraint_values"][:, :, 0], costs, rtol=0, atol=1e-12)

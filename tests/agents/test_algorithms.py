@@ -239,7 +239,8 @@ def test_optimism_q_dominates_q_star_pointwise_with_nothing_clipped():
     env = _Tabular()
     lam = 1e-4
     beta_1 = 2 * env.horizon * math.sqrt(lam)
-    agent = SLUCBQVI(env, beta_1=beta_1, lam=lam, beta_2_form="logdet", episodes=10)
+    agent = SLUCBQVI(env, beta_1=beta_1, beta_1_scale=1.0, lam=lam, beta_2_form="logdet",
+                     episodes=10)
     agent._resolve(0)
     assert agent.sigma == 0.0  # noise-free costs: beta_2 = sqrt(lambda) S
     for h in range(env.horizon):  # (s, a) seen 1 to 5 times at step h, noise-free targets
