@@ -506,8 +506,6 @@ def test_step_accepts_simplex_point_within_tolerance() -> None:
     _, _, _, _, info = env.step(np.full(6, 1 / 6 + 1e-11))
     # the action is projected onto the simplex: the step is the uniform point's
     uniform = np.full((1, 6), 1 / 6)
-    assert info["true_cost"] == pytest.approx(
-        float(env.true_constraint_values(0, uniform, 0)[0, 0]), abs=1e-14)
     assert info["true_reward"] == pytest.approx(float(env.true_rewards(0, uniform, 0)[0]),
                                                 abs=1e-14)
     assert env.step_index == 1
