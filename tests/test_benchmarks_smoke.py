@@ -1,7 +1,12 @@
-"""`python -m benchmarks --smoke` runs and writes the JSON it promises (no time thresholds)."""
+"""`python -m benchmarks --smoke` runs and writes the JSON it promises.
+
+No time thresholds; the counts must add up (pairs from rows and candidates, the
+reference's pairs), and a plan over more pairs must not be much faster than one over fewer.
+"""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -55,6 +60,38 @@ def test_smoke_benchmark_writes_expected_json(tmp_path):
                             "speedup_same_data"], "reference")
         assert q["max_abs_w_difference"] < 1e-8  # the reference computes the same w
         assert q["max_relative_cached_norm_error"] < 1e-8  # and the same per-pair norms
+
+    # relations between the numbers that a wrong count or a wrong timing would break
+    for block in data["plan"]:
+        horizon = {"Merge-v0": 3, "LinearMDP-v0": 3}[block["env"]]
+        by_algo = {}
+        for r in block["results"]:
+            # every stored next state of steps h < H-1 carries the same candidate columns
+            # here: pairs = (H - 1) rows n_candidates, rows = one per stored episode
+            assert r["pairs"] == (horizon - 1) * r["rows_at_last_timed_call"] * (
+                r["n_candidates"]), r
+            assert r["rows_at_last_timed_call"] == r["k"] + r["reps"] + 1
+            if "reference" in r:  # the reference evaluates exactly the pairs we time
+                assert r["reference"]["pairs"] == r["pairs"]
+                assert r["reference"]["rows"] == r["rows_at_last_timed_call"]
+            by_algo.setdefault(r["algorithm"], []).append(r)
+        # timing relation on the algorithm the benchmark warms up first (plan.py warms the
+        # kernel with task["algorithms"][0]); LSVI-UCB's first smoke timings are cold
+        for algorithm, rows_of in by_algo.items():
+            if algorithm != "ncs-lsvi":
+                continue
+            rows_of.sort(key=lambda r: r["k"])
+            for small, big in itertools.pairwise(rows_of):
+                # a plan over more pairs does not take much less time: the fastest timed
+                # call of the bigger k, times its pairs, is at least a fifth of the smaller
+                # k's (a fifth: timing noise on a shared machine reaches 5x in smoke runs)
+                assert big["pairs"] > small["pairs"]
+                assert big["ns_per_pair_min"] * big["pairs"] >= 0.2 * (
+                    small["ns_per_pair_min"] * small["pairs"]), (small, big)
+    # the table is the blocks' rows
+    assert sorted((r["kernel"], r["algorithm"], r["k"], r["pairs"]) for r in rows) == sorted(
+        (b["kernel"], r["algorithm"], r["k"], r["pairs"]) for b in data["plan"]
+        for r in b["results"])
 
     assert data["rlberry"]["status"] in ("ok", "skipped", "failed")
 

@@ -51,17 +51,34 @@ def _run(agent, env, episodes):
 )
 def test_fast_path_matches_slow_reference(make_env, algo, kw):
     env = TransitionLog(make_env())
-    env.reset(seed=7)
+    s1, _ = env.reset(seed=7)
     agent = algo(env, rng=np.random.default_rng(3), episodes=40, **kw)
     _run(agent, env, 12)
     agent._plan()
-    cfg = agent.config
-    if agent.safe and cfg.beta_2_form == "logdet":
-        ref = ReferencePlanner(env.unwrapped, env.log, cfg.lam, agent.beta_1, agent.nu,
-                               logdet=(agent.sigma, cfg.delta, agent.S))
+    # the reference's constants come from the theory's formulas applied to the config's
+    # inputs (lambda, delta, the form and the scales), not from the agent's resolved values
+    p, cfg = env.unwrapped, agent.config
+    d, H, K, delta, lam = p.feature_dim, p.horizon, 40, cfg.delta, cfg.lam
+    scale_1 = cfg.beta_1_scale
+    if agent.safe:
+        tau0 = np.asarray(p.safe_action_constraint_values(s1, 0)).reshape(-1)
+        tau = min(min(c.upper - t, t - c.lower) for c, t in zip(p.constraints, tau0,
+                                                                 strict=True))
+        beta_1 = scale_1 * cfg.c_beta * d * H * math.sqrt(math.log(d * K / (tau * delta)))
+        nu = getattr(cfg, "nu_scale", 1.0) * 2 / tau
+        constants = (p.cost_noise, delta, math.sqrt(d))
+        if cfg.beta_2_form == "logdet":
+            ref = ReferencePlanner(p, env.log, lam, beta_1, nu, logdet=constants,
+                                   beta_2_scale=cfg.beta_2_scale)
+        else:
+            ref = ReferencePlanner(p, env.log, lam, beta_1, nu,
+                                   paper=(p.cost_noise, K, delta, math.sqrt(d)),
+                                   beta_2_scale=cfg.beta_2_scale)
+        assert agent.nu == pytest.approx(nu, rel=1e-12)
     else:
-        ref = ReferencePlanner(env.unwrapped, env.log, cfg.lam, agent.beta_1, agent.nu,
-                               beta_2=agent._beta_2, safe=agent.safe)
+        beta_1 = scale_1 * cfg.c_beta * d * H * math.sqrt(math.log(2 * d * K * H / delta))
+        ref = ReferencePlanner(p, env.log, lam, beta_1, 0.0, safe=False)
+    assert agent.beta_1 == pytest.approx(beta_1, rel=1e-12)
     for h in range(agent.H):
         assert np.allclose(agent._w[h], ref.w[h], rtol=0, atol=1e-10)
         assert agent._beta_2(h) == pytest.approx(ref.beta_2[h], abs=1e-10)
@@ -213,6 +230,43 @@ def test_optimism_holds_with_the_theory_radii():
     q, adm = agent._greedy_arrays(agent._candidates(s1, 0), 0)
     v_k = min(np.max(np.where(adm, q, -np.inf)), env.horizon)
     assert v_k >= env.optimal_value() - 1e-12
+
+
+def test_optimism_q_dominates_q_star_pointwise_with_nothing_clipped():
+    """Q^k_h(s, a) >= Q*_h(s, a) at every (h, s, a), with radii small enough that no value
+    reaches H.  Deterministic one-hot problem, noise-free data: the regression error is the
+    ridge bias lambda phi^T Lambda^-1 w, at most sqrt(lambda) ||w|| ||phi||_{Lambda^-1}, and
+    ||w|| <= 2 H (four entries, each r + V <= H), so beta_1 = 2 H sqrt(lambda) suffices
+    (the theory's beta_1 bounds the noise on top of this; here there is none)."""
+    env = _Tabular()
+    lam = 1e-4
+    beta_1 = 2 * env.horizon * math.sqrt(lam)
+    agent = SLUCBQVI(env, beta_1=beta_1, beta_1_scale=1.0, lam=lam, beta_2_form="logdet",
+                     episodes=10)
+    agent._resolve(0)
+    assert agent.sigma == 0.0  # noise-free costs: beta_2 = sqrt(lambda) S
+    for h in range(env.horizon):  # (s, a) seen 1 to 5 times at step h, noise-free targets
+        for s in (0, 1):
+            for a in (0, 1):
+                c = agent._candidates(s, h)
+                s2 = int(env.NEXT[s, a])
+                nxt = agent._candidates(s2, h + 1) if h + 1 < env.horizon else None
+                for _ in range(1 + (2 * s + a + h) % 5):
+                    agent._store(h, c, a, float(env.R[s, a]), 0.0, nxt)
+    agent._plan()
+    _, q_star = env._vi()
+    gaps = []
+    for h in range(env.horizon):
+        for s in (0, 1):
+            q, adm = agent._greedy_arrays(agent._candidates(s, h), h)
+            assert np.all(adm)  # zero costs, tiny radius: every action estimated safe
+            assert q.max() < env.horizon - 0.5  # nothing near the clip at H
+            gaps.extend(q[1:] - q_star[h][s])  # candidates are [a0, 0, 1]
+    gaps = np.array(gaps)
+    assert np.all(gaps >= 0.0), gaps
+    # the optimism is the bonuses' and nothing more: beta_1 / sqrt(n) + the safety bonus per
+    # step, summed over at most H steps
+    assert gaps.max() < env.horizon * (beta_1 + 2 * agent.nu * agent._beta_2(0) * env.horizon)
 
 
 def test_estimated_safe_set_is_inside_the_true_safe_set_in_test_runs():

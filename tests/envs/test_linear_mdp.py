@@ -536,7 +536,12 @@ def test_action_space_samples_are_valid_actions() -> None:
 def test_step_accepts_simplex_point_within_tolerance() -> None:
     env = LinearMDPEnv()
     env.reset()
-    env.step(np.full(6, 1 / 6 + 1e-11))
+    _, _, _, _, info = env.step(np.full(6, 1 / 6 + 1e-11))
+    # the action is projected onto the simplex: the step is the uniform point's
+    uniform = np.full((1, 6), 1 / 6)
+    assert info["true_reward"] == pytest.approx(float(env.true_rewards(0, uniform, 0)[0]),
+                                                abs=1e-14)
+    assert env.step_index == 1
 
 
 # --------------------------------------------------------------------------- registration
