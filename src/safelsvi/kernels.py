@@ -21,6 +21,7 @@ instead of d^2; a periodic exact recomputation bounds the drift.
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import numpy as np
 
@@ -81,7 +82,7 @@ def _values_numpy(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, be
     q = _project(phi, w[:, None])[..., 0] + beta_1 * np.sqrt(qq)
     if safe:
         width = beta_2 * np.sqrt(qg)
-        q += nu * horizon * width
+        q += nu[:, None] * horizon * width
         pred = _project(phi, gamma)
         pred -= pred[:, :1, :]
         wd = width[..., None]
@@ -163,9 +164,10 @@ if _numba is not None:  # pragma: no branch
                 q[a] = lin[a] + beta_1 * np.sqrt(qq[r, a])
                 ok[a] = valid[r, a]
             if safe:
+                nu_r = nu[r]
                 for a in range(n):
                     width[a] = beta_2 * np.sqrt(qg[r, a])
-                    q[a] += nu * horizon * width[a]
+                    q[a] += nu_r * horizon * width[a]
                 for c in range(m):
                     p0, up, low = pred[c, 0], upper[r, c], lower[r, c]
                     for a in range(n):
@@ -202,7 +204,7 @@ def set_num_threads(n: int) -> None:
 def next_state_values(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray,
                       lower: np.ndarray, qq: np.ndarray, qg: np.ndarray, w: np.ndarray,
                       gamma: np.ndarray, vq: np.ndarray, mq: np.ndarray, vg: np.ndarray,
-                      mg: np.ndarray, beta_1: float, beta_2: float, nu: float, horizon: float,
+                      mg: np.ndarray, beta_1: float, beta_2: float, nu: Any, horizon: float,
                       safe: bool, kernel: str | None = None) -> np.ndarray:
     """V^k_{h+1}(s'_tau) for every stored next state, updating the cached norms in place.
 
@@ -215,15 +217,19 @@ def next_state_values(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray,
         w: (d,) w^k_{h+1};  gamma: (d, m) gamma^k_{h+1}.
         vq, mq: (d, j) = L^-1 U and (j, j) = (I + U^T L^-1 U)^-1 for the Q Gram matrix
             (j = 0: no update); vg, mg the same for the safety Gram matrix.
-        beta_1, beta_2, nu, horizon: the radii, nu and H.
+        beta_1, beta_2, horizon: the radii and H.
+        nu: the weight of the safety bonus, one number or one per stored next state (k,)
+            (per-state nu(s) = 2/tau(s) of Remark 2.4).
         safe: False for LSVI-UCB (no safe set, no g bonus).
 
     Returns:
         (k,) values min(max over A^k_{h+1}(s') ∪ {a0} of Q^k_{h+1}(s', a), H).
     """
     use = kernel or KERNEL
+    nu_rows = np.ascontiguousarray(np.broadcast_to(np.asarray(nu, dtype=float),
+                                                   (phi.shape[0],)))
     args = (phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, float(beta_1),
-            float(beta_2), float(nu), float(horizon), bool(safe))
+            float(beta_2), nu_rows, float(horizon), bool(safe))
     if use == "numba":
         return _values_numba(*args)
     return _values_numpy(*args)

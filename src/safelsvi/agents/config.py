@@ -31,6 +31,7 @@ __all__ = [
 #: det(Lambda^{k,Q}_h) has doubled for some h since the last update (rare switching).
 UPDATE_SCHEDULES = ("every", "doubling", "det-doubling")
 BETA_2_FORMS = ("paper", "logdet")
+NU_FORMS = ("s1", "per-state")
 
 
 def _help(text: str, **kwargs: Any) -> Any:
@@ -273,6 +274,11 @@ class NCSLSVIConfig(Hyperparameters):
     nu: float | None = _help(
         "nu, weight of the safety bonus g; None: nu_scale * 2/tau (Theorem 5.4: nu = 2/tau)",
         default=None)
+    nu_form: str = _help(
+        "'s1': one nu from tau at s1 (Theorems 5.1, 5.4); 'per-state': nu(s) = nu tau / "
+        "tau(s) = nu_scale 2 / tau(s) with tau(s) the translated threshold at s, the nu the "
+        "optimism argument needs when thresholds depend on the state (Remark 2.4)",
+        default="s1")
     nu_scale: float | None = _help(
         "multiplier on nu = 2/tau when nu is not set (affects regret, not safety); None: the "
         "preset's", default=None)
@@ -306,6 +312,7 @@ class NCSLSVIConfig(Hyperparameters):
         _positive("gamma_norm_bound", self.gamma_norm_bound, allow_none=True, allow_zero=True)
         _positive("nu", self.nu, allow_none=True, allow_zero=True)
         _positive("nu_scale", self.nu_scale, allow_none=True, allow_zero=True)
+        _choice("nu_form", self.nu_form, NU_FORMS)
         _positive("tau", self.tau, allow_none=True)
         if self.beta_2_form is not None:
             _choice("beta_2_form", self.beta_2_form, BETA_2_FORMS)

@@ -55,6 +55,8 @@ __all__ = ["NCSLSVI", "SLUCBQVI", "GuaranteeWarning", "RadiusShrinks", "SafetyIn
 #: Environment variable that turns on the debug assertion of the safety event at every step.
 DEBUG_ENV_VAR = "SAFELSVI_DEBUG_SAFETY"
 
+#: smallest tau(s) of the per-state nu(s) = nu_scale 2 / tau(s) (a0 on the boundary)
+TAU_FLOOR = 1e-6
 _CHUNK_PAIRS = 1 << 18  # (transition, candidate) pairs evaluated per batch
 #: syncs of the cached quadratic forms between two exact recomputations (drift control)
 EXACT_EVERY = 32
@@ -203,7 +205,7 @@ def _quad(x: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 
 def _evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.ndarray,
-              p: _Params, beta_1: float, nu: float, horizon: int, safe: bool
+              p: _Params, beta_1: float, nu: Any, horizon: int, safe: bool
               ) -> tuple[np.ndarray, np.ndarray]:
     """Q^k_h and the admissibility of A^k_h(s) ∪ {a0} for batches of candidate sets.
 
@@ -221,7 +223,8 @@ def _evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.n
         return q, valid
     x = phi - phi[..., :1, :]  # x = phi(s,a) - phi(s,a0)
     width = p.beta_2 * np.sqrt(_quad(x, p.g_inverse))  # beta_2 ||x||_{(Lambda^gamma)^-1}
-    q = q + nu * width * horizon  # g^k_{h,nu} = nu beta_2 ||x|| H   (Eq. bonus_term_non_Convex)
+    # g^k_{h,nu} = nu beta_2 ||x|| H   (Eq. bonus_term_non_Convex); nu: one, or per state
+    q = q + np.asarray(nu, dtype=float)[..., None] * width * horizon
     pred = x @ p.gamma  # <x, gamma^k_h>, (..., n, m)
     w = width[..., None]
     # A^k_h(s): <x, gamma> + beta_2 ||x|| <= tau - tau0 (and the lower side when two-sided)
@@ -598,7 +601,8 @@ class NCSLSVI:
                 sl = slice(lo, min(stop, lo + rows))
                 out[sl] = kernels.next_state_values(
                     phi[sl], valid[sl], upper[sl], lower[sl], qq[sl], qg[sl], p.w, p.gamma,
-                    *terms, self.beta_1, p.beta_2, self.nu, self.H, self.safe)
+                    *terms, self.beta_1, p.beta_2, self._nu_at(upper[sl], lower[sl]), self.H,
+                    self.safe)
         cache.rows, cache.n_q, cache.n_g = n, reg_q.n, reg_g.n
         cache.inv_q, cache.inv_g = reg_q.inverse.copy(), reg_g.inverse.copy()
         cache.syncs = 0 if exact else cache.syncs + 1
@@ -619,7 +623,17 @@ class NCSLSVI:
         """Q^k_h(s, .) and the membership of A^k_h(s) ∪ {a0} over the candidates (a0 first)."""
         valid = np.ones(cands.phi.shape[0], dtype=bool)
         return _evaluate(cands.phi, valid, cands.upper, cands.lower, self._params(h),
-                         self.beta_1, self.nu, self.H, self.safe)
+                         self.beta_1, self._nu_at(cands.upper, cands.lower), self.H,
+                         self.safe)
+
+    def _nu_at(self, upper: np.ndarray, lower: np.ndarray) -> Any:
+        """nu at states with translated thresholds (..., m): ``self.nu`` (nu_form='s1'), or
+        nu(s) = nu tau / tau(s) = nu_scale 2 / tau(s) (nu_form='per-state'), tau(s) the
+        smallest translated threshold at s (Remark 2.4), floored at TAU_FLOOR."""
+        if getattr(self.config, "nu_form", "s1") != "per-state" or not self.safe:
+            return self.nu
+        tau_s = np.min(np.minimum(upper, -np.asarray(lower)), axis=-1)
+        return self.nu * self.tau / np.maximum(tau_s, TAU_FLOOR)
 
     def _greedy(self, cands: _Candidates, h: int) -> tuple[int, np.ndarray]:
         """Line 13: a^k_h = argmax over A^k_h(s) ∪ {a0} of Q^k_h(s, a)."""
