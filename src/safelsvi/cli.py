@@ -291,12 +291,8 @@ def _sweep(args: argparse.Namespace) -> int:
 def _reproduce(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from safelsvi.experiments.paper import (
-        TUNE_DIR,
-        compare_with_preset,
-        reproduce_spec,
-        tuning_study,
-    )
+    from safelsvi.experiments.paper import compare_with_preset, reproduce_spec, tuning_study
+    from safelsvi.experiments.schema import TUNE_DIR
     from safelsvi.experiments.tune import run_study
 
     spec = reproduce_spec(quick=args.quick)

@@ -232,3 +232,24 @@ def test_the_report_carries_a_tuning_study_beside_the_experiment(tmp_path):
     assert "## Tuning study `tiny`" in text
     assert f"{sel['trials']} trials, **0 violations**" in text
     assert "](tune/figures/tune_lp" in text
+
+
+def test_reproduce_tune_runs_the_study_then_the_experiment_in_a_fresh_directory(
+        tmp_path, monkeypatch):
+    """The study goes into OUT/tune first; the experiment then takes OUT (tune/ is not
+    foreign content) and the report embeds the study with the verdict on the preset."""
+    from safelsvi.cli import main
+    from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+
+    spec = ExperimentSpec("e", [RunSpec("LinearMDP-v0", TINY_ENV, "ncs-lsvi", {"k_prime": 2},
+                                        0, 6)])
+    monkeypatch.setattr(paper, "reproduce_spec", lambda quick=False: spec)
+    monkeypatch.setattr(paper, "tuning_study", lambda evaluation_seeds=(): _tiny_study())
+    out = tmp_path / "paper"
+    assert main(["reproduce", "--tune", "--backend", "serial", "--quiet", "--out",
+                 str(out)]) == 0
+    assert (out / "config.json").is_file() and (out / "tune" / "selection.json").is_file()
+    text = (out / "report.md").read_text()
+    assert "## Tuning study `tiny`" in text
+    # the tiny grid does not hold the frozen point, so the verdict says so
+    assert "NOT the point frozen in the practical preset" in text

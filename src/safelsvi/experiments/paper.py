@@ -72,8 +72,6 @@ CONFIGURATIONS: dict[str, dict[str, Any]] = {
 }
 #: The headline family of the figures and the README.
 HEADLINE = "practical"
-#: Directory (inside the reproduction's) of ``reproduce --tune``'s study.
-TUNE_DIR = "tune"
 #: Evaluation seeds: 0..n-1, disjoint from the tuning seeds.
 FULL_SEEDS, QUICK_SEEDS = 20, 3
 #: Seeds of the every-episode family (Algorithm 1 exactly; about 5x the cost of a 2^k run):

@@ -622,20 +622,16 @@ def _figures_current(out: Path) -> bool:
     return all(index.stat().st_mtime_ns >= p.stat().st_mtime_ns for p in sources if p.exists())
 
 
-#: A tuning study run beside the experiment (``reproduce --tune``) lives in this folder.
-TUNE_SUBDIR = "tune"
-
-
 def _tuning_section(out: Path) -> list[str]:
     """The section of a tuning study in ``OUT/tune`` (its tuning.md, links rebased)."""
     from safelsvi.experiments.tune import SELECTION_FILE, TUNING_MD, tuning_section
 
-    folder = out / TUNE_SUBDIR
+    folder = out / schema.TUNE_DIR
     if not (folder / SELECTION_FILE).is_file():
         return []
     if (folder / TUNING_MD).is_file():  # as written by the study (and its caller)
         text = (folder / TUNING_MD).read_text(encoding="utf-8")
-        return [*text.replace("](figures/", f"]({TUNE_SUBDIR}/figures/").splitlines(), ""]
+        return [*text.replace("](figures/", f"]({schema.TUNE_DIR}/figures/").splitlines(), ""]
     selection = json.loads((folder / SELECTION_FILE).read_text())
     figures = sorted((folder / "figures").glob("*.png"))
     return tuning_section(selection, figures, out)

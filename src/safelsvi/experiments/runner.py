@@ -39,7 +39,7 @@ from safelsvi.experiments.lock import (
     describe_holder,
     live_holder,
 )
-from safelsvi.experiments.schema import CONFIG_FILE, RUNS_DIR, TABLE_FILE
+from safelsvi.experiments.schema import CONFIG_FILE, RUNS_DIR, TABLE_FILE, TUNE_DIR
 from safelsvi.experiments.spec import ExperimentSpec, RunSpec, SpecError
 
 __all__ = [
@@ -145,7 +145,8 @@ def check_out_dir(out_dir: str | Path, spec: ExperimentSpec) -> bool:
     Returns True if the directory already holds this experiment (a resume).  Raises
     :class:`ResultsDirError` if it holds another experiment (another fingerprint), is
     not empty without a config.json, is not a directory, or is not writable.  The writer
-    lock's file (:data:`~safelsvi.experiments.lock.LOCK_FILE`) does not count as content.
+    lock's file (:data:`~safelsvi.experiments.lock.LOCK_FILE`) does not count as content, nor
+    does a tuning study's folder ``tune/`` (``reproduce --tune`` runs it first).
     """
     out = Path(out_dir)
     if out.exists() or out.is_symlink():
@@ -172,7 +173,8 @@ def check_out_dir(out_dir: str | Path, spec: ExperimentSpec) -> bool:
                 _probe_writable(runs)
             return True
         try:
-            nonempty = any(p.name != LOCK_FILE for p in out.iterdir())
+            # neither the lock nor a tuning study run first into OUT/tune (reproduce --tune)
+            nonempty = any(p.name not in (LOCK_FILE, TUNE_DIR) for p in out.iterdir())
         except OSError as exc:
             raise ResultsDirError(f"cannot read {str(out)!r}: {exc.strerror or exc}") from None
         if nonempty:

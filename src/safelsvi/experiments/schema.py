@@ -26,6 +26,8 @@ TABLE_FILE = "episodes.parquet"
 SUMMARY_FILE = "summary.json"
 FIGURES_DIR = "figures"
 REPORT_FILE = "report.md"
+#: folder of a tuning study run beside an experiment (``reproduce --tune``)
+TUNE_DIR = "tune"
 
 #: Columns every table has, in this order (then the per-step columns, then one column per
 #: swept hyperparameter, named after it).
