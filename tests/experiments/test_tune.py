@@ -157,7 +157,9 @@ def test_the_paper_study_matches_the_frozen_preset_declaration():
     study = paper.tuning_study()
     prov = PRESETS["practical"].provenance
     assert list(study.tuning_seeds) == prov["tuning_seeds"]
-    assert {k: list(v) for k, v in study.grid.items()} == pytest.approx(prov["grid"])
+    assert list(study.grid) == list(prov["grid"])
+    for key, values in study.grid.items():
+        assert list(values) == pytest.approx(prov["grid"][key], rel=1e-12)
     assert not set(study.tuning_seeds) & set(range(paper.FULL_SEEDS))
     assert len(study.points) >= 25 and len(study.tuning_seeds) >= 5
     frozen = {k: PRESETS["practical"].values[k] for k in study.grid}
