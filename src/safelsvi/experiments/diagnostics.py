@@ -160,7 +160,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    results = {}
+    results: dict[str, dict[str, np.ndarray]] = {}
+    starts: dict[str, int] = {}  # phase-2 start of each case
     for name, env, algorithm, hyper, episodes in _cases():
         start = hyper.get("k_prime", 0)
         checks = [start + j for j in (0, 1, 3, 7, 15, 31, 63, 127, 255, 511, 999)
@@ -168,6 +169,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         runs = [regret_decomposition(env, algorithm, episodes, checks, seed=9000 + s, **hyper)
                 for s in range(args.seeds)]
         results[name] = {k: np.mean([r[k] for r in runs], axis=0) for k in runs[0]}
+        starts[name] = start
     lines = ["# Learning diagnostics", "",
              f"`python -m safelsvi.experiments.diagnostics --out {args.out} --seeds "
              f"{args.seeds}` (seeds 9000+, apart from tuning and evaluation seeds; means over "
@@ -177,7 +179,7 @@ def main(argv: Sequence[str] | None = None) -> int:
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     lines[2:2] = [*READING.strip().splitlines(), ""]
     for name, r in results.items():
-        start = 300 if "K'=300" in name else 0
+        start = starts[name]
         for i in range(len(r["episode"])):
             lines.append(f"| {name} | {int(r['episode'][i]) - start} | {r['regret'][i]:.3f} | "
                          f"{r['price_of_safe_set'][i]:.3f} | {r['cost_of_learning'][i]:.3f} | "
@@ -193,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for i, name in enumerate(names):
         ax = fig.add_subplot(2, (len(names) + 1) // 2, i + 1)
         r = results[name]
-        start = 300 if "K'=300" in name else 0
+        start = starts[name]
         t = np.maximum(r["episode"] - start, 0) + 1
         ax.plot(t, r["regret"], "k-o", ms=3, label="regret V*−V^π_k")
         ax.plot(t, r["price_of_safe_set"], "-s", ms=3, color="#0072B2",
