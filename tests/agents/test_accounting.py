@@ -95,3 +95,44 @@ def test_violations_and_margins_match_the_environments_own_step_info(algorithm, 
         assert per_step.sum() > 0
     else:
         assert per_step.sum() == 0
+
+
+class _EdgeLaneEnv(DriftLaneEnv):
+    """DriftLaneEnv with the lower lane edge at 0: a0 (c = y = 0 at h = 0) sits exactly on
+    it, so every episode's first step has a true margin of exactly 0, which is safe
+    (c >= lower holds with equality)."""
+
+    lower = 0.0
+
+
+def test_a_step_exactly_on_the_constraint_boundary_is_not_a_violation():
+    env = _StepLog(_EdgeLaneEnv())
+    rec = train(env, "safe-baseline", episodes=5, seed=0)
+    margins = np.array([i["margin"] for i in env.infos]).reshape(5, -1)
+    assert np.all(margins[:, 0] == 0.0)  # on the edge, exactly
+    assert not any(i["violation"] for i in env.infos)  # the environment agrees: safe
+    assert np.all(rec["min_true_margin"] == 0.0)
+    assert np.array_equal(rec["violations"], np.zeros(5, dtype=int))
+
+
+@pytest.mark.parametrize(("algorithm", "kw"), [
+    ("ncs-lsvi", {"k_prime": 4}), ("slucb-qvi", {}), ("lsvi-ucb", {}), ("safe-baseline", {}),
+])
+def test_the_episode_column_counts_from_zero(algorithm, kw):
+    rec = train(DriftLaneEnv(), algorithm, episodes=7, seed=2, **kw)
+    assert np.array_equal(rec["episode"], np.arange(7))
+
+
+def test_phase_one_draw_counts_are_recorded_per_episode():
+    """Every phase-1 step of DriftLaneEnv draws from D^eps (the sampler always finds a
+    point) and the cap shrinks the radius at every step (see cap_env); phase 2 draws none."""
+    k_prime, episodes = 4, 7
+    rec = train(DriftLaneEnv(), "ncs-lsvi", episodes=episodes, seed=3, k_prime=k_prime)
+    H = DriftLaneEnv.horizon
+    phase1 = rec["phase"] == 1
+    assert phase1.sum() == k_prime
+    assert np.array_equal(rec["exploration_steps"][phase1], np.full(k_prime, H))
+    assert np.array_equal(rec["exploration_steps"][~phase1], np.zeros(episodes - k_prime))
+    assert np.array_equal(rec["exploration_radius_shrunk"][phase1], np.full(k_prime, H))
+    assert np.all(rec["min_exploration_radius"][phase1] < 0.45)
+    assert np.all(np.isinf(rec["min_exploration_radius"][~phase1]))
