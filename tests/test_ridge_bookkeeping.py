@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 
 import numpy as np
+import pytest
 
 from safelsvi import kernels
 from safelsvi.estimators import RidgeRegression, weighted_norms
@@ -23,9 +24,10 @@ def _freshly_refactored(reg: RidgeRegression) -> bool:
                 and twin.logdet == reg.logdet)
 
 
-def test_the_exact_refactorisation_happens_every_refactor_every_updates():
+@pytest.mark.parametrize("every", [4, 300])  # 300: beyond CPython's cache of small ints
+def test_the_exact_refactorisation_happens_every_refactor_every_updates(every):
     rng = np.random.default_rng(4)
-    every, updates = 4, 13
+    updates = 3 * every + 1
     reg = RidgeRegression(3, 0.7, n_targets=1, refactor_every=every)
     refactored = []
     for _ in range(updates):
