@@ -20,8 +20,7 @@ from safelsvi.agents import (
 from safelsvi.checks import EnvCheckError, check_env
 from safelsvi.envs import SixTupleView, make, register_envs
 from safelsvi.problem import ExactEvaluation, LinearConstraint, ProblemError, SafeLinearMDP
-
-__version__ = "0.1.0"
+from safelsvi.version import __version__
 
 register_envs()
 

@@ -17,14 +17,34 @@ stderr and exits with status 2 before anything is written; a failed run exits wi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import sys
 from collections.abc import Sequence
-from pathlib import PurePath
+from pathlib import Path, PurePath
 from typing import Any, NoReturn
 
 import numpy as np
+
+from safelsvi.agents import ALGORITHMS
+from safelsvi.agents.presets import PRESETS
+from safelsvi.envs import ENVIRONMENTS, make
+from safelsvi.experiments import paper  # paper.f looked up at call time (tests patch it)
+from safelsvi.experiments.lock import DirectoryLock, LockHeldError, describe_holder
+from safelsvi.experiments.runner import run_experiment
+from safelsvi.experiments.schema import CONFIG_FILE, TABLE_FILE, TUNE_DIR
+from safelsvi.experiments.spec import (
+    ExperimentSpec,
+    RunSpec,
+    config_class,
+    env_defaults,
+    hyperparameter_defaults,
+    load_sweep,
+    parse_seeds,
+)
+from safelsvi.experiments.tune import TuningConfiguration, TuningStudy, parse_grid, run_study
+from safelsvi.experiments.worker import RunFailedError
 
 
 class _UsageError(Exception):
@@ -40,9 +60,7 @@ class _Parser(argparse.ArgumentParser):
 
 # ------------------------------------------------------------------------------- demo
 def _demo(args: argparse.Namespace) -> int:
-    import safelsvi
-
-    env = safelsvi.make(args.env).unwrapped  # the protocol methods (Gymnasium wrappers)
+    env = make(args.env).unwrapped  # the protocol methods (Gymnasium wrappers)
     obs, _ = env.reset(seed=args.seed)
     print(f"{args.env}: H={env.horizon}, d={env.feature_dim}, L={env.feature_bound:.3f}, "
           f"{len(env.candidate_actions(obs, 0))} candidate actions at s1")
@@ -69,18 +87,12 @@ def _format_defaults(defaults: dict[str, Any]) -> str:
 
 
 def _envs(args: argparse.Namespace) -> int:
-    from safelsvi.envs import ENVIRONMENTS
-    from safelsvi.experiments.spec import env_defaults
-
     for short, (_, _, description) in ENVIRONMENTS.items():
         print(f"{short:<20} {description}  [{_format_defaults(env_defaults(short))}]")
     return 0
 
 
 def _algos(args: argparse.Namespace) -> int:
-    from safelsvi.agents import ALGORITHMS
-    from safelsvi.experiments.spec import hyperparameter_defaults
-
     for name, cls in ALGORITHMS.items():
         doc = (cls.Config.__doc__ or "").strip().splitlines()[0]
         print(f"{name:<14} {doc}  [{_format_defaults(hyperparameter_defaults(name))}]")
@@ -120,10 +132,6 @@ def hyperparameter_fields() -> dict[str, tuple[Any, dict[str, Any]]]:
 
     name -> (the dataclass field of the first algorithm that has it, {algorithm: default}).
     """
-    import dataclasses
-
-    from safelsvi.agents import ALGORITHMS
-
     out: dict[str, tuple[Any, dict[str, Any]]] = {}
     for algorithm, cls in ALGORITHMS.items():
         for f in dataclasses.fields(cls.Config):
@@ -141,8 +149,6 @@ def add_hyperparameter_flags(parser: argparse.ArgumentParser) -> None:
     algorithm's config, so a flag accepts exactly what the config accepts.  A flag that
     the parser already has is left to it.
     """
-    from safelsvi.agents import ALGORITHMS
-
     group = parser.add_argument_group(
         "hyperparameters", "fields of the algorithm's config dataclass (see 'safelsvi algos "
         "-v'); the same as --set NAME=VALUE")
@@ -177,8 +183,6 @@ def hyperparameter_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _run_spec(args: argparse.Namespace) -> Any:
-    from safelsvi.experiments.spec import ExperimentSpec, RunSpec, parse_seeds
-
     hyper = hyperparameter_overrides(args)
     _apply_preset(hyper, args.preset, args.algorithm)
     env_kwargs = _parse_assignments(args.env_set, "--env-set")
@@ -190,9 +194,6 @@ def _run_spec(args: argparse.Namespace) -> Any:
 
 def _apply_preset(hyper: dict[str, Any], preset: str | None, algorithm: str) -> bool:
     """Put ``--preset`` into a run's hyperparameters where the algorithm has presets."""
-    from safelsvi.agents.presets import PRESETS
-    from safelsvi.experiments.spec import config_class
-
     if preset is None:
         return False
     if preset not in PRESETS:
@@ -207,8 +208,6 @@ def _apply_preset(hyper: dict[str, Any], preset: str | None, algorithm: str) -> 
 
 def _with_preset(spec: Any, preset: str | None) -> Any:
     """A sweep's runs with ``--preset`` applied (runs of algorithms without presets as is)."""
-    from safelsvi.experiments.spec import ExperimentSpec, RunSpec
-
     if preset is None:
         return spec
     runs = []
@@ -221,8 +220,6 @@ def _with_preset(spec: Any, preset: str | None) -> Any:
 
 
 def _execute(spec: Any, args: argparse.Namespace) -> Any:
-    from safelsvi.experiments import run_experiment
-
     return run_experiment(spec, args.out, backend=args.backend, workers=args.workers,
                           ray_address=args.ray_address, quiet=args.quiet)
 
@@ -241,8 +238,6 @@ def _post_process(out_dir: Any, args: argparse.Namespace) -> None:
 
     Written under the directory's writer lock (another writer there: exit 2).
     """
-    from safelsvi.experiments.lock import DirectoryLock, LockHeldError, describe_holder
-
     lock = DirectoryLock(out_dir)
     try:
         lock.acquire()
@@ -281,27 +276,19 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from safelsvi.experiments.spec import load_sweep
-
     out = _execute(_with_preset(load_sweep(args.spec), args.preset), args)
     _note(args, f"results in {out}")
     return 0
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from safelsvi.experiments.paper import compare_with_preset, reproduce_spec, tuning_study
-    from safelsvi.experiments.schema import TUNE_DIR
-    from safelsvi.experiments.tune import run_study
-
-    spec = reproduce_spec(quick=args.quick)
+    spec = paper.reproduce_spec(quick=args.quick)
     if args.tune:
-        study = tuning_study(evaluation_seeds=sorted({r.seed for r in spec.runs}))
+        study = paper.tuning_study(evaluation_seeds=sorted({r.seed for r in spec.runs}))
         selection = run_study(study, Path(args.out) / TUNE_DIR, backend=args.backend,
                               workers=args.workers, ray_address=args.ray_address,
                               quiet=args.quiet)
-        verdict = compare_with_preset(selection)
+        verdict = paper.compare_with_preset(selection)
         with open(Path(args.out) / TUNE_DIR / "tuning.md", "a", encoding="utf-8") as f:
             f.write(f"**{verdict}.**\n")
         _note(args, verdict)
@@ -312,16 +299,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _tune(args: argparse.Namespace) -> int:
-    from safelsvi.experiments.paper import TUNING_GRID
-    from safelsvi.experiments.spec import parse_seeds
-    from safelsvi.experiments.tune import (
-        TuningConfiguration,
-        TuningStudy,
-        parse_grid,
-        run_study,
-    )
-
-    grid = dict(parse_grid(g) for g in args.grid) if args.grid else dict(TUNING_GRID)
+    grid = dict(parse_grid(g) for g in args.grid) if args.grid else dict(paper.TUNING_GRID)
     hyper = _parse_assignments(args.set, "--set")
     env_kwargs = _parse_assignments(args.env_set, "--env-set")
     _apply_preset(hyper, args.preset, args.algorithm)
@@ -356,10 +334,6 @@ def _tune(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from safelsvi.experiments.schema import CONFIG_FILE, TABLE_FILE
-
     out = Path(args.dir)
     if not (out / CONFIG_FILE).is_file() or not (out / TABLE_FILE).is_file():
         raise _UsageError(f"{str(out)!r} is not a finished results directory (no "
@@ -483,8 +457,6 @@ def _error(text: Any) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from safelsvi.experiments.runner import RunFailedError
-
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 from typing import Any
 
 import numpy as np
@@ -19,6 +18,7 @@ from safelsvi.agents.config import (
 from safelsvi.agents.lsvi_ucb import LSVIUCB
 from safelsvi.agents.ncs_lsvi import NCSLSVI, SLUCBQVI, GuaranteeWarning, SafetyInvariantError
 from safelsvi.agents.record import TrainingRecord
+from safelsvi.validation import suggest
 
 #: command-line name -> class
 ALGORITHMS: dict[str, type] = {
@@ -33,9 +33,8 @@ def resolve_algorithm(name: str) -> type:
     """The class of an algorithm name; ValueError with a suggestion if unknown."""
     if isinstance(name, str) and name.lower() in ALGORITHMS:
         return ALGORITHMS[name.lower()]
-    close = difflib.get_close_matches(str(name).lower(), list(ALGORITHMS), n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    raise ValueError(f"unknown algorithm {name!r}{hint}; known: {', '.join(ALGORITHMS)}")
+    raise ValueError(f"unknown algorithm {name!r}{suggest(str(name).lower(), ALGORITHMS)}; "
+                     f"known: {', '.join(ALGORITHMS)}")
 
 
 def spawn_streams(seed: int | np.random.SeedSequence) -> tuple[int, np.random.Generator]:

@@ -7,7 +7,7 @@ files and ``safelsvi algos`` are views of these classes.
 from __future__ import annotations
 
 import dataclasses
-import difflib
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from safelsvi.agents.presets import DEFAULT_PRESET, PRESET_FIELDS, PRESETS
+from safelsvi.validation import check_int, check_positive, check_probability, is_real, suggest
 
 __all__ = [
     "UPDATE_SCHEDULES",
@@ -119,10 +120,8 @@ class Hyperparameters:
         names = cls.names()
         for key in overrides:
             if key not in names:
-                close = difflib.get_close_matches(key, names, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
                 raise HyperparameterError(
-                    f"unknown hyperparameter {key!r} for {cls.__name__}{hint}; "
+                    f"unknown hyperparameter {key!r} for {cls.__name__}{suggest(key, names)}; "
                     f"known: {', '.join(names)}"
                 )
         return cls(**overrides)  # validated by __post_init__
@@ -150,21 +149,9 @@ class Hyperparameters:
     def validate(self) -> None:  # overridden
         pass
 
-def _positive(name: str, value: Any, allow_none: bool = False, allow_zero: bool = False) -> None:
-    if value is None and allow_none:
-        return
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    ok = ok and (value >= 0 if allow_zero else value > 0)
-    if not ok:
-        kind = ">= 0" if allow_zero else "> 0"
-        raise HyperparameterError(f"{name} must be a finite number {kind}, got {value!r}")
-
-
-def _integer(name: str, value: Any, minimum: int, allow_none: bool = False) -> None:
-    if value is None and allow_none:
-        return
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise HyperparameterError(f"{name} must be an integer >= {minimum}, got {value!r}")
+# the package's validators (safelsvi.validation), raising HyperparameterError
+_positive = functools.partial(check_positive, error=HyperparameterError)
+_integer = functools.partial(check_int, error=HyperparameterError)
 
 
 def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
@@ -176,10 +163,10 @@ def _iota(iota: Any, tau: Any) -> None:
     """0 < iota < tau (Assumption 3.2); with tau=None the upper side is checked at s1."""
     if iota is None:
         return
-    if not (isinstance(tau, (int, float)) and not isinstance(tau, bool) and tau > 0):
+    if not (is_real(tau) and tau > 0):
         tau = None  # unset, or invalid (tau's own check reports it)
     top = "tau" if tau is None else f"tau = {tau!r}"
-    ok = isinstance(iota, (int, float)) and not isinstance(iota, bool) and math.isfinite(iota)
+    ok = is_real(iota) and math.isfinite(iota)
     if not (ok and iota > 0 and (tau is None or iota < tau)):
         raise HyperparameterError(f"iota must be a number in (0, {top}), got {iota!r}")
 
@@ -187,10 +174,7 @@ def _iota(iota: Any, tau: Any) -> None:
 def _common(cfg: Any) -> None:
     """Checks shared by the LSVI-based configs: K, delta, lambda, beta_1, schedule."""
     _integer("episodes", cfg.episodes, 1, allow_none=True)
-    if isinstance(cfg.delta, bool) or not (
-        isinstance(cfg.delta, (int, float)) and 0 < cfg.delta < 1
-    ):
-        raise HyperparameterError(f"delta must be in (0, 1), got {cfg.delta!r}")
+    check_probability("delta", cfg.delta, error=HyperparameterError)
     _choice("preset", cfg.preset, tuple(PRESETS))
     _positive("lam", cfg.lam, allow_none=True)
     _positive("c_beta", cfg.c_beta)

@@ -19,13 +19,13 @@ unwrap it themselves.
 
 from __future__ import annotations
 
-import difflib
 import importlib
 from typing import Any
 
 import gymnasium as gym
 
 from safelsvi.envs.base import SafeLinearEnv, SixTupleView
+from safelsvi.validation import suggest
 
 NAMESPACE = "safelsvi"
 
@@ -73,10 +73,8 @@ def _external(env_id: str) -> str:
         raise ValueError(f"environment id {env_id!r}: cannot import module {module!r} "
                          f"({exc})") from None
     if name not in gym.registry:
-        close = difflib.get_close_matches(name, list(gym.registry), n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ValueError(f"environment id {env_id!r}: module {module!r} registers no "
-                         f"{name!r}{hint}")
+                         f"{name!r}{suggest(name, gym.registry)}")
     return env_id
 
 
@@ -102,11 +100,8 @@ def resolve_id(env_id: str) -> str:
     short = env_id.split("/", 1)[1] if env_id.startswith(NAMESPACE + "/") else env_id
     if short in ENVIRONMENTS:
         return f"{NAMESPACE}/{short}"
-    close = difflib.get_close_matches(short, list(ENVIRONMENTS), n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    raise ValueError(
-        f"unknown environment id {env_id!r}{hint}; known ids: {', '.join(ENVIRONMENTS)}"
-    )
+    raise ValueError(f"unknown environment id {env_id!r}{suggest(short, ENVIRONMENTS)}; "
+                     f"known ids: {', '.join(ENVIRONMENTS)}")
 
 
 def make(env_id: str, **kwargs: Any) -> gym.Env:

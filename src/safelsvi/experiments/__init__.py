@@ -7,6 +7,7 @@
 * :mod:`~safelsvi.experiments.spec`: :class:`RunSpec`, :class:`ExperimentSpec`, the sweep
   TOML format, settings, fingerprints;
 * :mod:`~safelsvi.experiments.runner`: :func:`run_experiment` (resume, atomic files);
+* :mod:`~safelsvi.experiments.worker`: :func:`execute_run`, one run in a worker;
 * :mod:`~safelsvi.experiments.lock`: one writer per results directory;
 * :mod:`~safelsvi.experiments.backends`: ``serial``, ``local``, ``ray``;
 * :mod:`~safelsvi.experiments.results`: tables, merging, summary.json;
@@ -15,13 +16,7 @@
 """
 
 from safelsvi.experiments.backends import BACKENDS, BackendError
-from safelsvi.experiments.runner import (
-    ResultsDirBusyError,
-    ResultsDirError,
-    RunFailedError,
-    execute_run,
-    run_experiment,
-)
+from safelsvi.experiments.runner import ResultsDirBusyError, ResultsDirError, run_experiment
 from safelsvi.experiments.spec import (
     ExperimentSpec,
     RunSpec,
@@ -30,6 +25,7 @@ from safelsvi.experiments.spec import (
     parse_seeds,
     spec_from_dict,
 )
+from safelsvi.experiments.worker import RunFailedError, execute_run
 
 __all__ = [
     "BACKENDS",

@@ -1,7 +1,7 @@
 """Execution backends: ``serial``, ``local`` (a process pool) and ``ray``.
 
 Each backend is a function ``backend(tasks, *, workers, ray_address, progress)`` that
-executes every task with :func:`safelsvi.experiments.runner.execute_run` (which writes the
+executes every task with :func:`safelsvi.experiments.worker.execute_run` (which writes the
 run's files) and reports each finished run to ``progress``.  Results are bit-identical
 across backends (apart from wall-clock times): a run's randomness comes from its own
 SeedSequence, and every worker runs BLAS single-threaded.
@@ -32,6 +32,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from safelsvi import kernels
+from safelsvi.experiments.worker import RunFailedError, execute_run, run_status, write_payload
+from safelsvi.validation import suggest
+
 __all__ = ["BACKENDS", "THREAD_ENV", "BackendError", "get_backend", "run_local", "run_ray",
            "run_serial"]
 
@@ -52,8 +56,6 @@ class BackendError(ValueError):
 
 
 def _failed(task: Mapping[str, Any], exc: BaseException) -> Exception:
-    from safelsvi.experiments.runner import RunFailedError
-
     text = " ".join(str(exc).split()) or type(exc).__name__
     return RunFailedError(f"run {task['run_id']} failed: {type(exc).__name__}: {text}")
 
@@ -61,8 +63,6 @@ def _failed(task: Mapping[str, Any], exc: BaseException) -> Exception:
 # ------------------------------------------------------------------------------ serial
 def run_serial(tasks: Sequence[Mapping[str, Any]], *, workers: int | None = None,
                ray_address: str | None = None, progress: Any) -> None:
-    from safelsvi.experiments.runner import execute_run
-
     for task in tasks:
         callback = progress.run_started(task, per_episode=True)
         try:
@@ -78,8 +78,6 @@ def _init_worker() -> None:
     when the driver dies (a killed driver leaves no orphaned workers; run files are
     written atomically, so an abandoned run leaves nothing partial)."""
     os.environ.update(THREAD_ENV)
-    from safelsvi import kernels
-
     kernels.set_num_threads(1)
     parent = os.getppid()
 
@@ -109,8 +107,6 @@ def _thread_env() -> Iterator[None]:
 
 def run_local(tasks: Sequence[Mapping[str, Any]], *, workers: int | None = None,
               ray_address: str | None = None, progress: Any) -> None:
-    from safelsvi.experiments.runner import execute_run
-
     n = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
     context = multiprocessing.get_context("spawn")
     with _thread_env(), concurrent.futures.ProcessPoolExecutor(
@@ -142,8 +138,6 @@ def _import_ray() -> Any:
 
 def run_ray(tasks: Sequence[Mapping[str, Any]], *, workers: int | None = None,
             ray_address: str | None = None, progress: Any) -> None:
-    from safelsvi.experiments.runner import execute_run, run_status, write_payload
-
     ray = _import_ray()
     started = False
     if not ray.is_initialized():
@@ -192,11 +186,8 @@ BACKENDS: dict[str, Callable[..., None]] = {
 def get_backend(name: str) -> Callable[..., None]:
     """The backend function of a name; :class:`BackendError` if unknown or unavailable."""
     if name not in BACKENDS:
-        import difflib
-
-        close = difflib.get_close_matches(str(name), list(BACKENDS), n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise BackendError(f"unknown backend {name!r}{hint}; known: {', '.join(BACKENDS)}")
+        raise BackendError(f"unknown backend {name!r}{suggest(name, BACKENDS)}; known: "
+                           f"{', '.join(BACKENDS)}")
     if name == "ray":
         _import_ray()
     return BACKENDS[name]

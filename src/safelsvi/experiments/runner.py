@@ -2,7 +2,8 @@
 
 :func:`run_experiment` checks the spec and the output directory before anything is
 written, writes ``config.json``, runs every run whose files are not complete yet (on the
-``serial``, ``local`` or ``ray`` backend, :mod:`safelsvi.experiments.backends`), then
+``serial``, ``local`` or ``ray`` backend, :mod:`safelsvi.experiments.backends`; each run
+by :func:`safelsvi.experiments.worker.execute_run`), then
 merges the run tables into ``episodes.parquet`` and writes ``summary.json``
 (layout: :mod:`safelsvi.experiments.schema`; files: :mod:`safelsvi.experiments.results`).
 
@@ -23,15 +24,15 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-import time
-import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from safelsvi import version
 from safelsvi.experiments import results
+from safelsvi.experiments.backends import BackendError, get_backend
 from safelsvi.experiments.lock import (
     LOCK_FILE,
     DirectoryLock,
@@ -39,15 +40,15 @@ from safelsvi.experiments.lock import (
     describe_holder,
     live_holder,
 )
+from safelsvi.experiments.progress import make_progress
 from safelsvi.experiments.schema import CONFIG_FILE, RUNS_DIR, TABLE_FILE, TUNE_DIR
-from safelsvi.experiments.spec import ExperimentSpec, RunSpec, SpecError
+from safelsvi.experiments.spec import ExperimentSpec, SpecError
+from safelsvi.experiments.worker import run_status
 
 __all__ = [
     "ResultsDirBusyError",
     "ResultsDirError",
-    "RunFailedError",
     "check_out_dir",
-    "execute_run",
     "make_tasks",
     "run_experiment",
 ]
@@ -63,68 +64,6 @@ class ResultsDirError(ValueError):
 
 class ResultsDirBusyError(ResultsDirError):
     """Another process is writing the output directory (none of its files was touched)."""
-
-
-class RunFailedError(RuntimeError):
-    """A run raised; the runs finished before it keep their files (re-run to resume)."""
-
-
-# ------------------------------------------------------------------------ worker side
-def execute_run(task: Mapping[str, Any], callback: Callable[[int, Any], None] | None = None
-                ) -> dict[str, Any]:
-    """Execute one run (a task of :func:`make_tasks`) and write its run files.
-
-    Module-level so that process pools and Ray workers can import it.  With
-    ``task["write"]`` false the files are not written; with ``task["return_payload"]``
-    their bytes are returned under ``"payload"`` (a driver on another machine writes them).
-    """
-    from safelsvi.agents import train
-
-    # the validated RunSpec itself (its config and environment are reused, not rebuilt);
-    # a task holding only the run's dict (older callers) is validated here
-    run = task.get("spec")
-    if not isinstance(run, RunSpec):
-        run = RunSpec.from_dict(task["run"])
-    root_seed = int(task["root_seed"])
-    env = run.environment()
-    start = time.perf_counter()
-    with warnings.catch_warnings():
-        # guarantee warnings are recorded in the config (guarantee_notes)
-        warnings.simplefilter("ignore")
-        record = train(env, run.algorithm, run.episodes, seed=run.seed_sequence(root_seed),
-                       snapshot_episodes=run.snapshot_episodes, callback=callback,
-                       config=run.config)
-    seconds = time.perf_counter() - start
-    run_id = task["run_id"]
-    config = {**record.config, "env": run.env, "run_id": run_id, "run_seed": run.seed,
-              "root_seed": root_seed, "spawn_key": [run.seed],
-              "env_kwargs": run.env_kwargs, "setting": task["setting"],
-              "optimal_value": float(record.optimal_value)}
-    table = results.run_table(record, env=run.env, algorithm=run.algorithm,
-                              setting=task["setting"], seed=run.seed,
-                              swept=[tuple(s) for s in task["swept"]],
-                              metadata={"safelsvi.run_id": run_id})
-    payload = {f"{run_id}.json": results.json_bytes(config),
-               f"{run_id}.parquet": results.table_bytes(table)}
-    if run.snapshot_episodes:
-        payload[f"{run_id}.npz"] = results.npz_bytes(results.snapshot_arrays(record.snapshots))
-    if task.get("write", True) and (not task.get("return_payload", False)
-                                    or Path(task["runs_dir"]).is_dir()):
-        write_payload(task["runs_dir"], payload)
-    regret = record["cumulative_regret"]
-    out = {"run_id": run_id, "episodes": len(record),
-           "final_cumulative_regret": float(regret[-1]) if len(record) else 0.0,
-           "total_violations": record.total_violations, "seconds": seconds}
-    if task.get("return_payload", False):
-        out["payload"] = payload
-    return out
-
-
-def write_payload(runs_dir: str | Path, payload: Mapping[str, bytes]) -> None:
-    """Write a run's files atomically, the parquet (the completion marker) last."""
-    runs_dir = Path(runs_dir)
-    for name in sorted(payload, key=lambda n: n.endswith(".parquet")):
-        results.atomic_write_bytes(runs_dir / name, payload[name])
 
 
 # ------------------------------------------------------------------------ driver side
@@ -194,17 +133,16 @@ def check_out_dir(out_dir: str | Path, spec: ExperimentSpec) -> bool:
 
 def config_document(spec: ExperimentSpec) -> dict[str, Any]:
     """The content of config.json: the canonical spec, derived views, the fingerprint."""
-    import safelsvi
-
     return {**spec.to_dict(), "run_ids": spec.run_ids, "settings": spec.settings,
             "swept_hyperparameters": spec.swept_hyperparameters,
             "swept_env_kwargs": spec.swept_env_kwargs, "seeding": SEEDING,
-            "format": CONFIG_FORMAT, "safelsvi_version": safelsvi.__version__,
+            "format": CONFIG_FORMAT, "safelsvi_version": version.__version__,
             "fingerprint": spec.fingerprint}
 
 
 def make_tasks(spec: ExperimentSpec, runs_dir: str | Path) -> list[dict[str, Any]]:
-    """One picklable task per run, in run order (the input of :func:`execute_run`)."""
+    """One picklable task per run, in run order (the input of
+    :func:`~safelsvi.experiments.worker.execute_run`)."""
     swept = spec.swept_hyperparameters
     values = [spec.swept_values(i) for i in range(len(spec.runs))]
     kinds = {name: results.swept_column_types(v[name] for v in values) for name in swept}
@@ -219,47 +157,6 @@ def make_tasks(spec: ExperimentSpec, runs_dir: str | Path) -> list[dict[str, Any
 def _remove_run(runs_dir: Path, run_id: str) -> None:
     for ext in (".parquet", ".json", ".npz"):
         (runs_dir / f"{run_id}{ext}").unlink(missing_ok=True)
-
-
-def run_status(runs_dir: Path, task: Mapping[str, Any]) -> str:
-    """``"complete"``, ``"missing"`` or a reason why the run's files are corrupt."""
-    run_id = task["run_id"]
-    parquet = runs_dir / f"{run_id}.parquet"
-    json_file = runs_dir / f"{run_id}.json"
-    npz = runs_dir / f"{run_id}.npz"
-    wants_npz = bool(task["run"]["snapshot_episodes"])
-    present = [p for p in (parquet, json_file, npz) if p.exists()]
-    if not parquet.exists():
-        return "missing" if not present else "incomplete (no parquet)"
-    try:
-        table = results.read_table(parquet)
-        meta = table.schema.metadata or {}
-        if meta.get(b"safelsvi.run_id", b"").decode() != run_id:
-            return "unreadable parquet (wrong run id)"
-        if table.num_rows != task["run"]["episodes"]:
-            return f"unreadable parquet ({table.num_rows} rows)"
-        names = table.column_names
-        from safelsvi.experiments.schema import BASE_COLUMNS
-
-        swept = [s[0] for s in task["swept"]]
-        if tuple(names[:len(BASE_COLUMNS)]) != BASE_COLUMNS or (
-                swept and names[-len(swept):] != swept):
-            return "unreadable parquet (columns)"
-    except Exception as exc:  # any read failure means a corrupt file
-        return f"unreadable parquet ({type(exc).__name__})"
-    try:
-        config = json.loads(json_file.read_text())
-        if config.get("run_id") != run_id:
-            return "wrong run JSON"
-    except (OSError, ValueError):
-        return "missing or unreadable run JSON"
-    if wants_npz:
-        try:
-            with np.load(npz) as data:
-                data["episodes"]
-        except Exception:
-            return "missing or unreadable snapshot file"
-    return "complete"
 
 
 def run_experiment(spec: ExperimentSpec, out_dir: str | Path, backend: str = "local",
@@ -284,14 +181,12 @@ def run_experiment(spec: ExperimentSpec, out_dir: str | Path, backend: str = "lo
         a lock left by a killed process is taken over); BackendError: an unknown or
         unavailable backend; RunFailedError: a run raised.
     """
-    from safelsvi.experiments import backends
-
     if not isinstance(spec, ExperimentSpec):
         raise SpecError(f"spec must be an ExperimentSpec, got {type(spec).__name__}")
-    runner = backends.get_backend(backend)
+    runner = get_backend(backend)
     if workers is not None and (isinstance(workers, bool) or not isinstance(
             workers, (int, np.integer)) or workers < 1):
-        raise backends.BackendError(f"workers must be an integer >= 1, got {workers!r}")
+        raise BackendError(f"workers must be an integer >= 1, got {workers!r}")
     workers = None if workers is None else int(workers)
     out = Path(out_dir)
     holder = live_holder(out) if out.is_dir() else None
@@ -334,8 +229,6 @@ def _remove_if_empty(directory: Path) -> None:
 def _run_locked(spec: ExperimentSpec, out: Path, runner: Any, workers: int | None,
                 ray_address: str | None, quiet: bool, taken_over: dict[str, Any] | None
                 ) -> Path:
-    from safelsvi.experiments.progress import make_progress
-
     resume = check_out_dir(out, spec)  # again: another writer may have finished meanwhile
     runs_dir = out / RUNS_DIR
     if not resume:  # config.json first: a directory killed after this point is resumable

@@ -66,7 +66,6 @@ seeds, in that order (seeds innermost).  ``examples/sweeps/`` has complete files
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import functools
 import hashlib
 import importlib
@@ -76,12 +75,17 @@ import json
 import math
 import re
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from safelsvi.agents import ALGORITHMS, make_agent, resolve_algorithm
+from safelsvi.agents.config import HyperparameterError
+from safelsvi.envs import entry_point, make, resolve_id
+from safelsvi.validation import check_int, suggest
 
 __all__ = [
     "ExperimentSpec",
@@ -111,11 +115,6 @@ def _sha256(text: str) -> str:
 
 def _one_line(text: Any) -> str:
     return " ".join(str(text).split())
-
-
-def _suggest(name: str, known: Iterable[str]) -> str:
-    close = difflib.get_close_matches(str(name), list(known), n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def _jsonable(value: Any, where: str) -> Any:
@@ -153,11 +152,8 @@ def _to_python(value: Any) -> Any:
 
 
 def _check_int(value: Any, where: str, minimum: int = 0) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise SpecError(f"{where} must be an integer >= {minimum}, got {value!r}")
-    if int(value) < minimum:
-        raise SpecError(f"{where} must be an integer >= {minimum}, got {int(value)}")
-    return int(value)
+    """The package's integer rule (:func:`safelsvi.validation.check_int`), as a SpecError."""
+    return check_int(where, value, minimum, error=SpecError)
 
 
 def _label_value(value: Any) -> str:
@@ -197,8 +193,6 @@ def parse_seeds(value: Any, where: str = "seeds") -> tuple[int, ...]:
 
 # ------------------------------------------------------------------ envs and algorithms
 def _resolve_env(name: Any) -> str:
-    from safelsvi.envs import resolve_id
-
     try:
         full = resolve_id(name)
         return full if ":" in full else full.split("/", 1)[1]
@@ -207,8 +201,6 @@ def _resolve_env(name: Any) -> str:
 
 
 def _resolve_algorithm(name: Any) -> str:
-    from safelsvi.agents import ALGORITHMS, resolve_algorithm
-
     try:
         cls = resolve_algorithm(name)
     except ValueError as exc:
@@ -218,8 +210,6 @@ def _resolve_algorithm(name: Any) -> str:
 
 def config_class(algorithm: str) -> type:
     """The hyperparameter dataclass of an algorithm name."""
-    from safelsvi.agents import resolve_algorithm
-
     return resolve_algorithm(algorithm).Config
 
 
@@ -263,8 +253,6 @@ def _env_defaults(env: str) -> dict[str, Any]:
 
 def _env_class(env: str) -> tuple[Any, dict[str, Any]]:
     """The class (or factory) behind an environment id and its registered kwargs."""
-    from safelsvi.envs import entry_point
-
     point, kwargs = entry_point(env)
     if isinstance(point, str):
         module, _, qualname = point.partition(":")
@@ -284,8 +272,6 @@ def _env_accepts_any(env: str) -> bool:
 
 def _build_config(algorithm: str, hyper: Mapping[str, Any], episodes: int) -> Any:
     """The algorithm's validated config dataclass, or SpecError naming the problem."""
-    from safelsvi.agents.config import HyperparameterError
-
     try:
         return config_class(algorithm).from_overrides(**hyper, episodes=episodes)
     except HyperparameterError as exc:
@@ -353,8 +339,6 @@ class RunSpec:
         """The run's environment, built once (``make(env, **env_kwargs)``) and kept."""
         env = self.__dict__.get("_env")
         if env is None:
-            from safelsvi.envs import make
-
             env = make(self.env, **_to_python(self.env_kwargs))
             object.__setattr__(self, "_env", env)
         return env
@@ -371,7 +355,7 @@ class RunSpec:
                  "snapshot_episodes")
         for key in data:
             if key not in known:
-                raise SpecError(f"unknown run key {key!r}{_suggest(key, known)}")
+                raise SpecError(f"unknown run key {key!r}{suggest(key, known)}")
         try:
             return cls(data["env"], data.get("env_kwargs", {}), data["algorithm"],
                        data.get("hyperparameters", {}), data["seed"], data["episodes"],
@@ -498,8 +482,6 @@ def _validate_values(runs: Sequence[RunSpec]) -> None:
     built once and handed to its runs (:meth:`RunSpec.environment`), and each distinct
     agent is built once from the run's config (no second validation).
     """
-    from safelsvi.agents import make_agent
-
     envs: dict[str, Any] = {}
     agents: set[str] = set()
     for run in runs:
@@ -510,7 +492,7 @@ def _validate_values(runs: Sequence[RunSpec]) -> None:
                 for key in run.env_kwargs:
                     if key not in known:
                         raise SpecError(f"unknown argument {key!r} of environment "
-                                        f"{run.env}{_suggest(key, known)}; known: "
+                                        f"{run.env}{suggest(key, known)}; known: "
                                         f"{', '.join(known)}")
             try:
                 with warnings.catch_warnings():
@@ -598,7 +580,7 @@ _GRID_KEYS = ("env", "algorithm", "hyperparameters", "env_kwargs", "episodes",
 def _check_keys(table: Mapping[str, Any], known: Sequence[str], where: str) -> None:
     for key in table:
         if key not in known:
-            raise SpecError(f"{where}: unknown key {key!r}{_suggest(key, known)}; known: "
+            raise SpecError(f"{where}: unknown key {key!r}{suggest(key, known)}; known: "
                             f"{', '.join(known)}")
 
 

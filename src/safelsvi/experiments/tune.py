@@ -44,7 +44,9 @@ from typing import Any
 
 import numpy as np
 
+from safelsvi.agents import train
 from safelsvi.experiments import results
+from safelsvi.experiments.runner import run_experiment
 from safelsvi.experiments.spec import (
     ExperimentSpec,
     RunSpec,
@@ -52,6 +54,8 @@ from safelsvi.experiments.spec import (
     canonical_json,
     parse_seeds,
 )
+from safelsvi.experiments.tune_plots import plot_sensitivity
+from safelsvi.validation import is_int, is_real
 
 __all__ = [
     "OBJECTIVES",
@@ -86,7 +90,7 @@ def log_grid(low: float, high: float, points: int) -> list[float]:
     """``points`` values evenly spaced in log between ``low`` and ``high`` (inclusive)."""
     if not (low > 0 and high > 0 and math.isfinite(low) and math.isfinite(high)):
         raise StudyError(f"a log grid needs finite bounds > 0, got {low!r}:{high!r}")
-    if isinstance(points, bool) or not isinstance(points, (int, np.integer)) or points < 1:
+    if not is_int(points) or points < 1:
         raise StudyError(f"a log grid needs a number of points >= 1, got {points!r}")
     if points == 1:
         return [float(low)]
@@ -182,8 +186,7 @@ class TuningStudy:
             if not vals:
                 raise StudyError(f"the grid of {key} is empty")
             for v in vals:
-                if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not (
-                        math.isfinite(float(v)) and float(v) > 0):
+                if not is_real(v) or not (math.isfinite(float(v)) and float(v) > 0):
                     raise StudyError(f"the grid of {key} must hold finite numbers > 0, got "
                                      f"{v!r}")
             if len(set(vals)) != len(vals):
@@ -340,8 +343,6 @@ class _InstanceRun:
 
 
 def _trials_in_process(study: TuningStudy, quiet: bool) -> list[dict[str, Any]]:
-    from safelsvi.agents import train
-
     rows = []
     for c in study.configurations:
         for point in study.points:
@@ -439,8 +440,6 @@ def run_study(study: TuningStudy, out_dir: str | Path, *, backend: str = "local"
         raise StudyError(f"output {str(out)!r} exists and is not a directory")
     _declare(out, study)
     if spec is not None:
-        from safelsvi.experiments.runner import run_experiment
-
         run_experiment(spec, out / "trials", backend=backend, workers=workers,
                        ray_address=ray_address, quiet=quiet)
         rows = _trials_from_experiment(study, out / "trials")
@@ -452,11 +451,10 @@ def run_study(study: TuningStudy, out_dir: str | Path, *, backend: str = "local"
     figures: list[Path] = []
     if plots:
         try:
-            from safelsvi.experiments.tune_plots import plot_sensitivity
-        except ModuleNotFoundError:  # matplotlib absent: tables and selection only
-            pass
-        else:
             figures = plot_sensitivity(study, selection, out / "figures")
+        except ModuleNotFoundError as exc:  # matplotlib absent: tables and selection only
+            if (exc.name or "").partition(".")[0] != "matplotlib":
+                raise
     (out / TUNING_MD).write_text("\n".join(tuning_section(selection, figures, out)) + "\n")
     return selection
 

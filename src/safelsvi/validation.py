@@ -1,0 +1,109 @@
+"""Checks of user input shared by the whole package: did-you-mean hints and number validators.
+
+One home for them (bottom layer: it imports only numpy), so that an argument means the same
+everywhere: a count given to an environment, a hyperparameter, a sweep file or the command
+line is accepted or refused by the same rule.
+
+The rules (the strictest of the validators this module replaces, which every existing test
+and error message already assumed):
+
+* An **integer** is a Python ``int`` or a numpy integer scalar (``np.int64(3)``, which
+  ``range`` and array indexing also accept).  ``bool`` and ``numpy.bool_`` are refused
+  (``True`` is not a count), and so is a float with an integral value (``3.0``): a float
+  where a count is expected is a mistake to report, not to round.
+* A **real number** is an int, a float or a numpy integer or floating scalar, never a bool;
+  the checkers refuse NaN and the infinities and return a Python ``float``.
+* A **probability** (a confidence level delta) is a real number in the open interval (0, 1).
+* Errors are one line, ``"<name> must be <what>, got <value>"``, of the caller's exception
+  class (``error=``: ``SpecError``, ``HyperparameterError``, ...; ``ValueError`` by
+  default), so that each layer keeps its own exception type.  A few callers word their
+  message in their own style (``check_env``'s "horizon: expected an int >= 1"); they use
+  the predicates :func:`is_int` and :func:`is_real`, so the rule is still this one.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "check_int",
+    "check_positive",
+    "check_probability",
+    "check_real",
+    "is_int",
+    "is_real",
+    "suggest",
+]
+
+
+def suggest(name: Any, known: Iterable[str]) -> str:
+    """``" (did you mean 'x'?)"`` for the closest of ``known`` to ``name``, or ``""``.
+
+    Appended to an "unknown ..." message: ``f"unknown backend {name!r}{suggest(name, B)}"``.
+    """
+    close = difflib.get_close_matches(str(name), list(known), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def is_int(value: Any) -> bool:
+    """An ``int`` or numpy integer, not a bool (nor ``numpy.bool_``), not a float."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def is_real(value: Any) -> bool:
+    """An int, float or numpy number, not a bool (finite or not)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_))
+
+
+def check_int(name: str, value: Any, minimum: int = 0, *, allow_none: bool = False,
+              error: type[Exception] = ValueError) -> Any:
+    """``value`` as an ``int`` >= ``minimum`` (None passes through with ``allow_none``)."""
+    if value is None and allow_none:
+        return None
+    if not is_int(value):
+        raise error(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise error(f"{name} must be an integer >= {minimum}, got {int(value)}")
+    return int(value)
+
+
+def check_real(name: str, value: Any, low: float = -math.inf, high: float = math.inf, *,
+               low_open: bool = False, high_open: bool = False,
+               error: type[Exception] = ValueError) -> float:
+    """``value`` as a finite ``float`` in [low, high] (open ends with ``low_open`` etc.)."""
+    lo_br, hi_br = ("(" if low_open else "["), (")" if high_open else "]")
+    allowed = f"{lo_br}{low}, {high}{hi_br}"
+    if not is_real(value):
+        raise error(f"{name} must be a real number in {allowed}, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise error(f"{name} must be finite, in {allowed}; got {value}")
+    if value < low or value > high or (low_open and value == low) or (
+            high_open and value == high):
+        raise error(f"{name} must be in {allowed}, got {value}")
+    return value
+
+
+def check_positive(name: str, value: Any, *, allow_zero: bool = False,
+                   allow_none: bool = False, error: type[Exception] = ValueError) -> Any:
+    """``value`` as a finite ``float`` > 0 (>= 0 with ``allow_zero``; None with allow_none)."""
+    if value is None and allow_none:
+        return None
+    ok = is_real(value) and math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
+    if not ok:
+        raise error(f"{name} must be a finite number {'>= 0' if allow_zero else '> 0'}, got "
+                    f"{value!r}")
+    return float(value)
+
+
+def check_probability(name: str, value: Any, *, error: type[Exception] = ValueError) -> float:
+    """``value`` as a ``float`` in the open interval (0, 1), e.g. a confidence level delta."""
+    if not (is_real(value) and 0 < value < 1):
+        raise error(f"{name} must be in (0, 1), got {value!r}")
+    return float(value)
