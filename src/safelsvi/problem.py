@@ -44,6 +44,8 @@ import numpy as np
 
 __all__ = [
     "NORM_RTOL",
+    "PROTOCOL_ATTRIBUTES",
+    "PROTOCOL_METHODS",
     "ExactEvaluation",
     "LinearConstraint",
     "Policy",
@@ -53,6 +55,7 @@ __all__ = [
     "constraint_margins",
     "exceeds",
     "is_exact",
+    "missing_members",
     "translated_bounds",
     "true_margins",
 ]
@@ -294,6 +297,32 @@ class ExactEvaluation(Protocol):
     def policy_value(self, policy: Policy) -> float:
         """V^pi(s1) of a deterministic policy ``pi(state, h) -> action``."""
         ...
+
+
+#: The members of :class:`SafeLinearMDP`, the one list of them (``check_env`` checks all of
+#: them, the algorithms those of :func:`missing_members`): its attributes ...
+PROTOCOL_ATTRIBUTES = ("horizon", "feature_dim", "feature_bound", "constraints",
+                       "exploration_radius")
+#: ... and its methods.
+PROTOCOL_METHODS = ("features", "candidate_actions", "safe_action",
+                    "safe_action_constraint_values", "sample_exploration_action")
+#: Members an algorithm reads only to explore (Algorithm 1, lines 1-6): the sampler of
+#: D^eps(s), and the default radius (none is needed when the config gives epsilon).
+_EXPLORATION_ONLY = ("exploration_radius", "sample_exploration_action")
+
+
+def missing_members(problem: object, *, exploration: bool = True) -> list[str]:
+    """The protocol members an algorithm needs that ``problem`` lacks, in protocol order.
+
+    Every member of :data:`PROTOCOL_ATTRIBUTES` and :data:`PROTOCOL_METHODS` but
+    ``exploration_radius`` (read only when no epsilon is configured); the sampler
+    ``sample_exploration_action`` only with ``exploration`` (a pure-exploration phase).
+    """
+    needed = [name for name in PROTOCOL_ATTRIBUTES + PROTOCOL_METHODS
+              if name not in _EXPLORATION_ONLY]
+    if exploration:
+        needed.append("sample_exploration_action")
+    return [name for name in needed if not hasattr(problem, name)]
 
 
 def is_exact(problem: object) -> bool:

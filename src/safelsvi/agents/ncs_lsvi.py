@@ -46,6 +46,7 @@ from safelsvi.problem import (
     constraint_margins,
     exceeds,
     is_exact,
+    missing_members,
     translated_bounds,
     true_margins,
 )
@@ -803,11 +804,7 @@ def _episode_row(agent: Any, phase: int, obs_return: float, step_rewards: list[f
 def _as_problem(env: Any, need_exploration: bool) -> SafeLinearMDP:
     """The protocol object behind ``env`` (unwrapping Gymnasium wrappers), checked."""
     problem = getattr(env, "unwrapped", env)
-    required = ["horizon", "feature_dim", "feature_bound", "constraints", "features",
-                "candidate_actions", "safe_action", "safe_action_constraint_values"]
-    if need_exploration:
-        required.append("sample_exploration_action")
-    missing = [name for name in required if not hasattr(problem, name)]
+    missing = missing_members(problem, exploration=need_exploration)
     if missing:
         raise ProblemError(
             f"{type(problem).__name__} lacks what the algorithm needs from a SafeLinearMDP: "
