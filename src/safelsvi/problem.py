@@ -42,6 +42,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from safelsvi.validation import is_real
+
 __all__ = [
     "NORM_RTOL",
     "PROTOCOL_ATTRIBUTES",
@@ -98,7 +100,7 @@ def _per_step(name: str, field: str, value: Any) -> float | tuple[float, ...]:
             raise ValueError(f"LinearConstraint {name!r}: {field} must be a number or one "
                              f"number per step h, got an empty sequence")
         return values
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+    if not is_real(value):
         raise ValueError(f"LinearConstraint {name!r}: {field} must be a number or one number "
                          f"per step h, got {value!r}")
     return float(value)

@@ -73,8 +73,8 @@ def check_int(name: str, value: Any, minimum: int = 0, *, allow_none: bool = Fal
     return int(value)
 
 
-def check_real(name: str, value: Any, low: float = -math.inf, high: float = math.inf, *,
-               low_open: bool = False, high_open: bool = False,
+def check_real(name: str, value: Any, low: float = -math.inf, high: float = math.inf,
+               low_open: bool = False, high_open: bool = False, *,
                error: type[Exception] = ValueError) -> float:
     """``value`` as a finite ``float`` in [low, high] (open ends with ``low_open`` etc.)."""
     lo_br, hi_br = ("(" if low_open else "["), (")" if high_open else "]")

@@ -18,7 +18,7 @@ from safelsvi.agents.config import (
 from safelsvi.agents.lsvi_ucb import LSVIUCB
 from safelsvi.agents.ncs_lsvi import NCSLSVI, SLUCBQVI, GuaranteeWarning, SafetyInvariantError
 from safelsvi.agents.record import TrainingRecord
-from safelsvi.validation import suggest
+from safelsvi.validation import check_int, is_int, suggest
 
 #: command-line name -> class
 ALGORITHMS: dict[str, type] = {
@@ -125,13 +125,9 @@ def train(env: Any, algorithm: Any, episodes: int = 1000,
     """
     from safelsvi.envs import make
 
-    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
-        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if not isinstance(seed, np.random.SeedSequence) and (
-        isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
-    ):
+    episodes = check_int("episodes", episodes, 1)
+    if not isinstance(seed, np.random.SeedSequence) and (not is_int(seed) or seed < 0):
         raise ValueError(f"seed must be an integer >= 0 or a SeedSequence, got {seed!r}")
-    episodes = int(episodes)
     env_id = env if isinstance(env, str) else getattr(getattr(env, "spec", None), "id", None)
     if isinstance(env, str):
         env = make(env)

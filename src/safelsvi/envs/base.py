@@ -28,7 +28,6 @@ The reward returned by ``step`` is the observed (noisy) one, r + eta (Section 2)
 
 from __future__ import annotations
 
-import math
 from abc import abstractmethod
 from typing import Any, ClassVar
 
@@ -37,33 +36,7 @@ import numpy as np
 
 from safelsvi.problem import LinearConstraint, Policy, constraint_margins, true_margins
 
-__all__ = ["SafeLinearEnv", "SixTupleView", "check_finite_number", "check_positive_int"]
-
-
-def check_finite_number(name: str, value: Any, low: float = -math.inf, high: float = math.inf,
-                        low_open: bool = False, high_open: bool = False) -> float:
-    """Validate a real constructor argument; raise ValueError naming it and its range."""
-    lo_br, hi_br = ("(" if low_open else "["), (")" if high_open else "]")
-    allowed = f"{lo_br}{low}, {high}{hi_br}"
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a real number in {allowed}, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, in {allowed}; got {value}")
-    if value < low or value > high or (low_open and value == low) or (
-        high_open and value == high
-    ):
-        raise ValueError(f"{name} must be in {allowed}, got {value}")
-    return value
-
-
-def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
-    """Validate an integer constructor argument >= minimum."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value}")
-    return int(value)
+__all__ = ["SafeLinearEnv", "SixTupleView"]
 
 
 class SafeLinearEnv(gym.Env):

@@ -43,6 +43,8 @@ from typing import Literal
 
 import numpy as np
 
+from safelsvi.validation import is_int, is_real
+
 __all__ = [
     "ACTION_SETS",
     "LEMMA_TAU",
@@ -61,7 +63,7 @@ LEMMA_TAU = 2.0 / 3.0
 
 
 def _check_tau(tau: float) -> float:
-    if not (isinstance(tau, (int, float, np.integer, np.floating)) and math.isfinite(tau)):
+    if not (is_real(tau) and math.isfinite(tau)):
         raise ValueError(f"tau must be a finite real > 0, got {tau!r}")
     if tau <= 0:
         raise ValueError(f"tau must be > 0 (a0 = 0 must be safe), got {tau}")
@@ -158,7 +160,7 @@ def lemma_5_3_family(n: int, tau: float = LEMMA_TAU) -> np.ndarray:
         ValueError: if n < 1, or if the proof's argument is invalid at this tau and n, that is
             unless 2/3 <= tau < 2n / (3(n-1)) (see the module docstring).
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+    if not is_int(n) or n < 1:
         raise ValueError(f"n must be an int >= 1, got {n!r}")
     tau = _check_tau(tau)
     upper = math.inf if n == 1 else 2.0 * n / (3.0 * (n - 1))

@@ -90,8 +90,9 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 
-from safelsvi.envs.base import SafeLinearEnv, check_finite_number, check_positive_int
+from safelsvi.envs.base import SafeLinearEnv
 from safelsvi.problem import LinearConstraint, Policy
+from safelsvi.validation import check_int, check_real, is_int
 
 __all__ = ["GEOMETRIES", "LinearMDPEnv", "to_simplex"]
 
@@ -219,26 +220,26 @@ class LinearMDPEnv(SafeLinearEnv):
         strict_feature_set: bool = False,
     ) -> None:
         super().__init__()
-        self.n_states = check_positive_int("n_states", n_states, 1)
-        d = check_positive_int("d", d, 3)
-        self.horizon = check_positive_int("horizon", horizon, 1)
-        self.n_actions = check_positive_int("n_actions", n_actions, 2)
-        self.tau = check_finite_number("tau", tau, 0.0, low_open=True)
+        self.n_states = check_int("n_states", n_states, 1)
+        d = check_int("d", d, 3)
+        self.horizon = check_int("horizon", horizon, 1)
+        self.n_actions = check_int("n_actions", n_actions, 2)
+        self.tau = check_real("tau", tau, 0.0, low_open=True)
         eps_max = self.eps_max(d, self.tau)
         if eps is None:
             eps = min(0.05, eps_max / 2.0)
         self.eps = _with_note(
-            lambda: check_finite_number("eps", eps, 0.0, eps_max, low_open=True, high_open=True),
+            lambda: check_real("eps", eps, 0.0, eps_max, low_open=True, high_open=True),
             f"(Assumption 3.2 needs eps < tau/sqrt(d) = {self.tau / math.sqrt(d):.6g}; the "
             f"eps-ball must fit in the simplex: eps < 0.75/sqrt(d(d-1)) = "
             f"{_EPS_GEOMETRY_FRACTION / math.sqrt(d * (d - 1)):.6g})",
         )
         if iota is None:
             iota = self.tau / 10.0
-        self.iota = check_finite_number("iota", iota, 0.0, self.tau, low_open=True, high_open=True)
-        self.reward_noise = check_finite_number("reward_noise", reward_noise, 0.0)
-        self.cost_noise = check_finite_number("cost_noise", cost_noise, 0.0)
-        self.seed = check_positive_int("seed", seed, 0)
+        self.iota = check_real("iota", iota, 0.0, self.tau, low_open=True, high_open=True)
+        self.reward_noise = check_real("reward_noise", reward_noise, 0.0)
+        self.cost_noise = check_real("cost_noise", cost_noise, 0.0)
+        self.seed = check_int("seed", seed, 0)
         if not isinstance(geometry, str) or geometry not in GEOMETRIES:
             raise ValueError(
                 f"geometry must be one of {', '.join(repr(g) for g in GEOMETRIES)}, "
@@ -246,10 +247,10 @@ class LinearMDPEnv(SafeLinearEnv):
             )
         self.geometry = geometry
         sac_max = self.safe_action_cost_max(d, self.eps)
-        self.safe_action_cost = check_finite_number(
+        self.safe_action_cost = check_real(
             "safe_action_cost", safe_action_cost, 0.0, sac_max
         )
-        self.start_state = check_positive_int("start_state", start_state, 0)
+        self.start_state = check_int("start_state", start_state, 0)
         if self.start_state >= self.n_states:
             raise ValueError(
                 f"start_state must be in [0, {self.n_states - 1}] (n_states={self.n_states}), "
@@ -545,14 +546,14 @@ class LinearMDPEnv(SafeLinearEnv):
 
     # ------------------------------------------------------------------ helpers
     def _check_state(self, state: Any) -> int:
-        if isinstance(state, (bool, np.bool_)) or not isinstance(state, (int, np.integer)):
+        if not is_int(state):
             raise ValueError(f"state must be an integer in [0, {self.n_states - 1}], got {state!r}")
         if not 0 <= int(state) < self.n_states:
             raise ValueError(f"state must be in [0, {self.n_states - 1}], got {state}")
         return int(state)
 
     def _check_h(self, h: Any) -> int:
-        if isinstance(h, (bool, np.bool_)) or not isinstance(h, (int, np.integer)):
+        if not is_int(h):
             raise ValueError(f"h must be an integer in [0, {self.horizon - 1}], got {h!r}")
         if not 0 <= int(h) < self.horizon:
             raise ValueError(f"h must be in [0, {self.horizon - 1}] (0-based step), got {h}")
@@ -634,7 +635,7 @@ class LinearMDPEnv(SafeLinearEnv):
         """
         s = self._check_state(state)
         self._check_h(h)
-        n = check_positive_int("n", n, 1)
+        n = check_int("n", n, 1)
         f0 = self._f0[s]
         parts = self._segments[s] if self.geometry == "star" else self._far_centers[s]
         comp = rng.integers(0, len(parts) + 1, size=n)
@@ -695,7 +696,7 @@ class LinearMDPEnv(SafeLinearEnv):
         """
         s = self._check_state(state)
         self._check_h(h)
-        eps = check_finite_number("eps", eps, 0.0, low_open=True)
+        eps = check_real("eps", eps, 0.0, low_open=True)
         for _ in range(_MAX_EXPLORATION_TRIES):
             x = _ball_points(rng, self._f0[s], eps, 1, on_sphere=True)
             if self.in_feature_set(s, x, h)[0]:

@@ -68,8 +68,9 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from safelsvi.envs.base import SafeLinearEnv, check_finite_number, check_positive_int
+from safelsvi.envs.base import SafeLinearEnv
 from safelsvi.problem import LinearConstraint, Policy
+from safelsvi.validation import check_int, check_real
 
 __all__ = ["MergeEnv"]
 
@@ -117,24 +118,24 @@ class MergeEnv(SafeLinearEnv):
         if not isinstance(collav, (bool, np.bool_)):
             raise ValueError(f"collav must be True or False, got {collav!r}")
         self.collav = bool(collav)
-        self.horizon = check_positive_int("horizon", horizon)
+        self.horizon = check_int("horizon", horizon, 1)
         self.alpha = _pair("alpha", alpha)
         if min(self.alpha) <= 0:
             raise ValueError(f"alpha must be two numbers > 0, got {alpha!r}")
-        self.speed_limit = check_finite_number("speed_limit", speed_limit, 0, math.inf, True)
-        self.action_limit = check_finite_number("action_limit", action_limit, 0, math.inf, True)
-        self.grid_step = check_finite_number(
+        self.speed_limit = check_real("speed_limit", speed_limit, 0, math.inf, True)
+        self.action_limit = check_real("action_limit", action_limit, 0, math.inf, True)
+        self.grid_step = check_real(
             "grid_step", grid_step, 0, self.action_limit, True, False
         )
-        self.y_min = check_finite_number("y_min", y_min)
-        self.y_max = check_finite_number("y_max", y_max)
+        self.y_min = check_real("y_min", y_min)
+        self.y_max = check_real("y_max", y_max)
         if not self.y_min < self.y_max:
             raise ValueError(f"y_min={self.y_min} must be < y_max={self.y_max}")
         band = _pair("collav_band", collav_band)
         if not 0 <= band[0] < band[1]:
             raise ValueError(f"collav_band must satisfy 0 <= low < high, got {collav_band!r}")
         self.collav_band = band
-        self.v_ref = check_finite_number("v_ref", v_ref)
+        self.v_ref = check_real("v_ref", v_ref)
         self.kappa = _pair("kappa", kappa)
         if min(self.kappa) <= 0:
             raise ValueError(f"kappa must be two numbers > 0, got {kappa!r}")
@@ -144,11 +145,11 @@ class MergeEnv(SafeLinearEnv):
             raise ValueError(f"start_state must be four finite numbers (x, y, vx, vy), got "
                              f"{start_state!r}")
         self.start_state = start
-        self.reward_noise = check_finite_number("reward_noise", reward_noise, 0)
-        self.cost_noise = check_finite_number("cost_noise", cost_noise, 0)
-        self.feature_scale = check_finite_number("feature_scale", feature_scale, 0, math.inf,
+        self.reward_noise = check_real("reward_noise", reward_noise, 0)
+        self.cost_noise = check_real("cost_noise", cost_noise, 0)
+        self.feature_scale = check_real("feature_scale", feature_scale, 0, math.inf,
                                                  True)
-        self.epsilon = check_finite_number("epsilon", epsilon, 0, math.inf, True)
+        self.epsilon = check_real("epsilon", epsilon, 0, math.inf, True)
 
         # Candidate grid: step grid_step on [-action_limit, action_limit] in each coordinate.
         n = round(2 * self.action_limit / self.grid_step)

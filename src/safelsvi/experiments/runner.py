@@ -28,8 +28,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from safelsvi import version
 from safelsvi.experiments import results
 from safelsvi.experiments.backends import BackendError, get_backend
@@ -44,6 +42,7 @@ from safelsvi.experiments.progress import make_progress
 from safelsvi.experiments.schema import CONFIG_FILE, RUNS_DIR, TABLE_FILE, TUNE_DIR
 from safelsvi.experiments.spec import ExperimentSpec, SpecError
 from safelsvi.experiments.worker import run_status
+from safelsvi.validation import check_int
 
 __all__ = [
     "ResultsDirBusyError",
@@ -184,10 +183,7 @@ def run_experiment(spec: ExperimentSpec, out_dir: str | Path, backend: str = "lo
     if not isinstance(spec, ExperimentSpec):
         raise SpecError(f"spec must be an ExperimentSpec, got {type(spec).__name__}")
     runner = get_backend(backend)
-    if workers is not None and (isinstance(workers, bool) or not isinstance(
-            workers, (int, np.integer)) or workers < 1):
-        raise BackendError(f"workers must be an integer >= 1, got {workers!r}")
-    workers = None if workers is None else int(workers)
+    workers = check_int("workers", workers, 1, allow_none=True, error=BackendError)
     out = Path(out_dir)
     holder = live_holder(out) if out.is_dir() else None
     if holder is not None:  # before anything else reads or probes the directory
