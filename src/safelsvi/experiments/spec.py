@@ -1,3 +1,6 @@
+# About 700 lines, one module: a run, a sweep file, their validation, canonical form,
+# fingerprint and settings are one format, and splitting them would scatter the rules
+# that a sweep file must meet (and that the fingerprint hashes) over several files.
 """Experiment specifications: runs, sweeps, canonical JSON, fingerprints and settings.
 
 A **run** (:class:`RunSpec`) is one training run: an environment (with constructor
