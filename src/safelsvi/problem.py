@@ -42,8 +42,12 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from safelsvi.validation import is_real
+
 __all__ = [
     "NORM_RTOL",
+    "PROTOCOL_ATTRIBUTES",
+    "PROTOCOL_METHODS",
     "ExactEvaluation",
     "LinearConstraint",
     "Policy",
@@ -53,6 +57,7 @@ __all__ = [
     "constraint_margins",
     "exceeds",
     "is_exact",
+    "missing_members",
     "translated_bounds",
     "true_margins",
 ]
@@ -95,7 +100,7 @@ def _per_step(name: str, field: str, value: Any) -> float | tuple[float, ...]:
             raise ValueError(f"LinearConstraint {name!r}: {field} must be a number or one "
                              f"number per step h, got an empty sequence")
         return values
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+    if not is_real(value):
         raise ValueError(f"LinearConstraint {name!r}: {field} must be a number or one number "
                          f"per step h, got {value!r}")
     return float(value)
@@ -294,6 +299,32 @@ class ExactEvaluation(Protocol):
     def policy_value(self, policy: Policy) -> float:
         """V^pi(s1) of a deterministic policy ``pi(state, h) -> action``."""
         ...
+
+
+#: The members of :class:`SafeLinearMDP`, the one list of them (``check_env`` checks all of
+#: them, the algorithms those of :func:`missing_members`): its attributes ...
+PROTOCOL_ATTRIBUTES = ("horizon", "feature_dim", "feature_bound", "constraints",
+                       "exploration_radius")
+#: ... and its methods.
+PROTOCOL_METHODS = ("features", "candidate_actions", "safe_action",
+                    "safe_action_constraint_values", "sample_exploration_action")
+#: Members an algorithm reads only to explore (Algorithm 1, lines 1-6): the sampler of
+#: D^eps(s), and the default radius (none is needed when the config gives epsilon).
+_EXPLORATION_ONLY = ("exploration_radius", "sample_exploration_action")
+
+
+def missing_members(problem: object, *, exploration: bool = True) -> list[str]:
+    """The protocol members an algorithm needs that ``problem`` lacks, in protocol order.
+
+    Every member of :data:`PROTOCOL_ATTRIBUTES` and :data:`PROTOCOL_METHODS` but
+    ``exploration_radius`` (read only when no epsilon is configured); the sampler
+    ``sample_exploration_action`` only with ``exploration`` (a pure-exploration phase).
+    """
+    needed = [name for name in PROTOCOL_ATTRIBUTES + PROTOCOL_METHODS
+              if name not in _EXPLORATION_ONLY]
+    if exploration:
+        needed.append("sample_exploration_action")
+    return [name for name in needed if not hasattr(problem, name)]
 
 
 def is_exact(problem: object) -> bool:
