@@ -75,19 +75,13 @@ def test_smoke_benchmark_writes_expected_json(tmp_path):
                 assert r["reference"]["pairs"] == r["pairs"]
                 assert r["reference"]["rows"] == r["rows_at_last_timed_call"]
             by_algo.setdefault(r["algorithm"], []).append(r)
-        # timing relation on the algorithm the benchmark warms up first (plan.py warms the
-        # kernel with task["algorithms"][0]); LSVI-UCB's first smoke timings are cold
-        for algorithm, rows_of in by_algo.items():
-            if algorithm != "ncs-lsvi":
-                continue
+        # (no timing relation: a time is never asserted in a test -- on a loaded 2-core
+        # machine the smoke timings of neighbouring k varied more than 5x; the speed
+        # figures live in benchmarks/README.md)
+        for rows_of in by_algo.values():
             rows_of.sort(key=lambda r: r["k"])
             for small, big in itertools.pairwise(rows_of):
-                # a plan over more pairs does not take much less time: the fastest timed
-                # call of the bigger k, times its pairs, is at least a fifth of the smaller
-                # k's (a fifth: timing noise on a shared machine reaches 5x in smoke runs)
-                assert big["pairs"] > small["pairs"]
-                assert big["ns_per_pair_min"] * big["pairs"] >= 0.2 * (
-                    small["ns_per_pair_min"] * small["pairs"]), (small, big)
+                assert big["pairs"] > small["pairs"]  # a bigger k plans over more pairs
     # the table is the blocks' rows
     assert sorted((r["kernel"], r["algorithm"], r["k"], r["pairs"]) for r in rows) == sorted(
         (b["kernel"], r["algorithm"], r["k"], r["pairs"]) for b in data["plan"]
