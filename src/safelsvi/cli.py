@@ -31,6 +31,7 @@ from safelsvi.agents import ALGORITHMS
 from safelsvi.agents.presets import PRESETS
 from safelsvi.envs import ENVIRONMENTS, make
 from safelsvi.experiments import paper  # paper.f looked up at call time (tests patch it)
+from safelsvi.experiments.compare import compare_results
 from safelsvi.experiments.lock import DirectoryLock, LockHeldError, describe_holder
 from safelsvi.experiments.runner import run_experiment
 from safelsvi.experiments.schema import CONFIG_FILE, TABLE_FILE, TUNE_DIR
@@ -342,6 +343,19 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    for d in (args.a, args.b):
+        if not Path(d).is_dir():
+            raise _UsageError(f"{d!r} is not a directory")
+    diffs = compare_results(args.a, args.b)
+    for line in diffs:
+        print(line)
+    if not diffs:
+        print(f"identical: every table, JSON file and snapshot of {args.a} and {args.b} "
+              "agrees bit for bit (wall time and package version aside)")
+    return 1 if diffs else 0
+
+
 # ----------------------------------------------------------------------------- parser
 def _add_common(p: argparse.ArgumentParser, out: bool = True) -> None:
     if out:
@@ -442,6 +456,13 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("dir", metavar="DIR")
     plot.add_argument("--quiet", action="store_true", help="no messages")
     plot.set_defaults(func=_plot)
+
+    compare = sub.add_parser(
+        "compare", help="whether two results directories hold the same numbers (exit 1 "
+                        "and one line per difference if not)")
+    compare.add_argument("a", metavar="DIR_A")
+    compare.add_argument("b", metavar="DIR_B")
+    compare.set_defaults(func=_compare)
 
     envs = sub.add_parser("envs", help="list the environments with their arguments")
     envs.set_defaults(func=_envs)

@@ -69,3 +69,16 @@ def test_json_values_missing_files_and_arrays_are_named(reference_dir, reference
 def test_a_missing_directory_is_one_clear_error(reference_dir, tmp_path):
     with pytest.raises(FileNotFoundError, match="not a results directory"):
         compare_results(reference_dir, tmp_path / "nowhere")
+
+
+def test_the_compare_command_exits_0_when_identical_and_1_with_each_difference(
+        reference_dir, reference_copy, capsys, tmp_path):
+    from safelsvi.cli import main
+
+    assert main(["compare", str(reference_dir), str(reference_copy)]) == 0
+    assert capsys.readouterr().out.startswith("identical:")
+    (reference_copy / "summary.json").unlink()
+    assert main(["compare", str(reference_dir), str(reference_copy)]) == 1
+    assert capsys.readouterr().out.splitlines() == [f"summary.json: only in {reference_dir}"]
+    assert main(["compare", str(reference_dir), str(tmp_path / "nowhere")]) == 2
+    assert "is not a directory" in capsys.readouterr().err
