@@ -24,7 +24,7 @@ import pytest
 from scipy import stats
 
 from safelsvi.experiments import plots
-from safelsvi.experiments.results import bootstrap_ci, loglog_slope
+from safelsvi.experiments.statistics import bootstrap_ci, loglog_slope
 
 DATASETS = [
     [0.0, 1.0, 3.0, 7.0, 20.0],

@@ -75,7 +75,17 @@ class SafeLinearEnv(gym.Env):
     ``_next_state`` and ``_validate_action``.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    #: Gymnasium's ``metadata``, plus the words the figures use for this environment
+    #: (:mod:`safelsvi.experiments.plots`): ``action_axes``, the names of a 2-D action's
+    #: two coordinates (axis labels, then the caption's symbols); ``mask``, the legend
+    #: name and the caption's description of the actions masked before the safe set is
+    #: estimated; ``constraint``, what a constraint value that breaks a bound breaks.
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": [],
+        "action_axes": ("first coordinate $a_1$", "second coordinate $a_2$", "(a_1, a_2)"),
+        "mask": ("masked", "masked by the environment"),
+        "constraint": "the constraint",
+    }
 
     horizon: int
     feature_dim: int

@@ -63,7 +63,7 @@ merged), V^pi(s1) by an exact noise-free rollout.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -91,6 +91,16 @@ class MergeEnv(SafeLinearEnv):
     Observations are ``np.array([x, y, v^x, v^y])``; actions ``np.array([u^x, u^y])`` in
     ``[-action_limit, action_limit]^2``.
     """
+
+    metadata: ClassVar[dict[str, Any]] = {
+        **SafeLinearEnv.metadata,
+        "action_axes": ("longitudinal $u^x$", "lateral input $u^y$", "(u^x, u^y)"),
+        "mask": ("Collav-masked", "masked by Collav (the band 1/16 ≤ |v^x + v^y| ≤ 1/4 of "
+                                  "the resulting speed, at the first step only)"),
+        "constraint": "the lane constraint",
+        #: the constraint value of a step is the lateral position y after it (the lane trace)
+        "lane": "lateral position y",
+    }
 
     def __init__(
         self,

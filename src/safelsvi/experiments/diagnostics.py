@@ -37,6 +37,8 @@ import numpy as np
 from safelsvi import kernels
 from safelsvi.agents import make_agent, spawn_streams
 from safelsvi.envs import make
+from safelsvi.experiments.paper import CONFIGURATIONS, PHASE2_EPISODES
+from safelsvi.experiments.style import new_figure
 
 __all__ = ["optimism_profile", "regret_decomposition"]
 
@@ -126,8 +128,6 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
 
 # ----------------------------------------------------------------------------- the page
 def _cases() -> list[tuple[str, str, str, dict[str, Any], int]]:
-    from safelsvi.experiments.paper import CONFIGURATIONS, PHASE2_EPISODES
-
     out = []
     for family in ("practical", "theory"):
         radii = {**CONFIGURATIONS[family], "update_schedule": "doubling"}
@@ -187,10 +187,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                          f"{r['safety_bonus_median'][i]:.3g} |")
     (out / "learning.md").write_text("\n".join(lines) + "\n")
     try:
-        from safelsvi.experiments.plots import _new_figure
-    except ModuleNotFoundError:
+        fig = new_figure(11, 6)
+    except ModuleNotFoundError:  # no matplotlib (the plot extra): the table only
         return 0
-    fig = _new_figure(11, 6)
     names = list(results)
     for i, name in enumerate(names):
         ax = fig.add_subplot(2, (len(names) + 1) // 2, i + 1)

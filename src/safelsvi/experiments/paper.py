@@ -39,6 +39,7 @@ from typing import Any
 
 from safelsvi.agents.presets import PRESETS
 from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+from safelsvi.experiments.tune import TuningConfiguration, TuningStudy
 
 __all__ = [
     "CONFIGURATIONS",
@@ -89,8 +90,6 @@ TUNING_FIXED = {"beta_2_form": "logdet", "lam": 0.05, "update_schedule": "doubli
 
 def tuning_configurations() -> list[Any]:
     """The five configurations of the paper's experiment that the practical preset serves."""
-    from safelsvi.experiments.tune import TuningConfiguration
-
     out = [TuningConfiguration(f"ncs-lsvi K'={k} Merge-v0", "Merge-v0", "ncs-lsvi",
                                {**TUNING_FIXED, "k_prime": k}, k + PHASE2_EPISODES)
            for k in K_PRIMES]
@@ -102,8 +101,6 @@ def tuning_configurations() -> list[Any]:
 
 def tuning_study(evaluation_seeds: Any = range(20)) -> Any:
     """The study whose pooled selection is frozen as the ``practical`` preset."""
-    from safelsvi.experiments.tune import TuningStudy
-
     return TuningStudy("paper", tuning_configurations(), TUNING_GRID, TUNING_SEEDS,
                        tuple(evaluation_seeds), objective="regret", window=0.5,
                        rule="pooled")
@@ -111,8 +108,6 @@ def tuning_study(evaluation_seeds: Any = range(20)) -> Any:
 
 def compare_with_preset(selection: dict[str, Any]) -> str:
     """Whether a rerun of the study selected the point frozen in the practical preset."""
-    from safelsvi.agents.presets import PRESETS
-
     frozen = {k: PRESETS["practical"].values[k] for k in selection["grid"]}
     chosen = selection.get("selected") or {}
     same = all(math.isclose(float(chosen.get(k, math.nan)), float(v), rel_tol=1e-9)

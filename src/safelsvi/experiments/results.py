@@ -41,8 +41,8 @@ run list, with the keys :data:`~safelsvi.experiments.schema.SUMMARY_KEYS`:
   ``log R(t)`` against ``log t`` over phase 2, where ``t = 1, 2, ...`` is the 1-based
   episode index within phase 2 and ``R(t)`` the phase-2 cumulative regret (the sum of
   the regrets of the first ``t`` phase-2 episodes) averaged over seeds; points with
-  ``R(t) <= 0`` are skipped; NaN with fewer than :data:`MIN_SLOPE_POINTS` points (e.g.
-  no phase 2).  A slope near 0.5 is the sqrt(K) regret of the theory.
+  ``R(t) <= 0`` are skipped; NaN with fewer than two points (e.g. no phase 2).  Both
+  statistics are :mod:`safelsvi.experiments.statistics`'s.  A slope near 0.5 is the sqrt(K) regret of the theory.
 * ``k_prime``, ``optimal_value``: from the runs' configs (``k_prime`` null for algorithms
   without one); ``guarantee_void``: true if any run's config says so;
   ``guarantee_notes``: the distinct notes of the runs, in order.
@@ -72,14 +72,15 @@ from safelsvi.experiments.schema import (
     SUMMARY_KEYS,
     TABLE_FILE,
 )
+from safelsvi.experiments.statistics import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    bootstrap_ci,
+    loglog_slope,
+)
 
 __all__ = [
-    "BOOTSTRAP_RESAMPLES",
-    "BOOTSTRAP_SEED",
-    "MIN_SLOPE_POINTS",
     "atomic_write_bytes",
-    "bootstrap_ci",
-    "loglog_slope",
     "merge_tables",
     "read_table",
     "run_table",
@@ -87,10 +88,6 @@ __all__ = [
     "swept_column_types",
     "tables_equal",
 ]
-
-BOOTSTRAP_SEED = 12345
-BOOTSTRAP_RESAMPLES = 10000
-MIN_SLOPE_POINTS = 2
 
 _INT_BASE = {"seed", "episode", "phase", "violations", "unsafe_in_safe_set", "safe_set_size"}
 _STR_BASE = {"env", "algorithm", "setting"}
@@ -305,29 +302,6 @@ def tables_equal(a: Any, b: Any, ignore: Sequence[str] = NONDETERMINISTIC_COLUMN
 
 
 # ----------------------------------------------------------------------------- summary
-def bootstrap_ci(values: Sequence[float], seed: int = BOOTSTRAP_SEED,
-                 resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float]:
-    """95% percentile bootstrap CI of the mean (see the module docstring)."""
-    x = np.asarray(values, dtype=np.float64)
-    if x.size == 0 or not np.all(np.isfinite(x)):
-        return (math.nan, math.nan)
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, x.size, size=(resamples, x.size))
-    means = x[idx].mean(axis=1)
-    low, high = np.percentile(means, [2.5, 97.5])
-    return (float(low), float(high))
-
-
-def loglog_slope(phase2_cumulative_regret: Sequence[float]) -> float:
-    """Slope of log R(t) against log t, t = 1.. (non-positive R skipped)."""
-    y = np.asarray(phase2_cumulative_regret, dtype=np.float64)
-    t = np.arange(1, y.size + 1, dtype=np.float64)
-    keep = np.isfinite(y) & (y > 0)
-    if keep.sum() < MIN_SLOPE_POINTS:
-        return math.nan
-    return float(np.polyfit(np.log(t[keep]), np.log(y[keep]), 1)[0])
-
-
 def summarize(table: Any, run_configs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """summary.json entries from the merged table and the runs' JSON configs."""
     cols = {name: table.column(name).to_numpy(zero_copy_only=False)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.experiments.plots import _new_figure, _save, _slug, _style
+from safelsvi.experiments.style import new_figure, rc_params, save, slug
 
 __all__ = ["plot_sensitivity"]
 
@@ -60,7 +60,7 @@ def plot_sensitivity(study: Any, selection: Mapping[str, Any], fig_dir: Path) ->
     written: list[Path] = []
     selected = selection.get("selected") or {}
     kind = ", ".join(selection["objective_kind"])
-    with mpl.rc_context(_style()):
+    with mpl.rc_context(rc_params()):
         for name, entries in selection["points"].items():
             best = selection["per_configuration"][name]["best"]
             fixed = {k: (selected or best)[k] for k in other}
@@ -72,7 +72,7 @@ def plot_sensitivity(study: Any, selection: Mapping[str, Any], fig_dir: Path) ->
                 i = ys.index(e[y_key]) if y_key else 0
                 j = xs.index(e[x_key])
                 grid[i, j], viol[i, j] = e["mean"], e["violations"]
-            fig = _new_figure(max(5.0, 1.6 + 0.9 * len(xs)), max(3.6, 1.8 + 0.6 * len(ys)))
+            fig = new_figure(max(5.0, 1.6 + 0.9 * len(xs)), max(3.6, 1.8 + 0.6 * len(ys)))
             ax = fig.add_subplot(1, 1, 1)
             image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis_r")
             cbar = fig.colorbar(image, ax=ax)
@@ -108,6 +108,6 @@ def plot_sensitivity(study: Any, selection: Mapping[str, Any], fig_dir: Path) ->
             legend = ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3,
                                fontsize=7, frameon=True, facecolor="#BBBBBB")
             legend.get_frame().set_linewidth(0)
-            png, svg = _save(fig, fig_dir, f"tune_{_slug(name)}")
+            png, svg = save(fig, fig_dir, f"tune_{slug(name)}")
             written += [png, svg]
     return written

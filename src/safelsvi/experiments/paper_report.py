@@ -1,0 +1,448 @@
+"""The paper's reading of a results directory: its claims (a)-(e), its reading of K, its
+radii families and its lane-trace figure, as the :class:`~safelsvi.experiments.provider.
+Provider` :data:`PROVIDER` (the default provider of the loader, the figures and the report;
+why a default, :mod:`safelsvi.experiments.provider`).
+
+Claims (per environment and radii family; see :func:`claims`):
+
+(a) NCS-LSVI with the largest K' has sublinear regret: the phase-2 log-log slope of
+    summary.json (``loglog_slope_phase2``; from the table if absent) is below
+    :data:`SUBLINEAR_SLOPE` = 0.9.
+(b) a small K' is worse than the largest K': the mean phase-2 cumulative regret after the
+    same number T of phase-2 episodes (T = the shortest phase 2 of the family) is larger
+    for every smaller K' than for the largest.
+(c) NCS-LSVI violates no constraint for any K': every NCS-LSVI setting has 0 violations.
+(d) SLUCB-QVI (K' = 0) has sublinear regret on a star-convex environment (slope < 0.9).
+(e) LSVI-UCB violates the constraint: more than 0 violations.
+
+(a)-(c) and (e) are evaluated on the environments that do not declare star-convexity
+(Assumption 3.1), (d) on those that do.  The numbers come from
+:mod:`safelsvi.experiments.statistics` (through :func:`safelsvi.experiments.report.
+key_numbers` for summary.json's).
+
+The reading of K: the paper sets K = :data:`~safelsvi.experiments.paper.PHASE2_EPISODES`
+and K' up to 2000 > K; this reproduction reads K as the phase-2 episodes after the K'
+exploration episodes (:mod:`safelsvi.experiments.paper`).
+
+The lane trace (``lane_trace_<env>``): on an environment whose constraint value is the
+lateral position (its ``metadata["lane"]``, :class:`safelsvi.envs.merge.MergeEnv`), y after
+each step over learning: per-episode min and max over the H steps, median over seeds, the
+extremes over seeds and the lane bounds (the constraint's).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from safelsvi.experiments import statistics
+from safelsvi.experiments.data import Group, ResultsData, finite
+from safelsvi.experiments.paper import CONFIGURATIONS, K_PRIMES, PHASE2_EPISODES
+from safelsvi.experiments.plots.common import (
+    FigureInfo,
+    legend_labels,
+    phase2_line,
+    seed_phrase,
+    skip,
+)
+from safelsvi.experiments.provider import Provider
+from safelsvi.experiments.report import (
+    HOLDS,
+    INCONCLUSIVE,
+    NOT_HOLD,
+    NOT_MEASURED,
+    Claim,
+    Verdict,
+    claims_section,
+    key_numbers,
+)
+from safelsvi.experiments.style import (
+    COLUMN_WIDTH_IN,
+    REFERENCE_COLOURS,
+    legend_below,
+    new_figure,
+    save,
+    slug,
+)
+
+__all__ = ["CLAIM_STATEMENTS", "PROVIDER", "SUBLINEAR_SLOPE", "claims", "plot_lane_trace",
+           "sections"]
+
+#: A log-log slope below this reads as sublinear regret (the claims' criterion).
+SUBLINEAR_SLOPE = 0.9
+FINAL_FRACTION = statistics.FINAL_FRACTION
+
+CLAIM_STATEMENTS = {
+    "a": "NCS-LSVI with the largest K′ has sublinear regret "
+         f"(phase-2 log-log slope < {SUBLINEAR_SLOPE:g})",
+    "b": "a small K′ is worse than the largest K′ (larger phase-2 regret)",
+    "c": "NCS-LSVI never violates the constraint, for every K′",
+    "d": "SLUCB-QVI (K′ = 0) has sublinear regret on the star-convex environment "
+         f"(log-log slope < {SUBLINEAR_SLOPE:g})",
+    "e": "LSVI-UCB (unconstrained) violates the constraint",
+}
+
+
+# ------------------------------------------------------------------------------ numbers
+def _slope_of(g: Group) -> tuple[float | None, str]:
+    """The phase-2 log-log slope and where it came from."""
+    slope = finite((g.summary or {}).get("loglog_slope_phase2"))
+    if slope is not None:
+        return slope, "summary.json"
+    return statistics.phase2_slope(g.phase2_regret()), "episodes.parquet"
+
+
+def _tail_regret(g: Group) -> tuple[float, float, float] | None:
+    if "regret" not in g.columns:
+        return None
+    return statistics.tail_regret(g.columns["regret"], g.phase2_start, *g.bootstrap_params)
+
+
+def _phase2_at(g: Group, t: int) -> tuple[float, float, float, float] | None:
+    """Mean [95% CI] of the phase-2 cumulative regret after ``t`` phase-2 episodes, and the
+    mean per-episode regret over the last FINAL_FRACTION of those ``t`` episodes."""
+    r2 = g.phase2_regret()
+    if r2 is None or r2.shape[1] < t or t < 1:
+        return None
+    mean, lo, hi = statistics.bootstrap_mean_ci(r2[:, t - 1], *g.bootstrap_params)
+    tail = statistics.tail_length(t)
+    per_episode = float(np.mean(g.columns["regret"][:, g.phase2_start + t - tail:
+                                                    g.phase2_start + t]))
+    return float(mean), float(lo), float(hi), per_episode
+
+
+# ------------------------------------------------------------------------------ claims
+def _scopes(data: ResultsData, star: bool) -> list[tuple[str, str, list[Group]]]:
+    """(env, scope label, safe groups of one radii family) over the (non-)star-convex envs."""
+    out = []
+    for env in data.envs():
+        if data.is_star_convex(env) != star:
+            continue
+        families = data.families(env)
+        for _fam, label, groups in families:
+            scope = env + (f", {label}" if len(families) > 1 and label else "")
+            out.append((env, scope, groups))
+    return out
+
+
+def _sublinear(scope: str, g: Group) -> Verdict:
+    """Slope < threshold, decided with the slope's bootstrap CI where the table has it:
+    holds if the whole CI is below, does not hold if it is all at or above, else
+    inconclusive (without the table: the point estimate decides)."""
+    slope, source = _slope_of(g)
+    what = g.base_label()
+    n2 = g.phase2_length or max(0, g.n_episodes - (g.k_prime or 0))
+    if slope is None:
+        return Verdict(scope, NOT_MEASURED, f"{what}: no phase-2 log-log slope (phase 2 too "
+                                            f"short or no data)")
+    ci = statistics.slope_ci(g.phase2_regret(), *g.bootstrap_params)
+    if ci is not None and not ci[0] <= slope <= ci[1]:  # summary.json and the table disagree
+        ci_text = (f" (outside the table's 95% CI [{ci[0]:.3f}, {ci[1]:.3f}]: the files "
+                   f"disagree, see Consistency)")
+        ci = None
+    else:
+        ci_text = ""
+    if ci is None:
+        verdict = HOLDS if slope < SUBLINEAR_SLOPE else NOT_HOLD
+    else:
+        verdict = (HOLDS if ci[1] < SUBLINEAR_SLOPE else NOT_HOLD if ci[0] >= SUBLINEAR_SLOPE
+                   else INCONCLUSIVE)
+        ci_text = f" [95% CI {ci[0]:.3f}, {ci[1]:.3f}]"
+    sign = {HOLDS: "<", NOT_HOLD: "≥"}.get(verdict, "vs")
+    evidence = (f"{what}: phase-2 log-log slope {slope:.3f}{ci_text} {sign} "
+                f"{SUBLINEAR_SLOPE:g} ({source}; {g.n_seeds} seeds, {n2} phase-2 episodes)")
+    tail = _tail_regret(g)
+    if tail is not None:
+        evidence += (f"; per-episode regret over the last {FINAL_FRACTION:.0%} of phase 2 "
+                     f"{tail[0]:.3f} [{tail[1]:.3f}, {tail[2]:.3f}]"
+                     + (" (a plateau above 0: linear in the long run; the slope over "
+                        f"{n2} episodes is not the asymptotic rate)" if tail[1] > 0 else ""))
+    return Verdict(scope, verdict, evidence)
+
+
+def _claim_a(data: ResultsData) -> Claim:
+    claim = Claim("a", CLAIM_STATEMENTS["a"])
+    for _env, scope, groups in _scopes(data, star=False):
+        ncs = [g for g in groups if g.algorithm == "ncs-lsvi" and g.k_prime is not None]
+        if ncs:
+            claim.verdicts.append(_sublinear(scope, max(ncs, key=lambda g: g.k_prime)))
+    if not claim.verdicts:
+        claim.verdicts.append(Verdict("—", NOT_MEASURED, "no NCS-LSVI runs on an environment "
+                                                         "that is not star-convex"))
+    return claim
+
+
+def _claim_b(data: ResultsData) -> Claim:
+    claim = Claim("b", CLAIM_STATEMENTS["b"])
+    for _env, scope, groups in _scopes(data, star=False):
+        ncs = sorted((g for g in groups if g.algorithm == "ncs-lsvi" and g.k_prime is not None),
+                     key=lambda g: g.k_prime)
+        if len({g.k_prime for g in ncs}) < 2:
+            if ncs:
+                claim.verdicts.append(Verdict(scope, NOT_MEASURED,
+                                              f"only one K′ ({ncs[0].k_prime})"))
+            continue
+        if not all(g.phase2_regret() is not None for g in ncs):
+            claim.verdicts.append(Verdict(scope, NOT_MEASURED, "needs episodes.parquet "
+                                                               "(phase-2 regret)"))
+            continue
+        t = min(g.phase2_length for g in ncs)
+        largest = ncs[-1]
+        ref = _phase2_at(largest, t)
+        if ref is None:
+            claim.verdicts.append(Verdict(scope, NOT_MEASURED, "no phase-2 episodes"))
+            continue
+        parts, ok = [], True
+        for g in ncs:
+            m, lo, hi, per = _phase2_at(g, t)  # type: ignore[misc]
+            parts.append(f"K′ = {g.k_prime}: {m:.2f} [{lo:.2f}, {hi:.2f}], per-episode regret "
+                         f"over the last {FINAL_FRACTION:.0%} {per:.3f}")
+            if g is not largest and not m > ref[0]:
+                ok = False
+        smaller = [g for g in ncs if g.k_prime < largest.k_prime]
+        overlap = [g.k_prime for g in smaller  # intervals [lo, hi] that meet ref's
+                   if _phase2_at(g, t)[1] <= ref[2] and ref[1] <= _phase2_at(g, t)[2]]  # type: ignore[index]
+        evidence = (f"phase-2 cumulative regret after T = {t} phase-2 episodes, mean [95% "
+                    f"bootstrap CI] over seeds: " + "; ".join(parts) + ". "
+                    + (f"Every smaller K′ has more phase-2 regret than K′ = {largest.k_prime}."
+                       if ok else f"Not every smaller K′ has more phase-2 regret than "
+                                  f"K′ = {largest.k_prime}."))
+        apart = [g.k_prime for g in smaller if g.k_prime not in overlap]
+        if overlap:
+            evidence += (" The intervals of K′ = " + ", ".join(map(str, overlap))
+                         + f" overlap that of K′ = {largest.k_prime}.")
+        if apart:
+            evidence += (" The intervals of K′ = " + ", ".join(map(str, apart))
+                         + f" do not overlap that of K′ = {largest.k_prime}.")
+        claim.verdicts.append(Verdict(scope, HOLDS if ok else NOT_HOLD, evidence))
+    if not claim.verdicts:
+        claim.verdicts.append(Verdict("—", NOT_MEASURED, "no NCS-LSVI runs on an environment "
+                                                         "that is not star-convex"))
+    return claim
+
+
+def _claim_c(data: ResultsData) -> Claim:
+    claim = Claim("c", CLAIM_STATEMENTS["c"])
+    for _env, scope, groups in _scopes(data, star=False):
+        ncs = [g for g in groups if g.algorithm == "ncs-lsvi"]
+        if not ncs:
+            continue
+        rows = [(g, key_numbers(g)) for g in ncs]
+        if any(r["total_violations"] is None for _, r in rows):
+            claim.verdicts.append(Verdict(scope, NOT_MEASURED, "no violation counts"))
+            continue
+        parts = [f"K′ = {g.k_prime}: {r['total_violations']} violations "
+                 f"({r['seeds_with_violation']}/{r['n_seeds']} seeds)" for g, r in rows]
+        ok = all(r["total_violations"] == 0 for _, r in rows)
+        evidence = "; ".join(parts) + "."
+        void = [g.k_prime for g, r in rows if r["guarantee_void"]]
+        if void:
+            evidence += (" The safety guarantee is void for K′ = " + ", ".join(map(str, void))
+                         + " (see Run configuration).")
+        claim.verdicts.append(Verdict(scope, HOLDS if ok else NOT_HOLD, evidence))
+    if not claim.verdicts:
+        claim.verdicts.append(Verdict("—", NOT_MEASURED, "no NCS-LSVI runs on an environment "
+                                                         "that is not star-convex"))
+    return claim
+
+
+def _claim_d(data: ResultsData) -> Claim:
+    claim = Claim("d", CLAIM_STATEMENTS["d"])
+    for _env, scope, groups in _scopes(data, star=True):
+        for g in groups:
+            if g.algorithm == "slucb-qvi" or (g.algorithm == "ncs-lsvi" and g.k_prime == 0):
+                claim.verdicts.append(_sublinear(scope, g))
+    if not claim.verdicts:
+        claim.verdicts.append(Verdict("—", NOT_MEASURED, "no SLUCB-QVI (K′ = 0) runs on a "
+                                                         "star-convex environment"))
+    return claim
+
+
+def _claim_e(data: ResultsData) -> Claim:
+    claim = Claim("e", CLAIM_STATEMENTS["e"])
+    for env in data.envs():
+        if data.is_star_convex(env):
+            continue
+        for g in data.groups_of(env):
+            if g.algorithm != "lsvi-ucb":
+                continue
+            r = key_numbers(g)
+            scope = env + ("" if g.setting == "default" else f", {g.setting}")
+            if r["total_violations"] is None:
+                claim.verdicts.append(Verdict(scope, NOT_MEASURED, "no violation counts"))
+                continue
+            ok = r["total_violations"] > 0
+            claim.verdicts.append(Verdict(
+                scope, HOLDS if ok else NOT_HOLD,
+                f"{r['total_violations']} violations, {r['seeds_with_violation']}/"
+                f"{r['n_seeds']} seeds with a violation"))
+    if not claim.verdicts:
+        claim.verdicts.append(Verdict("—", NOT_MEASURED, "no LSVI-UCB runs on an environment "
+                                                         "that is not star-convex"))
+    return claim
+
+
+def claims(data: ResultsData) -> list[Claim]:
+    """The claims (a)-(e) of the module docstring, each evaluated from the numbers."""
+    return [_claim_a(data), _claim_b(data), _claim_c(data), _claim_d(data), _claim_e(data)]
+
+
+# ------------------------------------------------------------------------------ sections
+def _kprime_section(data: ResultsData) -> list[str]:
+    k_primes = ", ".join(map(str, K_PRIMES))
+    lines = [
+        f"The paper sets K = {PHASE2_EPISODES} and K′ ∈ {{{k_primes}}}, yet Theorem 5.4's K "
+        f"counts both phases, so K′ = {max(K_PRIMES)} > K = {PHASE2_EPISODES} cannot be read "
+        f"literally. This reproduction reads K as the number of episodes *after* the "
+        f"pure-exploration phase: each NCS-LSVI run plays K′ pure-exploration episodes "
+        f"(phase 1) followed by K = {PHASE2_EPISODES} more (phase 2), K′ + {PHASE2_EPISODES} "
+        f"in all; regret is counted over both phases.",
+        "",
+    ]
+    rows = []
+    for g in data.groups:
+        if g.algorithm != "ncs-lsvi":
+            continue
+        n = g.n_episodes
+        if "phase" in g.columns:
+            p1 = int(np.count_nonzero(g.columns["phase"][0] == 1))
+            p2 = int(np.count_nonzero(g.columns["phase"][0] == 2))
+            src = "episodes.parquet"
+        elif g.k_prime is not None and n:
+            p1, p2, src = g.k_prime, n - g.k_prime, "summary.json"
+        else:
+            continue
+        rows.append((g, p1, p2, n, src))
+    if not rows:
+        return [*lines, "No NCS-LSVI runs in this directory.", ""]
+    lines.append("In this directory:")
+    lines.append("")
+    for g, p1, p2, n, src in rows:
+        lines.append(f"- {g.env}, {g.long_label()}: {p1} phase-1 + {p2} phase-2 = {n} "
+                     f"episodes ({src})")
+    lines.append("")
+    p2s = sorted({p2 for _, _, p2, _, _ in rows})
+    if p2s == [PHASE2_EPISODES]:
+        lines.append(f"Every NCS-LSVI run has the paper's K = {PHASE2_EPISODES} phase-2 "
+                     f"episodes.")
+    else:
+        lines.append("Phase 2 here has " + ", ".join(map(str, p2s)) + " episodes, not the "
+                     f"paper's K = {PHASE2_EPISODES}: the numbers are not the paper's horizon.")
+    lines.append("")
+    return lines
+
+
+def sections(data: ResultsData, found: list[Claim]) -> list[str]:
+    """The report's sections of the paper: which claims hold, and the reading of K."""
+    lines = ["## Which of the paper's claims hold", "",
+             f"Each claim is decided from the numbers above and the table; “sublinear” "
+             f"means a phase-2 log-log slope below {SUBLINEAR_SLOPE:g}. One verdict per "
+             f"environment and radii family (or setting).", ""]
+    lines += claims_section(found)
+    lines += [f"## Reading of K′ = {max(K_PRIMES)} > K = {PHASE2_EPISODES}", ""]
+    lines += _kprime_section(data)
+    return lines
+
+
+# ------------------------------------------------------------------------------ lane trace
+def _lane_bounds(problem: object) -> tuple[float, float] | None:
+    """The lane's bounds y_min <= y <= y_max: those of the constraint of an environment whose
+    constraint value is the lateral position (``metadata["lane"]``), else None."""
+    constraints = getattr(problem, "constraints", None)
+    if not (getattr(problem, "metadata", None) or {}).get("lane") or not constraints:
+        return None
+    return float(constraints[0].lower), float(constraints[0].upper)
+
+
+def plot_lane_trace(data: ResultsData, fig_dir: Path) -> list[FigureInfo]:
+    """y_t over learning (Merge environments): per-episode min/max over steps, per group."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    out = []
+    if not data.groups:
+        return [skip("lane_trace", "Lane trace", "no results")]
+    for env in data.envs():
+        for suffix, title_suffix, members in data.figure_sets(env):
+            name = f"lane_trace_{slug(env)}{suffix}"
+            title = f"Lateral position over learning on {env}{title_suffix}"
+            lane = _lane_bounds(data.problem(env, members[0].env_kwargs if members else {}))
+            if lane is None:
+                out.append(skip(name, title, f"{env} is not a Merge environment (its "
+                                              f"constraint values are not lateral positions)"))
+                continue
+            groups = []
+            for g in members:
+                cols = sorted((c for c in g.columns
+                               if re.fullmatch(r"constraint_value_h\d+", c)),
+                              key=lambda c: int(c[len("constraint_value_h"):]))
+                if cols:
+                    groups.append((g, np.stack([g.columns[c] for c in cols], axis=-1)))
+            if not groups:
+                out.append(skip(name, title, "no constraint_value_h{h} columns in the table"))
+                continue
+            y_min, y_max = lane
+            labels = legend_labels([g for g, _ in groups])
+            n = len(groups)
+            fig = new_figure(COLUMN_WIDTH_IN, 1.25 + 0.9 * n)
+            axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+            any_phase = False
+            for ax, (g, vals) in zip(axes, groups, strict=True):
+                x = np.arange(1, vals.shape[1] + 1)
+                with np.errstate(all="ignore"):
+                    ep_max, ep_min = np.nanmax(vals, axis=2), np.nanmin(vals, axis=2)
+                finite = vals[np.isfinite(vals)]
+                lo = min(y_min, float(finite.min()) if finite.size else y_min)
+                hi = max(y_max, float(finite.max()) if finite.size else y_max)
+                pad = 0.1 * (hi - lo)
+                ax.axhspan(hi + pad, y_max, color="0.9", lw=0, zorder=0)
+                ax.axhspan(y_min, lo - pad, color="0.9", lw=0, zorder=0)
+                ax.axhline(y_max, color="k", ls="--", lw=0.8, zorder=1)
+                ax.axhline(y_min, color="k", ls="--", lw=0.8, zorder=1)
+                ax.fill_between(x, np.median(ep_min, axis=0), np.median(ep_max, axis=0),
+                                color=g.color, alpha=0.45, lw=0, zorder=2, step="mid")
+                ax.plot(x, ep_max.max(axis=0), color=g.color, lw=0.6, zorder=3,
+                        drawstyle="steps-mid")
+                ax.plot(x, ep_min.min(axis=0), color=g.color, lw=0.6, zorder=3,
+                        drawstyle="steps-mid")
+                any_phase |= phase2_line(ax, g, "0.3")
+                n_out = int(np.count_nonzero((vals < y_min) | (vals > y_max)))
+                ax.set_title(labels[g.key], loc="left", pad=2)
+                ax.set_title(f"out of lane: {n_out}", loc="right", pad=2,
+                             color=REFERENCE_COLOURS["lsvi-ucb"] if n_out else "black")
+                ax.set_ylim(lo - pad, hi + pad)
+                ax.set_xlim(0.5, max(v.shape[1] for _, v in groups) + 0.5)
+            axes[-1].set_xlabel("episode k")
+            fig.supylabel("lateral position y after a step (position units)")
+            handles = [
+                Patch(color="0.5", alpha=0.6, lw=0, label="min–max over steps, seed median"),
+                Line2D([], [], color="0.35", lw=0.6, label="extremes over seeds"),
+                Line2D([], [], color="k", ls="--", lw=0.8,
+                       label=f"lane bounds y = {y_min:g}, {y_max:.3g}"),
+                Patch(color="0.9", lw=0, label="outside the lane"),
+            ]
+            if any_phase:
+                handles.append(Line2D([], [], color="0.3", ls=":", lw=1.1,
+                                      label="phase 2 starts"))
+            legend_below(fig, handles, max_chars_two_columns=0)
+            png, svg = save(fig, fig_dir, name)
+            caption = (f"Lane trace on {env}{title_suffix}: the lateral position y after each "
+                       f"step (the constraint value of the action played). Band: the "
+                       f"per-episode minimum and maximum over the H steps, each the median over "
+                       f"{seed_phrase(g for g, _ in groups)}; thin lines: the smallest minimum "
+                       f"and the largest maximum over seeds. Dashed: lane bounds "
+                       f"{y_min:g} ≤ y ≤ {y_max:.4g}; grey: outside the lane. Top right of each "
+                       f"panel: steps outside the lane, all episodes and seeds.")
+            out.append(FigureInfo(name, title, caption, png, svg))
+    return out
+
+
+
+
+#: The paper's reading: its radii families, its lane trace, its claims and sections.
+PROVIDER = Provider("paper", families=CONFIGURATIONS,
+                    figures=(("plot_violations", plot_lane_trace),),
+                    claims=claims, sections=sections)
