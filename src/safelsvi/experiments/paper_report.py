@@ -33,7 +33,6 @@ extremes over seeds and the lane bounds (the constraint's).
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +57,7 @@ from safelsvi.experiments.report import (
     Verdict,
     claims_section,
     key_numbers,
+    table_slope_if_different,
 )
 from safelsvi.experiments.style import (
     COLUMN_WIDTH_IN,
@@ -139,9 +139,10 @@ def _sublinear(scope: str, g: Group) -> Verdict:
         return Verdict(scope, NOT_MEASURED, f"{what}: no phase-2 log-log slope (phase 2 too "
                                             f"short or no data)")
     ci = statistics.slope_ci(g.phase2_regret(), *g.bootstrap_params)
-    if ci is not None and not ci[0] <= slope <= ci[1]:  # summary.json and the table disagree
-        ci_text = (f" (outside the table's 95% CI [{ci[0]:.3f}, {ci[1]:.3f}]: the files "
-                   f"disagree, see Consistency)")
+    table_slope = table_slope_if_different(g)
+    if table_slope is not None:  # summary.json is not the table's: its slope alone decides
+        ci_text = (f" (the table's is {table_slope:.3f}: the files disagree, see "
+                   f"Consistency)")
         ci = None
     else:
         ci_text = ""

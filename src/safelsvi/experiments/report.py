@@ -46,6 +46,7 @@ __all__ = [
     "claims_section",
     "evaluate_claims",
     "key_numbers",
+    "table_slope_if_different",
     "write_report",
 ]
 
@@ -132,6 +133,24 @@ def key_numbers(g: Group) -> dict[str, Any]:
     row["guarantee_void"] = None if void is None else bool(void)
     row["guarantee_notes"] = list(notes or [])
     return row
+
+
+def table_slope_if_different(g: Group) -> float | None:
+    """The table's phase-2 log-log slope when it differs from summary.json's, else None.
+
+    Both are :func:`safelsvi.experiments.statistics.phase2_slope` of the same regret, so
+    they differ only when one file does not come from the other.  Not compared when the
+    seeds' phase 2 starts at different episodes (``k_prime="auto"``: the table's common
+    phase 2 is not summary.json's per-seed one).
+    """
+    slope = _num((g.summary or {}).get("loglog_slope_phase2"))
+    phase = g.columns.get("phase")
+    if slope is None or phase is None or not np.all(phase == phase[:1]):
+        return None
+    table = statistics.phase2_slope(g.phase2_regret())
+    if table is None or math.isclose(table, slope, rel_tol=1e-9, abs_tol=1e-12):
+        return None
+    return table
 
 
 def _guarantee_text(row: dict[str, Any]) -> str:
@@ -281,6 +300,10 @@ def _consistency_section(data: ResultsData) -> list[str]:
         if counts and tv is not None and counts[0] != int(tv):
             problems.append(f"{label}: {counts[0]} violations in the table, {int(tv)} in "
                             f"summary.json")
+        table_slope = table_slope_if_different(g)
+        if table_slope is not None:
+            problems.append(f"{label}: phase-2 log-log slope {table_slope:.6g} in the table, "
+                            f"{s['loglog_slope_phase2']:.6g} in summary.json")
         if _num(s.get("n_seeds")) is not None and int(s["n_seeds"]) != g.n_seeds:
             problems.append(f"{label}: {g.n_seeds} seeds in the table, {s['n_seeds']} in "
                             f"summary.json")

@@ -41,8 +41,9 @@ run list, with the keys :data:`~safelsvi.experiments.schema.SUMMARY_KEYS`:
   ``log R(t)`` against ``log t`` over phase 2, where ``t = 1, 2, ...`` is the 1-based
   episode index within phase 2 and ``R(t)`` the phase-2 cumulative regret (the sum of
   the regrets of the first ``t`` phase-2 episodes) averaged over seeds; points with
-  ``R(t) <= 0`` are skipped; NaN with fewer than two points (e.g. no phase 2).  Both
-  statistics are :mod:`safelsvi.experiments.statistics`'s.  A slope near 0.5 is the sqrt(K) regret of the theory.
+  ``R(t) <= 0`` are skipped; NaN with fewer than two points (e.g. no phase 2).  A slope
+  near 0.5 is the sqrt(K) regret of the theory.  Both statistics are
+  :mod:`safelsvi.experiments.statistics`'s.
 * ``k_prime``, ``optimal_value``: from the runs' configs (``k_prime`` null for algorithms
   without one); ``guarantee_void``: true if any run's config says so;
   ``guarantee_notes``: the distinct notes of the runs, in order.

@@ -46,8 +46,14 @@ import logging
 from pathlib import Path
 
 from safelsvi.experiments import schema
-from safelsvi.experiments.data import Group, ResultsData, RunInfo, load_results, parse_setting
-from safelsvi.experiments.data import match_group as _match_group
+from safelsvi.experiments.data import (
+    Group,
+    ResultsData,
+    RunInfo,
+    load_results,
+    match_group,
+    parse_setting,
+)
 from safelsvi.experiments.plots.common import (
     BAND_DESCRIPTION,
     INDEX_FILE,
@@ -63,27 +69,29 @@ from safelsvi.experiments.style import DPI, rc_params
 
 __all__ = [
     "BAND_DESCRIPTION",
+    "DPI",
     "FIGURE_FUNCTIONS",
     "INDEX_FILE",
     "FigureInfo",
+    "Group",
+    "RunInfo",
+    "band_points",
+    "bootstrap_mean_ci",
     "figure_functions",
+    "load_results",
     "make_figures",
+    "parse_setting",
     "plot_cumulative_regret",
     "plot_regret_vs_bound",
     "plot_safe_sets",
     "plot_violations",
     "render_figures",
-    # re-exported for the tests, which read them through this package
-    "DPI",
-    "Group",
-    "RunInfo",
-    "band_points",
-    "bootstrap_mean_ci",
-    "load_results",
-    "parse_setting",
 ]
 
-_ = _match_group  # the tests' name for data.match_group
+# DPI, Group, RunInfo, band_points, bootstrap_mean_ci, load_results and parse_setting are
+# re-exported for the tests, which read them here, and so are these two private names:
+_match_group = match_group
+
 
 def _bootstrap_params(group: Group) -> tuple[int, int]:
     return group.bootstrap_params

@@ -115,7 +115,8 @@ def bound_inputs(g: Group) -> tuple[dict[str, Any] | None, str]:
     missing = [k for k, v in values.items() if finite(v) is None]
     if missing:
         return None, f"the run config lacks {', '.join(missing)}"
-    beta_2, feature_bound = finite(cfg.get("beta_2_paper_formula")), finite(cfg.get("feature_bound"))
+    beta_2 = finite(cfg.get("beta_2_paper_formula"))
+    feature_bound = finite(cfg.get("feature_bound"))
     if beta_2 is None:
         return None, "the run config lacks beta_2"
     if feature_bound is None:
