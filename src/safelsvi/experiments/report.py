@@ -56,6 +56,7 @@ NOT_MEASURED = "not measured"
 #: the bootstrap CI of the number that decides the claim straddles the threshold
 INCONCLUSIVE = "inconclusive"
 
+
 @dataclass
 class Verdict:
     """One claim's verdict in one scope (an environment, a radii family or a setting)."""
@@ -67,6 +68,8 @@ class Verdict:
 
 @dataclass
 class Claim:
+    """A claim of a study (a provider's) and its verdict in each scope."""
+
     id: str
     statement: str
     verdicts: list[Verdict] = field(default_factory=list)
