@@ -13,9 +13,13 @@ What is read, and from where (nothing else is looked at):
   (the runner writes both), and ``runs/<run_id>.npz``, its safe-set snapshots;
 * ``config.json``.
 
+Without a table (a summary-only directory), :attr:`Group.params` are the run configs'
+values of the hyperparameters whose recorded values differ between groups.
+
 K' (:attr:`Group.k_prime`) is the ``k_prime`` the runs recorded (their run config; a
-directory without run files: summary.json's copy of it); the phase-2 start
-(:attr:`Group.phase2_start`) is read off the table's ``phase`` column.  The setting label
+directory without run files: summary.json's copy of it; with ``k_prime="auto"`` the
+measured phase-2 start); the phase-2 start (:attr:`Group.phase2_start`) is read off the
+table's ``phase`` column.  The setting label
 is a key, never parsed for values.  The one exception is :func:`match_group`'s matching of
 a run config that has no ``setting`` (kept for directories written by hand).
 
