@@ -51,25 +51,8 @@ LAYERS = {
 #: merger of the three branches empties this set; an entry that no longer occurs fails
 #: ``test_pending_is_current`` so that the list only shrinks.
 PENDING: set[tuple[str, str, str]] = {
-    # experiments/plots.py, report.py, paper.py, diagnostics.py (the results redesign):
-    # function-level imports of the package's own modules
-    ("function", "safelsvi.experiments.diagnostics", "safelsvi.experiments.paper"),
-    ("function", "safelsvi.experiments.diagnostics", "safelsvi.experiments.plots"),
-    ("function", "safelsvi.experiments.paper", "safelsvi.agents.presets"),
-    ("function", "safelsvi.experiments.paper", "safelsvi.experiments.tune"),
-    ("function", "safelsvi.experiments.plots", "safelsvi.envs"),
-    ("function", "safelsvi.experiments.plots", "safelsvi.experiments.paper"),
-    ("function", "safelsvi.experiments.plots", "safelsvi.theory"),
-    ("function", "safelsvi.experiments.report", "safelsvi"),
-    ("function", "safelsvi.experiments.report", "safelsvi.experiments.tune"),
-    # report.py reads safelsvi.__version__ through the package's __init__ (upward);
-    # safelsvi.version has it at the bottom layer
-    ("upward", "safelsvi.experiments.report", "safelsvi"),
     # agents/__init__.py's train() builds environments by id (the agents redesign)
     ("function", "safelsvi.agents", "safelsvi.envs"),
-    # edges left out of the search for cycles: plots reads the paper's configurations
-    # (paper -> tune -> tune_plots -> plots -> paper); generic plots will not know the paper
-    ("cycle", "safelsvi.experiments.plots", "safelsvi.experiments.paper"),
 }
 
 

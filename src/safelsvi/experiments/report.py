@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-import safelsvi
+from safelsvi import version
 from safelsvi.experiments import plots, schema, statistics
 from safelsvi.experiments.data import Group, ResultsData, finite, load_results
 from safelsvi.experiments.plots.common import BAND_DESCRIPTION, INDEX_FILE, FigureInfo
@@ -320,7 +320,7 @@ def _consistency_section(data: ResultsData) -> list[str]:
 
 
 def _version() -> str:
-    return str(safelsvi.__version__)
+    return str(version.__version__)
 
 
 def _read_index(fig_dir: Path) -> list[FigureInfo]:
