@@ -92,7 +92,7 @@ def _timed_plan(agent: Any) -> float:
 
 def time_plan(agent: Any, episodes: list, k: int, reps: int) -> dict[str, Any]:
     """Fill k episodes, then the every-episode timing protocol (module docstring)."""
-    from safelsvi.agents.ncs_lsvi import EXACT_EVERY
+    from safelsvi.agents.storage import EXACT_EVERY
 
     fill(agent, episodes, 0, k)
     pairs0 = pairs_of(agent)

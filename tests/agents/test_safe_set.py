@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from safelsvi import LinearConstraint
-from safelsvi.agents.ncs_lsvi import _evaluate, _Params, translated_thresholds
+from safelsvi.agents.safe_set import Params as _Params
+from safelsvi.agents.safe_set import evaluate as _evaluate
+from safelsvi.agents.safe_set import translated_thresholds
 from safelsvi.problem import ProblemError
 
 

@@ -47,8 +47,8 @@ ALGO = "tests/agents/test_algorithms.py"
 TARGETS: dict[str, dict] = {
     # the exploration draw and its cap, the safe-set test, the bonuses (Algorithm 1)
     "safe-set": {
-        "module": "src/safelsvi/agents/ncs_lsvi.py",
-        "functions": ["explore_action", "translated_thresholds", "_evaluate"],
+        "module": "src/safelsvi/agents/safe_set.py",
+        "functions": ["explore_action", "translated_thresholds", "evaluate"],
         "tests": ["tests/agents/test_safe_set.py",
                   CAP + "::test_explore_action_draws_at_the_cauchy_schwarz_radius",
                   CAP + "::test_explore_action_plays_a0_without_slack",
@@ -82,8 +82,8 @@ TARGETS: dict[str, dict] = {
     },
     # violation and regret accounting of an episode
     "accounting": {
-        "module": "src/safelsvi/agents/ncs_lsvi.py",
-        "functions": ["_episode_row"],
+        "module": "src/safelsvi/agents/common.py",
+        "functions": ["episode_row"],
         "tests": ["tests/agents/test_accounting.py",
                   ALGO + "::test_record_columns_and_regret_definition"],
     },
@@ -116,8 +116,8 @@ TARGETS: dict[str, dict] = {
     },
     # the Woodbury terms of the agent's cache
     "woodbury": {
-        "module": "src/safelsvi/agents/ncs_lsvi.py",
-        "functions": ["_woodbury_terms", "_quad"],
+        "module": "src/safelsvi/agents/storage.py",
+        "functions": ["woodbury_terms", "quad"],
         "tests": ["tests/agents/test_algorithms.py::test_fast_path_matches_slow_reference",
                   "tests/agents/test_kernels.py::test_cached_quadratic_forms_stay_within_1e9_"
                   "of_exact_after_many_updates"],

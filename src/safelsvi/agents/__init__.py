@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from safelsvi.agents.baseline import SafeBaseline
+from safelsvi.agents.common import SafetyInvariantError
 from safelsvi.agents.config import (
     HyperparameterError,
     Hyperparameters,
@@ -16,9 +17,11 @@ from safelsvi.agents.config import (
     SafeBaselineConfig,
     SLUCBQVIConfig,
 )
+from safelsvi.agents.lsvi import OptimisticLSVI
 from safelsvi.agents.lsvi_ucb import LSVIUCB
-from safelsvi.agents.ncs_lsvi import NCSLSVI, SLUCBQVI, GuaranteeWarning, SafetyInvariantError
+from safelsvi.agents.ncs_lsvi import NCSLSVI, SLUCBQVI, GuaranteeWarning
 from safelsvi.agents.record import TrainingRecord
+from safelsvi.envs import make
 
 #: command-line name -> class
 ALGORITHMS: dict[str, type] = {
@@ -54,12 +57,12 @@ def make_agent(env: Any, algorithm: Any, *, episodes: int | None = None,
     it is used as it is (keyword overrides, or ``episodes`` when the config has none, give
     a validated copy); without it the config is built from ``hyperparameters``.
     """
-    if isinstance(algorithm, (NCSLSVI, SafeBaseline)):
+    if isinstance(algorithm, (OptimisticLSVI, SafeBaseline)):
         if hyperparameters or config is not None:
             raise ValueError("hyperparameters cannot be given with a configured agent instance")
         return algorithm
     cls = resolve_algorithm(algorithm) if isinstance(algorithm, str) else algorithm
-    if not (isinstance(cls, type) and issubclass(cls, (NCSLSVI, SafeBaseline))):
+    if not (isinstance(cls, type) and issubclass(cls, (OptimisticLSVI, SafeBaseline))):
         raise ValueError(f"algorithm must be a name among {', '.join(ALGORITHMS)}, an agent "
                          f"class or an agent instance; got {algorithm!r}")
     if config is not None:
@@ -87,7 +90,7 @@ def safe_set_snapshot(agent: Any, env: Any, h: int = 0) -> dict[str, np.ndarray]
     s1 = problem.start_state if hasattr(problem, "start_state") else env.reset()[0]
     grid = getattr(problem, "action_grid", None)
     actions = np.asarray(grid if grid is not None else problem.candidate_actions(s1, h))
-    if isinstance(agent, NCSLSVI):
+    if isinstance(agent, OptimisticLSVI):
         estimated = agent.estimated_safe_set(s1, h, actions)
     else:
         estimated = np.zeros(len(actions), dtype=bool)
@@ -124,8 +127,6 @@ def train(env: Any, algorithm: Any, episodes: int = 1000,
     Returns:
         The per-episode :class:`TrainingRecord` (``record["regret"]`` etc.).
     """
-    from safelsvi.envs import make
-
     if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     if not isinstance(seed, np.random.SeedSequence) and (

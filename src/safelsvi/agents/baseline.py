@@ -8,15 +8,9 @@ from typing import Any
 
 import numpy as np
 
+from safelsvi.agents.common import as_problem, configure, episode_row
 from safelsvi.agents.config import SafeBaselineConfig
-from safelsvi.agents.ncs_lsvi import (
-    RadiusShrinks,
-    _as_problem,
-    _episode_row,
-    configure,
-    explore_action,
-    translated_thresholds,
-)
+from safelsvi.agents.safe_set import RadiusShrinks, explore_action, translated_thresholds
 from safelsvi.problem import is_exact
 
 __all__ = ["SafeBaseline"]
@@ -38,7 +32,7 @@ class SafeBaseline:
                  rng: np.random.Generator | None = None, **overrides: Any) -> None:
         self.config = configure(type(self), config, overrides)
         explore = self.config.policy == "exploration"
-        self.problem = _as_problem(env, need_exploration=explore)
+        self.problem = as_problem(env, need_exploration=explore)
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.k = 0
         p = self.problem
@@ -101,6 +95,6 @@ class SafeBaseline:
             value = float(np.sum(rewards))
         self.k += 1
         sizes = [0] * self.problem.horizon
-        return _episode_row(self, 1 if self.config.policy == "exploration" else 2, obs_return,
+        return episode_row(self, 1 if self.config.policy == "exploration" else 2, obs_return,
                             rewards, np.array(values), sizes, value, 0,
                             time.perf_counter() - start, np.array(refs))

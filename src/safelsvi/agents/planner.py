@@ -1,0 +1,115 @@
+"""The backward induction of Algorithm 1 (lines 9-12), with or without the safe set.
+
+One :class:`Planner` serves all three learners.  NCS-LSVI and SLUCB-QVI give it a
+:class:`SafeSet` (beta_2 and nu): then Q^k_h = <phi, w> + beta_1 ||phi||_{(Lambda^Q)^-1}
++ nu beta_2 ||x||_{(Lambda^gamma)^-1} H and the max defining V^k_{h+1} runs over the
+estimated safe set A^k_{h+1}(s') ∪ {a0}.  LSVI-UCB (Jin et al. 2020) gives it none: the
+same regression and the same bonus beta_1 ||phi||, with the max over every candidate.
+
+The values at the stored next states are batched over all (transition, candidate) pairs
+by :func:`safelsvi.kernels.next_state_values`, on quadratic forms cached per pair
+(:mod:`safelsvi.agents.storage`); :func:`safelsvi.agents.safe_set.evaluate` is the same
+computation at the candidate set of one state (the greedy action, line 13).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from safelsvi import kernels
+from safelsvi.agents.safe_set import Params, evaluate
+from safelsvi.agents.storage import StepData
+
+__all__ = ["Planner", "SafeSet"]
+
+
+@dataclass
+class SafeSet:
+    """What the estimated safe set A^k_h(s) adds to the planner (lines 11-12).
+
+    ``beta_2(h)`` is the radius at step h; ``nu_at(upper, lower)`` the weight nu of the
+    safety bonus g^k_{h,nu} at states with these translated thresholds (one number, or
+    one per state).  gamma^k_h and Lambda^gamma_h come from the stored data.
+    """
+
+    beta_2: Callable[[int], float]
+    nu_at: Callable[[np.ndarray, np.ndarray], Any]
+
+
+class Planner:
+    """w^k_h for h = H..1 from the stored data of ``steps``, and Q^k_h / A^k_h at a state.
+
+    ``w``, ``q_inverse`` and ``planned_logdet`` are frozen at the last :meth:`plan`.
+    """
+
+    def __init__(self, steps: list[StepData], horizon: int, dim: int, lam: float,
+                 safe_set: SafeSet | None) -> None:
+        self.steps, self.H, self.d = steps, horizon, dim
+        self.safe_set = safe_set
+        self.w: list[np.ndarray] = [np.zeros(dim) for _ in range(horizon)]
+        self.q_inverse: list[np.ndarray] = [np.eye(dim) / lam for _ in range(horizon)]
+        self.planned_logdet = [-math.inf] * horizon
+
+    @property
+    def with_safe_set(self) -> bool:
+        return self.safe_set is not None
+
+    def params(self, h: int) -> Params:
+        """w^k_h, (Lambda^Q_h)^-1, gamma^k_h, (Lambda^gamma_h)^-1 and beta_2 at step h."""
+        g = self.steps[h].g_reg
+        beta_2 = self.safe_set.beta_2(h) if self.safe_set is not None else 0.0
+        return Params(self.w[h], self.q_inverse[h], g.estimate(), g.inverse, beta_2)
+
+    def nu_at(self, upper: np.ndarray, lower: np.ndarray) -> Any:
+        """nu of the safety bonus at states with these thresholds (0 without a safe set)."""
+        return self.safe_set.nu_at(upper, lower) if self.safe_set is not None else 0.0
+
+    def plan(self, beta_1: float) -> None:
+        """Lines 9-11: backward over h = H..1, regress w^k_h on r + V^k_{h+1}(s')."""
+        for h in reversed(range(self.H)):
+            data = self.steps[h]
+            y = data.reward.view.copy()
+            if h + 1 < self.H and data.phi.n:
+                y += self.next_values(h, beta_1)
+            # w^k_h = (Lambda^{k,Q}_h)^-1 sum_tau phi_tau y_tau   (Eq. Alg_Est_Lambda_1)
+            self.w[h] = data.q_reg.solve(data.phi.view.T @ y) if data.phi.n else np.zeros(self.d)
+            self.q_inverse[h] = data.q_reg.inverse.copy()
+            self.planned_logdet[h] = data.q_reg.logdet
+
+    def next_values(self, h: int, beta_1: float) -> np.ndarray:
+        """V^k_{h+1}(s'_tau) = min(max_{a in A^k_{h+1}(s') ∪ {a0}} Q^k_{h+1}(s', a), H).
+
+        Batched over all (stored transition, candidate) pairs by
+        :func:`safelsvi.kernels.next_state_values`; the quadratic forms are cached per pair
+        and updated with the samples added to step h+1's regressions since the last sync.
+        """
+        data, step = self.steps[h], self.steps[h + 1]
+        safe = self.with_safe_set
+        sync = data.begin_sync(step, safe)
+        phi, valid = data.next_phi.view, data.next_valid.view
+        upper, lower = data.next_upper.view, data.next_lower.view
+        qq, qg = data.qq.view, data.qg.view
+        p = self.params(h + 1)
+        out = np.empty(sync.n)
+        # rows [0, old) apply the Woodbury terms, rows [old, n) are already exact
+        for start, stop, terms in sync.blocks():
+            for lo in range(start, stop, sync.chunk):
+                sl = slice(lo, min(stop, lo + sync.chunk))
+                out[sl] = kernels.next_state_values(
+                    phi[sl], valid[sl], upper[sl], lower[sl], qq[sl], qg[sl], p.w, p.gamma,
+                    *terms, beta_1, p.beta_2, self.nu_at(upper[sl], lower[sl]), self.H, safe)
+        data.end_sync(step, sync)
+        return out
+
+    def q_and_admissible(self, phi: np.ndarray, upper: np.ndarray, lower: np.ndarray,
+                         h: int, beta_1: float, nu: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Q^k_h(s, .) and the membership of A^k_h(s) ∪ {a0} over features ``phi`` (a0
+        first) at one state with translated thresholds ``upper``, ``lower``."""
+        valid = np.ones(phi.shape[0], dtype=bool)
+        return evaluate(phi, valid, upper, lower, self.params(h), beta_1, nu, self.H,
+                        self.with_safe_set)

@@ -1,0 +1,184 @@
+"""What the LSVI agents store per step h, and the sync of its cached quadratic forms.
+
+Algorithm 1 uses all data of both phases: step h keeps the regressions Lambda^{k,Q}_h and
+Lambda^{k,gamma}_h (with gamma^k_h), the rows (phi, x, r) that enter w^k_h, and, for the
+backward induction, the candidate features at every stored next state s'_tau.  The
+backward induction needs two quadratic forms per (stored transition, candidate) pair under
+step h+1's Gram matrices, ||phi'||^2 in (Lambda^Q_{h+1})^-1 and ||x'||^2 in
+(Lambda^gamma_{h+1})^-1.  They are cached per pair: a sync (:meth:`StepData.begin_sync`)
+computes the forms of rows stored since the last one exactly and the Woodbury terms of
+the samples added since, which the kernel applies in place to the older rows (see
+:mod:`safelsvi.kernels`); :meth:`StepData.end_sync` records the state the cache is then
+current with.  An exact recomputation every ``EXACT_EVERY`` syncs bounds the drift.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from safelsvi import kernels
+from safelsvi.estimators import RidgeRegression
+
+__all__ = ["CHUNK_PAIRS", "EXACT_EVERY", "Grow", "NormCache", "NormSync", "StepData", "quad",
+           "woodbury_terms"]
+
+#: (transition, candidate) pairs evaluated per batch
+CHUNK_PAIRS = 1 << 18
+#: syncs of the cached quadratic forms between two exact recomputations (drift control)
+EXACT_EVERY = 32
+
+
+class Grow:
+    """An append-only array with capacity doubling (memory linear in the rows stored)."""
+
+    def __init__(self, row_shape: tuple[int, ...], dtype: Any = float, fill: Any = 0.0):
+        self.row_shape, self.dtype, self.fill = row_shape, dtype, fill
+        self.data = np.full((16, *row_shape), fill, dtype=dtype)
+        self.n = 0
+
+    def append(self, row: Any) -> None:
+        if self.n == self.data.shape[0]:
+            bigger = np.full((2 * self.n, *self.row_shape), self.fill, dtype=self.dtype)
+            bigger[: self.n] = self.data
+            self.data = bigger
+        self.data[self.n] = row
+        self.n += 1
+
+    def widen(self, axis_len: int) -> None:
+        """Pad the last axis (the candidate axis) of the rows to ``axis_len``."""
+        pad = axis_len - self.row_shape[-1]
+        if pad <= 0:
+            return
+        widths = [(0, 0)] * len(self.row_shape) + [(0, pad)]
+        self.data = np.pad(self.data, widths, constant_values=self.fill)
+        self.row_shape = (*self.row_shape[:-1], axis_len)
+
+    @property
+    def view(self) -> np.ndarray:
+        return self.data[: self.n]
+
+
+def woodbury_terms(inverse: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """V = L^-1 U^T and M = (I + U L^-1 U^T)^-1 for new samples U (j, d) (Woodbury)."""
+    v = inverse @ u.T
+    return v, np.linalg.inv(np.eye(u.shape[0]) + u @ v)
+
+
+def quad(x: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Row-wise x^T A x over the last axis, clipped at 0 (rounding)."""
+    return np.maximum(np.einsum("...i,...i->...", x @ a, x), 0.0)
+
+
+class NormCache:
+    """Sync state of the cached quadratic forms of step h's stored next-state candidates.
+
+    The forms are taken under step h+1's Gram matrices; see :mod:`safelsvi.kernels`.
+    """
+
+    def __init__(self) -> None:
+        self.rows = 0  # stored rows whose cached forms are current as of the last sync
+        self.n_q = 0  # samples in Lambda^Q_{h+1} at the last sync
+        self.n_g = 0  # samples in Lambda^gamma_{h+1} at the last sync
+        self.inv_q: np.ndarray | None = None  # (Lambda^Q_{h+1})^-1 at the last sync
+        self.inv_g: np.ndarray | None = None
+        self.syncs = 0  # incremental syncs since the last exact recomputation
+
+
+@dataclass
+class NormSync:
+    """One sync under way: rows [0, old) take the Woodbury ``terms``, [old, n) are exact."""
+
+    old: int
+    n: int
+    chunk: int  # stored rows per batch
+    exact: bool  # an exact recomputation of every row
+    terms: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # vq, mq, vg, mg
+    none: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # the same, no sample
+
+    def blocks(self) -> tuple[tuple[int, int, tuple], tuple[int, int, tuple]]:
+        """(start, stop, Woodbury terms) of the two row ranges, as the kernel takes them."""
+        return (0, self.old, self.terms), (self.old, self.n, self.none)
+
+
+class StepData:
+    """Everything stored for step h, from both phases (Algorithm 1: all data is used)."""
+
+    def __init__(self, d: int, m: int, lam: float, refactor_every: int, store_next: bool):
+        self.q_reg = RidgeRegression(d, lam, 0, refactor_every)  # Lambda^{k,Q}_h
+        self.g_reg = RidgeRegression(d, lam, m, refactor_every)  # Lambda^{k,gamma}_h, gamma^k_h
+        self.phi = Grow((d,))
+        self.x = Grow((d,))
+        self.reward = Grow(())
+        self.store_next = store_next
+        self.n_max = 1
+        # candidate features at s'_tau, transposed (d, n) per row so that kernels run
+        # contiguously over the candidates; padded with zeros up to n_max candidates
+        self.next_phi = Grow((d, 1))
+        self.next_valid = Grow((1,), dtype=bool, fill=False)
+        self.next_upper = Grow((m,))
+        self.next_lower = Grow((m,))
+        self.qq = Grow((1,))  # cached ||phi'||^2 in (Lambda^Q_{h+1})^-1
+        self.qg = Grow((1,))  # cached ||x'||^2 in (Lambda^gamma_{h+1})^-1
+        self.cache = NormCache()
+
+    def add(self, phi: np.ndarray, x: np.ndarray, reward: float, cost_target: np.ndarray,
+            nxt: Any) -> None:
+        """One transition; ``nxt`` is the next state's candidate set (its ``phi``, a0 first,
+        and translated thresholds ``upper``, ``lower``) or None at the last step."""
+        self.q_reg.update(phi)
+        self.g_reg.update(x, cost_target)
+        self.phi.append(phi)
+        self.x.append(x)
+        self.reward.append(reward)
+        if self.store_next and nxt is not None:
+            n = nxt.phi.shape[0]
+            if n > self.n_max:
+                for buf in (self.next_phi, self.next_valid, self.qq, self.qg):
+                    buf.widen(n)
+                self.n_max = n
+            row = np.zeros((nxt.phi.shape[1], self.n_max))
+            row[:, :n] = nxt.phi.T
+            valid = np.zeros(self.n_max, dtype=bool)
+            valid[:n] = True
+            self.next_phi.append(row)
+            self.next_valid.append(valid)
+            self.next_upper.append(nxt.upper)
+            self.next_lower.append(nxt.lower)
+            self.qq.append(0.0)  # computed exactly at the next sync
+            self.qg.append(0.0)
+
+    def begin_sync(self, step: StepData, safe: bool) -> NormSync:
+        """Bring the cached forms toward ``step`` (step h+1)'s Gram matrices: the rows
+        without a current cache get exact forms now, the others the returned Woodbury terms
+        of the samples added to step h+1's regressions since the last sync.  ``safe``: the
+        safety forms ||x'||^2 are kept too (not for LSVI-UCB)."""
+        reg_q, reg_g, cache = step.q_reg, step.g_reg, self.cache
+        n, d = self.phi.n, self.phi.row_shape[0]
+        phi = self.next_phi.view
+        qq, qg = self.qq.view, self.qg.view
+        exact = (cache.inv_q is None or cache.syncs >= EXACT_EVERY
+                 or reg_q.n - cache.n_q > d or reg_g.n - cache.n_g > d)
+        old = 0 if exact else cache.rows
+        rows = max(1, CHUNK_PAIRS // max(1, self.n_max))
+        for lo in range(old, n, rows):  # rows without a current cache: exact forms
+            sl = slice(lo, min(n, lo + rows))
+            qq[sl] = kernels.exact_quadratic_forms(phi[sl], reg_q.inverse, centred=False)
+            if safe:
+                qg[sl] = kernels.exact_quadratic_forms(phi[sl], reg_g.inverse, centred=True)
+        none_v, none_m = np.zeros((d, 0)), np.zeros((0, 0))
+        vq, mq, vg, mg = none_v, none_m, none_v, none_m
+        if old:  # Woodbury terms of the samples added since the last sync
+            vq, mq = woodbury_terms(cache.inv_q, step.phi.view[cache.n_q:reg_q.n])
+            if safe:
+                vg, mg = woodbury_terms(cache.inv_g, step.x.view[cache.n_g:reg_g.n])
+        return NormSync(old, n, rows, exact, (vq, mq, vg, mg), (none_v, none_m, none_v, none_m))
+
+    def end_sync(self, step: StepData, sync: NormSync) -> None:
+        """The cached forms are now current with step h+1's regressions."""
+        reg_q, reg_g, cache = step.q_reg, step.g_reg, self.cache
+        cache.rows, cache.n_q, cache.n_g = sync.n, reg_q.n, reg_g.n
+        cache.inv_q, cache.inv_g = reg_q.inverse.copy(), reg_g.inverse.copy()
+        cache.syncs = 0 if sync.exact else cache.syncs + 1
