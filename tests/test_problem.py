@@ -14,8 +14,8 @@ import pytest
 
 import safelsvi
 from safelsvi import NCSLSVI, LinearConstraint, ProblemError
+from safelsvi.agents.common import translated_thresholds
 from safelsvi.agents.ncs_lsvi import GuaranteeWarning
-from safelsvi.agents.safe_set import translated_thresholds
 from safelsvi.envs.linear_mdp import LinearMDPEnv
 from safelsvi.problem import (
     NORM_RTOL,

@@ -7,8 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from safelsvi.agents.safe_set import Params as _Params
-from safelsvi.agents.safe_set import evaluate as _evaluate
+from safelsvi.agents.planner import Params as _Params
+from safelsvi.agents.planner import evaluate as _evaluate
 from safelsvi.estimators import RidgeRegression
 
 finite = st.floats(-2.0, 2.0, allow_nan=False, allow_infinity=False, width=64)

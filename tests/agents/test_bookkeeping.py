@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from safelsvi.agents import NCSLSVI, SafeBaseline, train
-from safelsvi.agents.safe_set import translated_thresholds
+from safelsvi.agents.common import translated_thresholds
 from safelsvi.envs.merge import MergeEnv
 
 FAST = {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.02}

@@ -14,7 +14,7 @@ from cap_env import DriftLaneEnv
 from reference import TransitionLog
 
 from safelsvi.agents import NCSLSVI, train
-from safelsvi.agents.safe_set import explore_action
+from safelsvi.agents.common import explore_action
 
 GUARANTEED = {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.02}
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from safelsvi import LinearConstraint
-from safelsvi.agents.safe_set import Params as _Params
-from safelsvi.agents.safe_set import evaluate as _evaluate
-from safelsvi.agents.safe_set import translated_thresholds
+from safelsvi.agents.common import translated_thresholds
+from safelsvi.agents.planner import Params as _Params
+from safelsvi.agents.planner import evaluate as _evaluate
 from safelsvi.problem import ProblemError
 
 

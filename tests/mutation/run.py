@@ -44,12 +44,7 @@ PYTEST = "python -m pytest -q -x -p no:cacheprovider"
 CAP = "tests/agents/test_exploration_cap.py"
 ALGO = "tests/agents/test_algorithms.py"
 
-TARGETS: dict[str, dict] = {
-    # the exploration draw and its cap, the safe-set test, the bonuses (Algorithm 1)
-    "safe-set": {
-        "module": "src/safelsvi/agents/safe_set.py",
-        "functions": ["explore_action", "translated_thresholds", "evaluate"],
-        "tests": ["tests/agents/test_safe_set.py",
+SAFE_SET_TESTS = ["tests/agents/test_safe_set.py",
                   CAP + "::test_explore_action_draws_at_the_cauchy_schwarz_radius",
                   CAP + "::test_explore_action_plays_a0_without_slack",
                   CAP + "::test_explore_action_plays_a0_when_the_sampler_finds_nothing",
@@ -58,7 +53,20 @@ TARGETS: dict[str, dict] = {
                   CAP + "::test_phase_one_on_drift_lane_never_violates",
                   CAP + "::test_the_cap_binds_at_every_reachable_state_and_the_uncapped_draw_"
                   "is_unsafe",
-                  ALGO + "::test_debug_mode_catches_a_truly_unsafe_action_in_the_safe_set"],
+                  ALGO + "::test_debug_mode_catches_a_truly_unsafe_action_in_the_safe_set"]
+
+TARGETS: dict[str, dict] = {
+    # the safe-set test and the bonuses (Algorithm 1, lines 11-12)
+    "safe-set": {
+        "module": "src/safelsvi/agents/planner.py",
+        "functions": ["evaluate"],
+        "tests": SAFE_SET_TESTS,
+    },
+    # the exploration draw and its cap, and the thresholds it and the safe set compare with
+    "exploration": {
+        "module": "src/safelsvi/agents/common.py",
+        "functions": ["explore_action", "translated_thresholds"],
+        "tests": SAFE_SET_TESTS,
     },
     # the radii as the agent resolves them, and the guarantee bookkeeping
     "radii": {

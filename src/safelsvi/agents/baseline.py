@@ -8,9 +8,15 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.agents.common import as_problem, configure, episode_row
+from safelsvi.agents.common import (
+    RadiusShrinks,
+    as_problem,
+    configure,
+    episode_row,
+    explore_action,
+    translated_thresholds,
+)
 from safelsvi.agents.config import SafeBaselineConfig
-from safelsvi.agents.safe_set import RadiusShrinks, explore_action, translated_thresholds
 from safelsvi.problem import is_exact
 
 __all__ = ["SafeBaseline"]

@@ -1,5 +1,14 @@
-"""What every agent shares: its config, the problem behind the environment, the candidate
-set at a state, the debug switch of the safety event and one row of the record."""
+"""What the agents share: their config, the problem behind the environment, the thresholds
+and the candidate set at a state, the phase-1 draw, the debug switch of the safety event
+and one row of the record.
+
+* :func:`translated_thresholds` -- tau0(s) = the known constraint values of a0 and the
+  bounds translated by them (Assumption 2.3, Remark 2.4), which the safe set compares
+  with <x, gamma> for x = phi(s, a) - phi(s, a0).
+* :func:`explore_action` -- Algorithm 1, lines 3-5: a draw from D^eps(s) with its radius
+  capped by Cauchy-Schwarz, so that phase 1 is safe; :class:`RadiusShrinks` counts the
+  cap (NCS-LSVI's phase 1 and the safe baseline's exploration policy).
+"""
 
 from __future__ import annotations
 
@@ -11,11 +20,17 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.agents.safe_set import translated_thresholds
-from safelsvi.problem import ProblemError, SafeLinearMDP, constraint_margins, true_margins
+from safelsvi.problem import (
+    ProblemError,
+    SafeLinearMDP,
+    constraint_margins,
+    translated_bounds,
+    true_margins,
+)
 
-__all__ = ["DEBUG_ENV_VAR", "Candidates", "SafetyInvariantError", "as_problem",
-           "candidate_set", "configure", "debug_safety_enabled", "episode_row", "true_safe"]
+__all__ = ["DEBUG_ENV_VAR", "Candidates", "RadiusShrinks", "SafetyInvariantError", "as_problem",
+           "candidate_set", "configure", "debug_safety_enabled", "episode_row",
+           "explore_action", "translated_thresholds", "true_safe"]
 
 #: Environment variable that turns on the debug assertion of the safety event at every step.
 DEBUG_ENV_VAR = "SAFELSVI_DEBUG_SAFETY"
@@ -63,6 +78,18 @@ def as_problem(env: Any, need_exploration: bool) -> SafeLinearMDP:
     return problem
 
 
+def translated_thresholds(problem: Any, state: Any, h: int
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """tau0(s) and the translated bounds ``upper - tau0``, ``lower - tau0`` (Remark 2.4)."""
+    m = len(problem.constraints)
+    tau0 = np.asarray(problem.safe_action_constraint_values(state, h), dtype=float).reshape(-1)
+    if tau0.shape != (m,) or not np.all(np.isfinite(tau0)):
+        raise ProblemError(f"safe_action_constraint_values(state, h={h}) must be {m} "
+                           f"finite numbers, got {tau0.tolist()}")
+    lower, upper = translated_bounds(problem.constraints, h, tau0)
+    return tau0, upper, lower
+
+
 @dataclass
 class Candidates:
     """The candidate set at a state: a0 first, then ``candidate_actions(s, h)``."""
@@ -93,6 +120,70 @@ def candidate_set(problem: Any, state: Any, h: int, d: int) -> Candidates:
                            f"at state {state!r}")
     tau0, upper, lower = translated_thresholds(problem, state, h)  # Remark 2.4
     return Candidates(state, actions, phi, tau0, upper, lower)
+
+
+class RadiusShrinks:
+    """How often the per-state shrink min(eps, threshold(s)/S) of the phase-1 radius binds.
+
+    Counted per episode (the record's columns) and over the agent's life (its config).
+    """
+
+    def __init__(self) -> None:
+        self.steps = self.shrunk = 0  # this episode: exploration draws, shrunk radii
+        self.smallest = math.inf  # this episode's smallest radius
+        self.total_steps = self.total_shrunk = 0
+        self.total_smallest = math.inf
+
+    def new_episode(self) -> None:
+        self.steps = self.shrunk = 0
+        self.smallest = math.inf
+
+    def add(self, radius: float, eps: float) -> None:
+        radius = max(radius, 0.0)  # no slack at all: radius 0, a0 is played
+        shrunk = int(radius < eps)
+        self.steps, self.shrunk = self.steps + 1, self.shrunk + shrunk
+        self.total_steps, self.total_shrunk = self.total_steps + 1, self.total_shrunk + shrunk
+        self.smallest = min(self.smallest, radius)
+        self.total_smallest = min(self.total_smallest, radius)
+
+    def row(self) -> dict[str, Any]:
+        return {"exploration_steps": self.steps, "exploration_radius_shrunk": self.shrunk,
+                "min_exploration_radius": self.smallest}  # inf: no draw (min over none)
+
+    def summary(self, eps: float) -> dict[str, Any]:
+        """The run config's entries: totals and a one-line note."""
+        smallest = self.total_smallest if self.total_steps else None
+        if not self.total_steps:
+            note = "no phase-1 exploration step"
+        elif not self.total_shrunk:
+            note = f"the phase-1 radius was eps = {eps:.4g} at all {self.total_steps} steps"
+        else:
+            note = (f"the per-state shrink min(eps, threshold(s)/S) bound the phase-1 radius "
+                    f"at {self.total_shrunk} of {self.total_steps} steps (eps = {eps:.4g}, "
+                    f"smallest radius {smallest:.4g})")
+        return {"exploration_steps": self.total_steps,
+                "exploration_radius_shrunk": self.total_shrunk,
+                "min_exploration_radius": smallest, "exploration_radius_note": note}
+
+
+def explore_action(problem: Any, state: Any, h: int, eps: float, norm_bound: float,
+                   upper: np.ndarray, lower: np.ndarray, a0: Any,
+                   rng: np.random.Generator, shrinks: RadiusShrinks | None = None) -> Any:
+    """Lines 3-5 of Algorithm 1: an action drawn uniformly from D^eps(s), else a0.
+
+    The radius is min(eps, threshold(s) / S): by Cauchy-Schwarz |<x, gamma*>| <= eps S,
+    so D^eps(s) is safe when eps S <= tau - tau0(s) (Section 4, below Eq. D^eps; the
+    paper's eps < tau / sqrt(d) with a state-dependent threshold).  ``shrinks`` counts
+    how often the second term binds.
+    """
+    slack = float(np.min(np.minimum(upper, -lower)))
+    radius = min(eps, slack / norm_bound) if norm_bound > 0 else eps
+    if shrinks is not None:
+        shrinks.add(radius, eps)
+    if not radius > 0:
+        return a0
+    action = problem.sample_exploration_action(state, h, radius, rng)
+    return a0 if action is None else action
 
 
 def true_safe(problem: Any, state: Any, actions: np.ndarray, h: int) -> np.ndarray:

@@ -19,6 +19,7 @@ import numpy as np
 
 from safelsvi.agents.common import (
     Candidates,
+    RadiusShrinks,
     SafetyInvariantError,
     as_problem,
     candidate_set,
@@ -27,7 +28,6 @@ from safelsvi.agents.common import (
     true_safe,
 )
 from safelsvi.agents.planner import Planner, SafeSet
-from safelsvi.agents.safe_set import RadiusShrinks
 from safelsvi.agents.storage import StepData
 from safelsvi.problem import SafeLinearMDP, is_exact
 

@@ -40,18 +40,18 @@ beta_1, beta_2, nu       ``self.beta_1``, ``self._beta_2(h)``, ``self.nu`` (``_n
 eps, S, sigma, delta     ``self.epsilon``, ``self.S`` (bound on ||gamma*||), ``self.sigma``,
                          ``config.delta``
 iota                     ``self.iota`` (safe-set lemma, Appendix C)
-D^eps(s)                 :func:`~.safe_set.explore_action`
-A^k_h(s)                 the admissible mask of :func:`~.safe_set.evaluate` (a0 always in)
+D^eps(s)                 :func:`~.common.explore_action`
+A^k_h(s)                 the admissible mask of :func:`~.planner.evaluate` (a0 always in)
 b^k_h                    ``beta_1 ||phi||_{(Lambda^Q)^-1}`` + g^k_{h,nu}
 g^k_{h,nu}               ``nu beta_2 ||x||_{(Lambda^gamma)^-1} H``
 V^k_{h+1}(s')            :meth:`~.planner.Planner.next_values`
 =======================  =================================================================
 
 Where the rest lives: the stored data and the cached quadratic forms in
-:mod:`~.storage`, the safe-set test, the thresholds and the phase-1 draw in
-:mod:`~.safe_set`, the backward induction (shared with LSVI-UCB, which has no safe set)
-in :mod:`~.planner`, one episode's play in :mod:`~.lsvi`.  The slow, obvious twin of the
-planner lives in ``tests/agents/reference.py``.
+:mod:`~.storage`; the backward induction and the safe-set test (shared with LSVI-UCB,
+which has no safe set) in :mod:`~.planner`; one episode's play in :mod:`~.lsvi`; the
+thresholds and the phase-1 draw (shared with the safe baseline) in :mod:`~.common`.  The
+slow, obvious twin of the planner lives in ``tests/agents/reference.py``.
 """
 
 from __future__ import annotations
@@ -65,11 +65,15 @@ import numpy as np
 
 from safelsvi import theory
 from safelsvi.agents.certificate import SafeSetCertificate
-from safelsvi.agents.common import Candidates, episode_row
+from safelsvi.agents.common import (
+    Candidates,
+    episode_row,
+    explore_action,
+    translated_thresholds,
+)
 from safelsvi.agents.config import HyperparameterError, NCSLSVIConfig, SLUCBQVIConfig
 from safelsvi.agents.lsvi import OptimisticLSVI
 from safelsvi.agents.planner import SafeSet
-from safelsvi.agents.safe_set import explore_action, translated_thresholds
 from safelsvi.problem import ProblemError, exceeds
 
 __all__ = ["NCSLSVI", "SLUCBQVI", "GuaranteeWarning"]

@@ -8,8 +8,9 @@ same regression and the same bonus beta_1 ||phi||, with the max over every candi
 
 The values at the stored next states are batched over all (transition, candidate) pairs
 by :func:`safelsvi.kernels.next_state_values`, on quadratic forms cached per pair
-(:mod:`safelsvi.agents.storage`); :func:`safelsvi.agents.safe_set.evaluate` is the same
-computation at the candidate set of one state (the greedy action, line 13).
+(:mod:`safelsvi.agents.storage`); :func:`evaluate` is the same computation at batches of
+candidate sets (the greedy action, line 13, at one state).  The slow, obvious twin of
+both lives in ``tests/agents/reference.py``.
 """
 
 from __future__ import annotations
@@ -22,10 +23,53 @@ from typing import Any
 import numpy as np
 
 from safelsvi import kernels
-from safelsvi.agents.safe_set import Params, evaluate
-from safelsvi.agents.storage import StepData
+from safelsvi.agents.storage import StepData, quad
 
-__all__ = ["Planner", "SafeSet"]
+__all__ = ["Params", "Planner", "SafeSet", "evaluate"]
+
+
+@dataclass
+class Params:
+    """What Q^k_h and A^k_h(s) need at step h (Algorithm 1, lines 10-12)."""
+
+    w: np.ndarray  # w^k_h, (d,)
+    q_inverse: np.ndarray  # (Lambda^{k,Q}_h)^-1 frozen at the last update
+    gamma: np.ndarray  # gamma^k_h, (d, m)
+    g_inverse: np.ndarray  # (Lambda^{k,gamma}_h)^-1
+    beta_2: float
+
+
+def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.ndarray,
+             p: Params, beta_1: float, nu: Any, horizon: int, with_safe_set: bool
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Q^k_h and the admissibility of A^k_h(s) ∪ {a0} for batches of candidate sets.
+
+    Args:
+        phi: (..., n, d) features, a0 at index 0 of the candidate axis.
+        valid: (..., n) which entries are real candidates (padding is False).
+        upper, lower: (..., m) thresholds translated by a0's value.
+        with_safe_set: False for the planner without a safe set (LSVI-UCB): Q has the
+            bonus beta_1 ||phi|| alone and every valid candidate is admissible (the
+            kernel's ``safe``).
+
+    Returns:
+        Q of shape (..., n) and admissible of shape (..., n).
+    """
+    # Q^k_h(s,a) = <phi, w> + beta_1 ||phi||_{(Lambda^Q)^-1} + g   (line 12, bonus b^k_h)
+    q = phi @ p.w + beta_1 * np.sqrt(quad(phi, p.q_inverse))
+    if not with_safe_set:
+        return q, valid
+    x = phi - phi[..., :1, :]  # x = phi(s,a) - phi(s,a0)
+    width = p.beta_2 * np.sqrt(quad(x, p.g_inverse))  # beta_2 ||x||_{(Lambda^gamma)^-1}
+    # g^k_{h,nu} = nu beta_2 ||x|| H   (Eq. bonus_term_non_Convex); nu: one, or per state
+    q = q + np.asarray(nu, dtype=float)[..., None] * width * horizon
+    pred = x @ p.gamma  # <x, gamma^k_h>, (..., n, m)
+    w = width[..., None]
+    # A^k_h(s): <x, gamma> + beta_2 ||x|| <= tau - tau0 (and the lower side when two-sided)
+    ok = (pred + w <= upper[..., None, :]) & (pred - w >= lower[..., None, :])
+    admissible = valid & np.all(ok, axis=-1)
+    admissible[..., 0] = True  # a0 is always admissible
+    return q, admissible
 
 
 @dataclass
