@@ -99,6 +99,10 @@ class OptimisticLSVI:
     def _candidates(self, state: Any, h: int) -> Candidates:
         return candidate_set(self.problem, state, h, self.d)
 
+    def _params(self, h: int) -> Any:
+        """What Q^k_h and A^k_h(s) need at step h (:class:`~.planner.Params`)."""
+        return self.planner.params(h)
+
     def _plan(self) -> None:
         """Lines 9-11: backward over h = H..1, regress w^k_h on r + V^k_{h+1}(s')."""
         self.planner.plan(self.beta_1)

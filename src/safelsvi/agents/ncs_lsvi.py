@@ -20,6 +20,9 @@ after each     the data's check of the safe-set lemma (auto K')    ``_update_cer
 once (s1)      the theory's defaults: tau, nu, beta_1, beta_2      ``_resolve``
 =============  ==================================================  ======================
 
+``_plan``, ``_greedy``, ``_play`` and ``_store`` are inherited from
+:class:`~.lsvi.OptimisticLSVI`, which LSVI-UCB shares with a planner without safe set.
+
 Notation in code:
 
 =======================  =================================================================
