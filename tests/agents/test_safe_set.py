@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from safelsvi import LinearConstraint
-from safelsvi.agents.ncs_lsvi import _evaluate, _Params, translated_thresholds
+from safelsvi.agents.common import translated_thresholds
+from safelsvi.agents.planner import Params as _Params
+from safelsvi.agents.planner import evaluate as _evaluate
 from safelsvi.problem import ProblemError
 
 
