@@ -44,18 +44,6 @@ LAYERS = {
     "safelsvi": 5,  # the package's __init__ (re-exports) and __main__
 }
 
-#: Violations that remain in files outside this branch's part of the redesign (another
-#: engineer is restructuring them at the same time): (rule, importer, imported), rule
-#: "function" (rule b), "upward" (rule c) or "cycle" (an edge left out of the search for
-#: cycles, rule a).  The
-#: merger of the three branches empties this set; an entry that no longer occurs fails
-#: ``test_pending_is_current`` so that the list only shrinks.
-PENDING: set[tuple[str, str, str]] = {
-    # agents/__init__.py's train() builds environments by id (the agents redesign)
-    ("function", "safelsvi.agents", "safelsvi.envs"),
-}
-
-
 def _module_name(path: Path) -> str:
     parts = list(path.relative_to(SRC).with_suffix("").parts)
     if parts[-1] == "__init__":
@@ -141,10 +129,6 @@ def _violations() -> dict[str, list[tuple[str, str, int]]]:
     return found
 
 
-def _pending(rule: str) -> set[tuple[str, str]]:
-    return {(a, b) for r, a, b in PENDING if r == rule}
-
-
 def test_every_module_is_parsed_and_has_a_layer():
     assert "safelsvi.experiments.worker" in MODULES and "safelsvi.checks.protocol" in MODULES
     for name in MODULES:
@@ -157,8 +141,7 @@ def test_every_module_is_parsed_and_has_a_layer():
 def test_no_import_cycle():
     graph: dict[str, set[str]] = defaultdict(set)
     for importer, imported, _, _ in IMPORTS:
-        if (importer, imported) not in _pending("cycle"):
-            graph[importer].add(imported)
+        graph[importer].add(imported)
     state: dict[str, int] = {}  # 1: on the current path, 2: done
     path: list[str] = []
     cycles: list[list[str]] = []
@@ -181,26 +164,15 @@ def test_no_import_cycle():
 
 
 def test_no_import_of_safelsvi_inside_a_function():
-    found = [(a, b, line) for a, b, line in _violations()["function"]
-             if (a, b) not in _pending("function")]
+    found = _violations()["function"]
     assert not found, "imports of safelsvi modules inside functions (move them to the " \
                       "module top): " + ", ".join(f"{a}:{line} imports {b}" for a, b, line in found)
 
 
 def test_imports_run_only_downward():
-    found = [(a, b, line) for a, b, line in _violations()["upward"]
-             if (a, b) not in _pending("upward")]
+    found = _violations()["upward"]
     assert not found, "imports against the layer order: " + ", ".join(
         f"{a} (layer {_layer(a)}):{line} imports {b} (layer {_layer(b)})" for a, b, line in found)
-
-
-def test_pending_is_current():
-    """Every allow-listed violation still occurs (delete the entries that were fixed)."""
-    found = _violations()
-    found["cycle"] = [(a, b, line) for a, b, _, line in IMPORTS]
-    stale = sorted((rule, a, b) for rule, a, b in PENDING
-                   if (a, b) not in {(x, y) for x, y, _ in found[rule]})
-    assert not stale, f"fixed, delete from PENDING: {stale}"
 
 
 def test_the_protocol_members_are_listed_once_in_problem():
