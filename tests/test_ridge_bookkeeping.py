@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from safelsvi import kernels
+from safelsvi.agents.storage import quad
 from safelsvi.estimators import RidgeRegression, weighted_norms
 
 
@@ -59,7 +60,8 @@ def _roundoff_negative_case() -> tuple[np.ndarray, np.ndarray]:
         a = np.outer(v, v)
         raw = np.einsum("...i,ij,...j->...", x[None], a, x[None], optimize=True)[0]
         raw2 = np.sum((a @ x[:, None])[:, 0] * x)
-        if raw < 0 and raw2 < 0:
+        raw3 = np.einsum("...i,...i->...", x[None] @ a, x[None])[0]
+        if raw < 0 and raw2 < 0 and raw3 < 0:  # in each evaluation order the code uses
             return x, a
     raise AssertionError("no round-off-negative case found")
 
@@ -74,3 +76,10 @@ def test_exact_quadratic_forms_clip_round_off_below_zero_to_zero():
     x, a = _roundoff_negative_case()
     q = kernels.exact_quadratic_forms(x[None, :, None], a, centred=False)  # (k, d, n)
     assert q.shape == (1, 1) and q[0, 0] == 0.0
+
+
+def test_the_agents_cached_quadratic_forms_clip_round_off_below_zero_to_zero():
+    x, a = _roundoff_negative_case()
+    rows = np.stack([x, -x, 2 * x])  # each below zero before the clip
+    q = quad(rows, a)
+    assert np.array_equal(q, np.zeros(3))
