@@ -136,9 +136,12 @@ TARGETS: dict[str, dict] = {
                       "MergeEnv._constraint_batch", "MergeEnv._applied_action"],
         "tests": ["tests/envs/test_merge.py"],
     },
+    # the statistics the summaries, the figures' bands and the report's verdicts read
     "statistics": {
-        "module": "src/safelsvi/experiments/results.py",
-        "functions": ["bootstrap_ci", "loglog_slope"],
+        "module": "src/safelsvi/experiments/statistics.py",
+        "functions": ["_resamples", "_percentile_ci", "bootstrap_ci", "bootstrap_mean_ci",
+                      "loglog_slope", "phase2_cumulative_regret", "phase2_slope", "slope_ci",
+                      "tail_length", "tail_regret"],
         "tests": ["tests/experiments/test_statistics.py"],
     },
 }
