@@ -3,12 +3,14 @@
 ``python -m benchmarks.backends_quick serial local ray``: 12 runs of NCS-LSVI on Merge-v0
 (K' = 100, 600 episodes, the 2^k schedule), the wall time of ``run_experiment`` on each
 backend named (2 workers for the pool and Ray, whose start-up is included).
+``--runs N --episodes E`` sizes the experiment: a worker's start-up (spawn, imports, the
+Numba cache, Merge-v0's V*) is paid once per worker, so bigger experiments show the
+pool's steady-state rate.
 """
 
 from __future__ import annotations
 
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -17,9 +19,9 @@ from safelsvi.experiments import run_experiment
 from safelsvi.experiments.spec import ExperimentSpec, RunSpec
 
 
-def main(backends: list[str]) -> None:
+def main(backends: list[str], n_runs: int = 12, episodes: int = 600) -> None:
     runs = [RunSpec("Merge-v0", {}, "ncs-lsvi", {"k_prime": 100, "update_schedule": "doubling"},
-                    seed, 600) for seed in range(12)]
+                    seed, episodes) for seed in range(n_runs)]
     spec = ExperimentSpec("backends-quick", runs)
     with tempfile.TemporaryDirectory() as tmp:
         for backend in backends:
@@ -34,4 +36,11 @@ def main(backends: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:] or ["serial", "local"])
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.backends_quick")
+    parser.add_argument("backends", nargs="*", default=["serial", "local"])
+    parser.add_argument("--runs", type=int, default=12)
+    parser.add_argument("--episodes", type=int, default=600)
+    args = parser.parse_args()
+    main(args.backends, args.runs, args.episodes)
