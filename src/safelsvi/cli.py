@@ -33,6 +33,7 @@ from safelsvi.envs import ENVIRONMENTS, make
 from safelsvi.experiments import paper  # paper.f looked up at call time (tests patch it)
 from safelsvi.experiments.compare import compare_results
 from safelsvi.experiments.lock import DirectoryLock, LockHeldError, describe_holder
+from safelsvi.experiments.provider import resolve as resolve_provider
 from safelsvi.experiments.runner import run_experiment
 from safelsvi.experiments.schema import CONFIG_FILE, TABLE_FILE, TUNE_DIR
 from safelsvi.experiments.spec import (
@@ -262,7 +263,9 @@ def _write_figures_and_report(out_dir: Any, args: argparse.Namespace) -> None:
             _note(args, f"skipping {function}: {module_name} is not available")
             continue
         try:
-            result = getattr(module, function)(out_dir)
+            provider = getattr(args, "provider", None)
+            kwargs = {"provider": provider} if provider is not None else {}
+            result = getattr(module, function)(out_dir, **kwargs)
         except Exception as exc:
             raise _PostProcessError(f"{module_name}.{function} failed: "
                                     f"{type(exc).__name__}: {exc}") from exc
@@ -336,6 +339,8 @@ def _tune(args: argparse.Namespace) -> int:
 
 def _plot(args: argparse.Namespace) -> int:
     out = Path(args.dir)
+    if args.provider is not None:
+        resolve_provider(args.provider)  # a bad entry point: one line, exit 2, nothing written
     if not (out / CONFIG_FILE).is_file() or not (out / TABLE_FILE).is_file():
         raise _UsageError(f"{str(out)!r} is not a finished results directory (no "
                           f"{CONFIG_FILE} and {TABLE_FILE})")
@@ -454,6 +459,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     plot = sub.add_parser("plot", help="figures and report of a results directory")
     plot.add_argument("dir", metavar="DIR")
+    plot.add_argument("--provider", default=None, metavar="NAME",
+                      help="what the figures and report read the directory against: "
+                           "'none' (its files only), or a 'module:NAME' entry point of a "
+                           "safelsvi.experiments.provider.Provider (default: the paper's "
+                           "claims, safelsvi.experiments.paper_report:PROVIDER)")
     plot.add_argument("--quiet", action="store_true", help="no messages")
     plot.set_defaults(func=_plot)
 

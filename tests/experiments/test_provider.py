@@ -57,3 +57,17 @@ def test_the_band_is_the_summary_interval_bit_for_bit() -> None:
         _, low, high = statistics.bootstrap_mean_ci(values)
         for j in range(values.shape[1]):
             assert (low[j], high[j]) == statistics.bootstrap_ci(values[:, j])
+
+
+def test_safelsvi_plot_takes_a_provider_and_refuses_a_bad_one_before_writing(
+        reference_copy: Path, capsys) -> None:
+    from safelsvi.cli import main
+
+    assert main(["plot", str(reference_copy), "--provider", "nowhere:X"]) == 2
+    assert "cannot be loaded" in capsys.readouterr().err
+    assert not (reference_copy / "report.md").exists()
+    assert main(["plot", str(reference_copy), "--provider", "none", "--quiet"]) == 0
+    text = (reference_copy / "report.md").read_text()
+    assert "## Key numbers" in text and "claims hold" not in text
+    assert main(["plot", str(reference_copy), "--quiet"]) == 0  # the default: the paper's
+    assert "claims hold" in (reference_copy / "report.md").read_text()
