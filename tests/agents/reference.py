@@ -1,8 +1,8 @@
 """A slow, obvious transcription of Algorithm 1's phase 2, for the tests only.
 
 Every matrix is rebuilt from the logged transitions and inverted afresh; every state and
-every action is handled in a Python loop.  The fast path in ``safelsvi.agents.ncs_lsvi``
-must agree with it to 1e-10.
+every action is handled in a Python loop.  The fast path (``safelsvi.agents.ncs_lsvi`` with
+its planner, ``safelsvi.agents.planner``, and the kernels) must agree with it to 1e-10.
 """
 
 from __future__ import annotations
