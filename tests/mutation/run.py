@@ -73,7 +73,7 @@ TARGETS: dict[str, dict] = {
         "module": "src/safelsvi/agents/ncs_lsvi.py",
         "functions": ["NCSLSVI._beta_2", "NCSLSVI._check_guarantee"],
         "tests": ["tests/agents/test_radii.py",
-                  ALGO + "::test_defaults_follow_the_theory",
+                  ALGO + "::test_theory_preset_follows_the_theory",
                   ALGO + "::test_scaled_radius_warns_and_is_recorded",
                   ALGO + "::test_fast_path_matches_slow_reference"],
     },
@@ -142,7 +142,8 @@ TARGETS: dict[str, dict] = {
         "functions": ["_resamples", "_percentile_ci", "bootstrap_ci", "bootstrap_mean_ci",
                       "loglog_slope", "phase2_cumulative_regret", "phase2_slope", "slope_ci",
                       "tail_length", "tail_regret"],
-        "tests": ["tests/experiments/test_statistics.py"],
+        "tests": ["tests/experiments/test_statistics.py",
+                  "tests/experiments/test_statistics_phase2.py"],
     },
 }
 
