@@ -94,6 +94,13 @@ def test_slope_ci_is_the_percentile_bootstrap_of_the_seed_mean_slope(seed):
     assert exponents.min() - 1e-9 <= lo < hi <= exponents.max() + 1e-9
 
 
+def test_slope_ci_with_the_fewest_seeds_and_episodes_that_have_one():
+    r2 = np.array([[1.0, 4.0], [2.0, 4.0]])  # two seeds, two phase-2 episodes
+    got = slope_ci(r2, resamples=100, seed=5)
+    assert got is not None
+    assert got == pytest.approx(_slow_slope_ci(r2, 100, 5), abs=1e-12)
+
+
 def test_slope_ci_degenerate_cases():
     t = np.arange(1, 21, dtype=float)
     same = np.stack([2.0 * t**0.7] * 4)
@@ -116,10 +123,12 @@ def test_tail_regret_averages_exactly_the_last_tenth_of_phase_2():
     regret = np.zeros((3, start + phase2))
     regret[:, :start] = 100.0  # phase 1: never counted
     regret[:, -5] = 50.0  # the episode just before the tail: not counted
-    regret[:, -4:] = np.array([[1.0], [2.0], [3.0]])
+    regret[:, -4:] = np.array([[1.0, 1.0, 1.0, 5.0],  # per seed: 2, 3, 1
+                               [2.0, 2.0, 4.0, 4.0],
+                               [1.0, 1.0, 1.0, 1.0]])
     mean, lo, hi = tail_regret(regret, start, resamples=300, seed=3)
     assert mean == pytest.approx(2.0, abs=1e-12)
-    ref_lo, ref_hi = bootstrap_ci([1.0, 2.0, 3.0], seed=3, resamples=300)
+    ref_lo, ref_hi = bootstrap_ci([2.0, 3.0, 1.0], seed=3, resamples=300)
     assert (lo, hi) == (ref_lo, ref_hi)
     assert 1.0 <= lo < 2.0 < hi <= 3.0
     assert tail_regret(regret, None) is None
@@ -133,6 +142,11 @@ def test_bootstrap_mean_ci_is_bootstrap_ci_at_every_index():
     assert np.array_equal(mean, values.mean(axis=0))
     for j in np.ndindex(2, 3):
         assert (lo[j], hi[j]) == bootstrap_ci(values[(slice(None), *j)], seed=9, resamples=200)
+    two = values[:2]  # two seeds already resample
+    m2, l2, h2 = bootstrap_mean_ci(two, resamples=200, seed=9)
+    for j in np.ndindex(2, 3):
+        assert (l2[j], h2[j]) == bootstrap_ci(two[(slice(None), *j)], seed=9, resamples=200)
+        assert l2[j] < m2[j] < h2[j]
     one = values[:1]
     m1, l1, h1 = bootstrap_mean_ci(one)
     assert np.array_equal(m1, one[0]) and np.array_equal(l1, one[0]) and np.array_equal(h1, one[0])

@@ -101,7 +101,7 @@ TARGETS: dict[str, dict] = {
         "functions": ["weighted_norms", "RidgeRegression.update", "RidgeRegression.refactor",
                       "RidgeRegression.estimate", "RidgeRegression.solve",
                       "RidgeRegression.norms", "RidgeRegression.log_det_ratio"],
-        "tests": ["tests/test_estimators.py"],
+        "tests": ["tests/test_estimators.py", "tests/test_ridge_bookkeeping.py"],
     },
     # the Woodbury updates and the fused safe-set/bonus kernel, each implementation.  The
     # Numba source runs as Python (NUMBA_DISABLE_JIT=1: the same statements, 4 s instead of
@@ -119,7 +119,8 @@ TARGETS: dict[str, dict] = {
     "kernel-numpy": {
         "module": "src/safelsvi/kernels.py",
         "functions": ["exact_quadratic_forms", "_project", "_woodbury_numpy", "_values_numpy"],
-        "tests": ["tests/agents/test_kernels.py -k 'numpy or agree'"],
+        "tests": ["tests/agents/test_kernels.py -k 'numpy or agree'",
+                  "tests/test_ridge_bookkeeping.py"],
         "env": {"SAFELSVI_KERNEL": "numpy"},
     },
     # the Woodbury terms of the agent's cache
@@ -128,7 +129,8 @@ TARGETS: dict[str, dict] = {
         "functions": ["woodbury_terms", "quad"],
         "tests": ["tests/agents/test_algorithms.py::test_fast_path_matches_slow_reference",
                   "tests/agents/test_kernels.py::test_cached_quadratic_forms_stay_within_1e9_"
-                  "of_exact_after_many_updates"],
+                  "of_exact_after_many_updates",
+                  "tests/test_ridge_bookkeeping.py"],
     },
     "collav": {
         "module": "src/safelsvi/envs/merge.py",
