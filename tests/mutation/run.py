@@ -136,7 +136,7 @@ TARGETS: dict[str, dict] = {
         "module": "src/safelsvi/envs/merge.py",
         "functions": ["MergeEnv.is_masked", "MergeEnv._in_band", "MergeEnv.candidate_actions",
                       "MergeEnv._constraint_batch", "MergeEnv._applied_action"],
-        "tests": ["tests/envs/test_merge.py"],
+        "tests": ["tests/envs/test_merge.py", "tests/envs/test_collav_mask.py"],
     },
     # the statistics the summaries, the figures' bands and the report's verdicts read
     "statistics": {
