@@ -74,3 +74,16 @@ def test_constraint_uses_the_lateral_gain_alpha_2():
     expected = MOVING[1] + MOVING[3] + alpha[1] * u[:, 1]
     got = env.true_constraint_values(np.array(MOVING), u, 1)[:, 0]
     assert np.allclose(got, expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("edge", ["low", "high"])
+def test_the_band_edges_widened_by_the_tolerance_are_inside_the_mask(edge):
+    """A resulting speed exactly at band_lo - 1e-12 or band_hi + 1e-12 (the tolerance that
+    keeps grid points on the band's edges inside it) is masked; one ulp beyond is not."""
+    lo, hi = 1 / 16, 1 / 4
+    speed = lo - 1e-12 if edge == "low" else hi + 1e-12
+    beyond = np.nextafter(speed, -np.inf if edge == "low" else np.inf)
+    env = MergeEnv(collav=True)  # the mask is asked at states of our choosing
+    u0 = np.zeros((1, 2))  # v' = v: the speed is v^x itself
+    assert bool(env.is_masked(np.array([0.0, 0.0, speed, 0.0]), u0, 0)[0])
+    assert not bool(env.is_masked(np.array([0.0, 0.0, beyond, 0.0]), u0, 0)[0])
