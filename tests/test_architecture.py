@@ -44,6 +44,14 @@ LAYERS = {
     "safelsvi": 5,  # the package's __init__ (re-exports) and __main__
 }
 
+#: The one deliberate import at call time: the command line looks the figures and the report
+#: up when it writes them, so that a missing plotting extra (or a module replaced in
+#: sys.modules) is skipped with a message instead of failing the run; cli is the top layer,
+#: so this dodges no circle (the edges still count in the search for cycles).
+AT_CALL_TIME = {("safelsvi.cli", "safelsvi.experiments.plots"),
+                ("safelsvi.cli", "safelsvi.experiments.report")}
+
+
 def _module_name(path: Path) -> str:
     parts = list(path.relative_to(SRC).with_suffix("").parts)
     if parts[-1] == "__init__":
@@ -65,6 +73,7 @@ class _Imports(ast.NodeVisitor):
         self.name, self.is_package = name, is_package
         self.depth = 0
         self.found: list[tuple[str, bool, int]] = []
+        self.dynamic: list[tuple[str, int]] = []
 
     def _function(self, node: ast.AST) -> None:
         self.depth += 1
@@ -76,6 +85,15 @@ class _Imports(ast.NodeVisitor):
     def _add(self, module: str, node: ast.AST) -> None:
         if module == PACKAGE or module.startswith(PACKAGE + "."):
             self.found.append((module, self.depth > 0, node.lineno))
+
+    def visit_Constant(self, node: ast.Constant) -> None:
+        """A string that is a safelsvi module's name, or an entry point "module:NAME", is
+        a dynamic import (importlib, a plug-in default): an edge like any other."""
+        text = node.value if isinstance(node.value, str) else ""
+        module = text.partition(":")[0]
+        if module in MODULES and (":" in text or text == module) and module != PACKAGE:
+            self._add(module, node)
+            self.dynamic.append((module, node.lineno))
 
     def visit_Import(self, node: ast.Import) -> None:
         for alias in node.names:
@@ -164,7 +182,9 @@ def test_no_import_cycle():
 
 
 def test_no_import_of_safelsvi_inside_a_function():
-    found = _violations()["function"]
+    found = [(a, b, line) for a, b, line in _violations()["function"]
+             if (a, b) not in AT_CALL_TIME]
+    assert AT_CALL_TIME <= {(a, b) for a, b, _ in _violations()["function"]}  # still needed
     assert not found, "imports of safelsvi modules inside functions (move them to the " \
                       "module top): " + ", ".join(f"{a}:{line} imports {b}" for a, b, line in found)
 

@@ -28,7 +28,8 @@ def _summary_only(out: Path) -> Path:
 
 def test_default_provider_is_the_papers_and_none_reads_only_the_files(tmp_path: Path) -> None:
     assert provider.resolve() is PROVIDER
-    assert provider.resolve(provider.DEFAULT_PROVIDER) is PROVIDER
+    assert provider.default() is PROVIDER  # set by safelsvi.experiments, the composition root
+    assert provider.resolve("safelsvi.experiments.paper_report:PROVIDER") is PROVIDER
     out = _summary_only(tmp_path / "s")
     assert [c.id for c in report.evaluate_claims(out)] == list("abcde")
     assert report.evaluate_claims(out, provider="none") == []

@@ -15,6 +15,7 @@
 * :mod:`~safelsvi.experiments.schema`: the results-directory layout and table columns.
 """
 
+from safelsvi.experiments import paper_report, provider
 from safelsvi.experiments.backends import BACKENDS, BackendError
 from safelsvi.experiments.runner import ResultsDirBusyError, ResultsDirError, run_experiment
 from safelsvi.experiments.spec import (
@@ -26,6 +27,10 @@ from safelsvi.experiments.spec import (
     spec_from_dict,
 )
 from safelsvi.experiments.worker import RunFailedError, execute_run
+
+# The composition root of this layer: results directories are read against the paper's
+# claims unless a provider is given (safelsvi.experiments.provider; --provider none).
+provider.set_default(paper_report.PROVIDER)
 
 __all__ = [
     "BACKENDS",

@@ -8,14 +8,14 @@ study: :func:`resolve` takes a :class:`Provider`, or an entry-point string
 ``"package.module:NAME"`` resolved with :mod:`importlib` (as Gymnasium resolves its
 environments' entry points), or None for :data:`DEFAULT_PROVIDER`.
 
-Why a default: safelsvi is the library of one paper, and every results directory it
-writes (``safelsvi sweep``, ``reproduce``, hand-made ones) has so far been reported
-against that paper's claims; its directories record no provider of their own.  So the
-default is the paper's (``safelsvi.experiments.paper_report:PROVIDER``, beside
-:mod:`safelsvi.experiments.paper`), named here as a string and imported only when a
-directory is read; :data:`NO_PROVIDER` (or ``"none"``) reads a directory with nothing but
-its files, and another study passes its own.  Adding an environment or a study needs no
-edit to the loader, the figures or the report.
+The default: the readers never name a study.  :func:`set_default` chooses what a
+directory is read against when no provider is given; :mod:`safelsvi.experiments` (the
+package's ``__init__``, the composition root of this layer) sets the paper's
+(:data:`safelsvi.experiments.paper_report.PROVIDER`), because safelsvi is the library of
+one paper and its directories record no provider of their own.  :data:`NO_PROVIDER` (or
+``"none"``, ``safelsvi plot --provider none``) reads a directory with nothing but its files;
+another study passes its own, or an entry point ``"module:NAME"``.  Adding an environment or
+a study needs no edit to the loader, the figures or the report.
 """
 
 from __future__ import annotations
@@ -25,10 +25,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["DEFAULT_PROVIDER", "NO_PROVIDER", "Provider", "resolve"]
-
-#: The entry point of the provider used when none is given.
-DEFAULT_PROVIDER = "safelsvi.experiments.paper_report:PROVIDER"
+__all__ = ["NO_PROVIDER", "Provider", "default", "resolve", "set_default"]
 
 
 @dataclass(frozen=True)
@@ -56,12 +53,26 @@ class Provider:
 #: Nothing but the files.
 NO_PROVIDER = Provider("none")
 
+_default: list[Provider] = [NO_PROVIDER]
+
+
+def set_default(provider: Provider) -> None:
+    """The provider :func:`resolve` returns for None (see the module docstring)."""
+    if not isinstance(provider, Provider):
+        raise TypeError(f"the default provider must be a Provider, got {provider!r}")
+    _default[0] = provider
+
+
+def default() -> Provider:
+    """The provider used when none is given."""
+    return _default[0]
+
 
 def resolve(provider: Provider | str | None = None) -> Provider:
     """A :class:`Provider` from itself, an entry point ``"module:NAME"``, ``"none"`` or None
-    (:data:`DEFAULT_PROVIDER`); ValueError with a one-line message otherwise."""
+    (:func:`default`); ValueError with a one-line message otherwise."""
     if provider is None:
-        provider = DEFAULT_PROVIDER
+        return default()
     if isinstance(provider, Provider):
         return provider
     if provider == "none":
