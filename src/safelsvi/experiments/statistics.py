@@ -64,9 +64,13 @@ def _percentile_ci(x: np.ndarray, idx: np.ndarray) -> tuple[float, float]:
     return float(low), float(high)
 
 
-def bootstrap_ci(values: Sequence[float], seed: int = BOOTSTRAP_SEED,
+def bootstrap_ci(values: Sequence[float], *, seed: int = BOOTSTRAP_SEED,
                  resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float]:
-    """95% percentile bootstrap CI of the mean; (nan, nan) if empty or not all finite."""
+    """95% percentile bootstrap CI of the mean; (nan, nan) if empty or not all finite.
+
+    ``seed`` and ``resamples`` are keyword-only: the band and phase-2 functions take
+    ``(resamples, seed)`` positionally (``Group.bootstrap_params``), and a positional call
+    here would swap them silently."""
     x = np.asarray(values, dtype=np.float64)
     if x.size == 0 or not np.all(np.isfinite(x)):
         return (math.nan, math.nan)
