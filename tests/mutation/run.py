@@ -119,8 +119,9 @@ TARGETS: dict[str, dict] = {
     "kernel-numpy": {
         "module": "src/safelsvi/kernels.py",
         "functions": ["exact_quadratic_forms", "_project", "_woodbury_numpy", "_values_numpy"],
-        "tests": ["tests/agents/test_kernels.py -k 'numpy or agree'",
-                  "tests/test_ridge_bookkeeping.py"],
+        # (-k filters every file named: the ridge file's case is named by its words)
+        "tests": ["tests/agents/test_kernels.py tests/test_ridge_bookkeeping.py "
+                  "-k 'numpy or agree or exact_quadratic_forms'"],
         "env": {"SAFELSVI_KERNEL": "numpy"},
     },
     # the Woodbury terms of the agent's cache
