@@ -191,14 +191,35 @@ def _config(target: dict, workdir: Path) -> Path:
     return path
 
 
+def annotation_spans(source: str) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+    """(start, end) positions of every annotation, if the module postpones their evaluation
+    (``from __future__ import annotations``): a mutant there changes nothing that runs."""
+    if "from __future__ import annotations" not in source:
+        return []
+    spans = []
+    for node in ast.walk(ast.parse(source)):
+        found = []
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            a = node.args
+            found = [x.annotation for x in (*a.posonlyargs, *a.args, *a.kwonlyargs,
+                                             a.vararg, a.kwarg) if x is not None]
+            found.append(node.returns)
+        elif isinstance(node, ast.AnnAssign):
+            found = [node.annotation]
+        spans += [((n.lineno, n.col_offset), (n.end_lineno, n.end_col_offset))
+                  for n in found if n is not None]
+    return spans
+
+
 def _restrict(session: Path, ranges: list[tuple[int, int]], lines: list[str],
               pattern: str | None) -> tuple[int, int]:
-    """Mark mutants outside the ranges, off the lines matching ``pattern`` (when given) or
-    of a skipped operator as skipped."""
+    """Mark mutants outside the ranges, off the lines matching ``pattern`` (when given), of
+    a skipped operator or inside an annotation as skipped."""
     from cosmic_ray.work_db import WorkDB
     from cosmic_ray.work_item import WorkerOutcome, WorkResult
 
     kept = skipped = 0
+    spans = annotation_spans("\n".join(lines))
     db = WorkDB(str(session), WorkDB.Mode.open)
     try:
         for item in db.work_items:
@@ -206,6 +227,9 @@ def _restrict(session: Path, ranges: list[tuple[int, int]], lines: list[str],
             inside = any(lo <= m.start_pos[0] <= hi for lo, hi in ranges)
             if pattern is not None:
                 inside = inside and re.search(pattern, lines[m.start_pos[0] - 1]) is not None
+            at = tuple(m.start_pos)
+            if any(lo <= at < hi for lo, hi in spans):
+                inside = False
             if inside and not SKIPPED_OPERATORS.search(m.operator_name):
                 kept += 1
             else:
