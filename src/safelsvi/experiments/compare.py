@@ -67,7 +67,7 @@ def _first_json_difference(a: Any, b: Any, where: str = "") -> str | None:
     if isinstance(a, list):
         if len(a) != len(b):
             return f"{where or '.'}: length {len(a)} vs {len(b)}"
-        for i, (x, y) in enumerate(zip(a, b)):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
             d = _first_json_difference(x, y, f"{where}[{i}]")
             if d:
                 return d
