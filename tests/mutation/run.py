@@ -86,7 +86,7 @@ TARGETS: dict[str, dict] = {
         "module": "src/safelsvi/theory.py",
         "functions": ["beta_1_paper", "beta_lsvi_ucb", "k_prime_lower_bound",
                       "regret_bound_local_point", "regret_bound_star_convex"],
-        "tests": ["tests/test_estimators.py"],
+        "tests": ["tests/test_estimators.py", "tests/test_theory_generic_values.py"],
     },
     # violation and regret accounting of an episode
     "accounting": {
