@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
             sides.append(tree / "src")
         try:
             outs = [tmp / "a", tmp / "b"]
-            for src, out in zip(sides, outs):
+            for src, out in zip(sides, outs, strict=True):
                 print(f"reproducing with {src} ...", flush=True)
                 _reproduce(src, out, args.full)
             env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
