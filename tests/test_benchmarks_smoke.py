@@ -143,3 +143,17 @@ def test_kprime_auto_benchmark_runs_and_tabulates(tmp_path, monkeypatch):
     assert "| auto: 3 [3, 3] | 1 cap |" in text and "| 1 | 1 fixed |" in text
     kprime_auto.write_plot(runs, tmp_path / "t.png")
     assert (tmp_path / "t.png").stat().st_size > 1000
+
+
+def test_backends_quick_measures_each_run_inside_the_wall_time():
+    """One tiny measurement of ``python -m benchmarks.backends_quick --one serial``: one
+    episode time per run, each positive, and their sum inside the wall time (the serial
+    backend runs them one after the other in the measured process)."""
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.backends_quick", "--one", "serial",
+                           "--runs", "3", "--episodes", "5"], cwd=str(ROOT),
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    m = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert m["backend"] == "serial" and len(m["seconds"]) == 3
+    assert all(_positive(s) for s in m["seconds"])
+    assert sum(m["seconds"]) <= m["wall"]
