@@ -15,7 +15,8 @@ import pyarrow.parquet as pq
 import pytest
 
 import safelsvi
-from safelsvi.experiments import plots, report, schema
+from safelsvi.experiments import plots, report, schema, statistics, style
+from safelsvi.experiments.data import Group, RunInfo, load_results, match_group
 
 FAST = {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.02}
 EPISODES = 40
@@ -192,7 +193,7 @@ def test_every_figure_is_a_valid_png_and_svg(results_dir: Path) -> None:
         png, svg = fig_dir / f"{name}.png", fig_dir / f"{name}.svg"
         assert {png.name, svg.name} <= made
         width, height = _png_size(png)
-        assert width >= 3.3 * plots.DPI * 0.95 and height >= 300  # >= a column at 200 dpi
+        assert width >= 3.3 * style.DPI * 0.95 and height >= 300  # >= a column at 200 dpi
         assert png.stat().st_size > 20_000
         text = svg.read_text()
         assert text.lstrip().startswith("<?xml") and "<svg" in text and text.rstrip().endswith(
@@ -211,23 +212,23 @@ def test_figures_are_deterministic(results_dir: Path, tmp_path: Path) -> None:
 
 
 def test_band_ends_at_the_summary_interval(results_dir: Path) -> None:
-    data = plots.load_results(results_dir)
+    data = load_results(results_dir)
     summary = json.loads((results_dir / schema.SUMMARY_FILE).read_text())
     for g in data.groups:
         values = g.columns["cumulative_regret"]
         at = plots.band_points(values.shape[1])
         assert at[0] == 0 and at[-1] == values.shape[1] - 1
-        _, low, high = plots.bootstrap_mean_ci(values[:, at], *plots._bootstrap_params(g))
+        _, low, high = statistics.bootstrap_mean_ci(values[:, at], *g.bootstrap_params)
         entry = _entry(summary, g.algorithm, g.setting)
         np.testing.assert_allclose([low[-1], high[-1]], entry["final_cumulative_regret_ci95"],
                                    rtol=1e-12, atol=1e-12)
     # a one-seed band collapses; resampling is over seeds, not episodes
-    mean, low, high = plots.bootstrap_mean_ci(np.array([[1.0, 2.0]]))
+    mean, low, high = statistics.bootstrap_mean_ci(np.array([[1.0, 2.0]]))
     assert list(low) == list(high) == list(mean) == [1.0, 2.0]
 
 
 def test_runs_are_matched_to_their_groups(results_dir: Path) -> None:
-    data = plots.load_results(results_dir)
+    data = load_results(results_dir)
     assert [(g.algorithm, g.setting) for g in data.groups] == [(a, s) for a, s, *_ in RUNS]
     for g in data.groups:
         assert [r.seed for r in g.runs] == list(SEEDS)
@@ -246,7 +247,7 @@ def test_snapshot_keys_of_both_spellings(tmp_path: Path) -> None:
     for prefix in ("episode", "ep"):
         path = tmp_path / f"{prefix}.npz"
         np.savez(path, episodes=np.array([3]), **{f"{prefix}3_{k}": v for k, v in arrays.items()})
-        snaps = plots.RunInfo("r", {}, path).snapshots()
+        snaps = RunInfo("r", {}, path).snapshots()
         assert list(snaps) == [3] and set(snaps[3]) == set(arrays)
 
 
@@ -427,7 +428,7 @@ def test_radii_families_are_split_and_named(tmp_path: Path) -> None:
                       **radii, "setting": setting, "run_seed": 0}
             (out / schema.RUNS_DIR / f"{name}{k_prime}.json").write_text(json.dumps(config))
     (out / schema.SUMMARY_FILE).write_text(json.dumps(entries))
-    data = plots.load_results(out)
+    data = load_results(out)
     assert [label for _, label, _ in data.families("Merge-v0")] == ["guaranteed radii",
                                                                     "theory radii"]
     sets = data.figure_sets("Merge-v0")
@@ -442,16 +443,21 @@ def test_radii_families_are_split_and_named(tmp_path: Path) -> None:
 
 
 def test_a_run_config_without_setting_is_matched_by_its_values() -> None:
-    groups = [plots.Group("Merge-v0", "ncs-lsvi", s) for s in ("k_prime=5", "k_prime=15")]
-    groups.append(plots.Group("Merge-v0", "lsvi-ucb", "default"))
+    # swept values as the loader reads them from the table's typed columns
+    groups = [Group("Merge-v0", "ncs-lsvi", f"k_prime={k}", params={"k_prime": k})
+              for k in (5, 15)]
+    groups.append(Group("Merge-v0", "lsvi-ucb", "default"))
     for cfg, expected in (({"env": "safelsvi/Merge-v0", "algorithm": "ncs-lsvi",
                             "k_prime": 15}, groups[1]),
                           ({"env": "Merge-v0", "algorithm": "lsvi-ucb"}, groups[2]),
                           ({"env": "Merge-v0", "algorithm": "ncs-lsvi", "k_prime": 7}, None),
                           ({"env": "Merge-v0", "algorithm": "ncs-lsvi", "setting": "x"}, None)):
-        assert plots._match_group(plots.RunInfo("r", cfg, None), groups) is expected
-    assert plots.parse_setting("beta_2_form=logdet,env.cost_noise=0.1,k_prime=30") == {
-        "beta_2_form": "logdet", "env.cost_noise": 0.1, "k_prime": 30}
+        assert match_group(RunInfo("r", cfg, None), groups) is expected
+    # a swept value that is None in the typed column was not set in that run: not compared
+    sparse = [Group("Merge-v0", "ncs-lsvi", f"k_prime={k}", params={"k_prime": k, "lam": None})
+              for k in (5, 15)]
+    cfg = {"env": "Merge-v0", "algorithm": "ncs-lsvi", "k_prime": 5, "lam": 0.05}
+    assert match_group(RunInfo("r", cfg, None), sparse) is sparse[0]
 
 
 def test_write_report_reuses_current_figures(results_dir: Path, tmp_path: Path) -> None:

@@ -1,7 +1,7 @@
 """The summary statistics against independent computations.
 
 The 95% percentile bootstrap CI of the mean over seeds (``results.bootstrap_ci``, and the
-bands of ``plots.bootstrap_mean_ci``) is checked two ways, neither a copy of the code:
+bands of ``statistics.bootstrap_mean_ci``) is checked two ways, neither a copy of the code:
 
 * against the exact bootstrap distribution: with n values, the n^n index tuples are
   equally likely, so the distribution of the resampled mean is enumerable for n = 5 or 6;
@@ -23,8 +23,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from safelsvi.experiments import plots
-from safelsvi.experiments.statistics import bootstrap_ci, loglog_slope
+from safelsvi.experiments.statistics import bootstrap_ci, bootstrap_mean_ci, loglog_slope
 
 DATASETS = [
     [0.0, 1.0, 3.0, 7.0, 20.0],
@@ -61,7 +60,7 @@ def test_bootstrap_ci_sits_at_the_exact_bootstrap_quantiles(values):
     below, upto = _cdf(means, high, tol)
     assert below <= 0.975 + slack and upto >= 0.975 - slack, (below, upto)
     # the band helper is the same estimator, resample for resample
-    _, band_low, band_high = plots.bootstrap_mean_ci(x[:, None])
+    _, band_low, band_high = bootstrap_mean_ci(x[:, None])
     assert band_low[0] == pytest.approx(low, rel=1e-12, abs=1e-12)
     assert band_high[0] == pytest.approx(high, rel=1e-12, abs=1e-12)
 

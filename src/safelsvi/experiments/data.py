@@ -56,7 +56,6 @@ __all__ = [
     "finite",
     "load_results",
     "match_group",
-    "parse_setting",
     "short_env",
 ]
 
@@ -307,30 +306,14 @@ def _make_env(env: str, env_kwargs: dict[str, Any]) -> Any:
 
 
 # ------------------------------------------------------------------------------ matching
-def parse_setting(setting: str) -> dict[str, Any]:
-    """``"k_prime=300,lam=0.05"`` -> {"k_prime": 300, "lam": 0.05}; ``"default"`` -> {}.
-
-    Only for :func:`match_group`'s matching of a run config without a ``setting`` (the
-    runner always writes one); the loader reads values from the typed columns.
-    """
-    out: dict[str, Any] = {}
-    if not isinstance(setting, str) or setting in ("", "default"):
-        return out
-    for part in re.split(r",(?=[A-Za-z_][\w.]*=)", setting):
-        key, sep, raw = part.partition("=")
-        if not sep:
-            continue
-        try:
-            out[key.strip()] = json.loads(raw)
-        except (ValueError, TypeError):
-            out[key.strip()] = raw.strip()
-    return out
-
-
 def match_group(run: RunInfo, groups: Sequence[Group]) -> Group | None:
-    """The group of a run config: its (env, algorithm, ``setting``); a config without a
-    ``setting`` is matched by its values (the only group, else the one whose label's
-    values it has)."""
+    """The group of a run config: its (env, algorithm, ``setting``).
+
+    A config without a ``setting`` (written by hand; the runner always writes one) is
+    matched by its values: the only candidate group, else the one whose swept values
+    (:attr:`Group.params`, read from the table's typed columns) it has, else the default.
+    No setting string is parsed.
+    """
     cfg = run.config
     env = short_env(cfg["env"]) if cfg.get("env") else None
     algo = cfg.get("algorithm")
@@ -346,8 +329,11 @@ def match_group(run: RunInfo, groups: Sequence[Group]) -> Group | None:
     def value_of(name: str) -> Any:
         return kwargs.get(name[4:], None) if name.startswith("env.") else cfg.get(name)
 
-    matching = [g for g in cands if parse_setting(g.setting) and all(
-        _same_value(value_of(k), v) for k, v in parse_setting(g.setting).items())]
+    def swept(g: Group) -> dict[str, Any]:  # None in a typed column: not set in that run
+        return {k: v for k, v in g.params.items() if v is not None}
+
+    matching = [g for g in cands if swept(g) and all(
+        _same_value(value_of(k), v) for k, v in swept(g).items())]
     if len(matching) == 1:
         return matching[0]
     pool = matching or [g for g in cands if g.setting == "default"]

@@ -46,14 +46,7 @@ import logging
 from pathlib import Path
 
 from safelsvi.experiments import schema
-from safelsvi.experiments.data import (
-    Group,
-    ResultsData,
-    RunInfo,
-    load_results,
-    match_group,
-    parse_setting,
-)
+from safelsvi.experiments.data import ResultsData, load_results
 from safelsvi.experiments.plots.common import (
     BAND_DESCRIPTION,
     INDEX_FILE,
@@ -64,38 +57,22 @@ from safelsvi.experiments.plots.common import (
 from safelsvi.experiments.plots.regret import plot_cumulative_regret, plot_regret_vs_bound
 from safelsvi.experiments.plots.safety import plot_safe_sets, plot_violations
 from safelsvi.experiments.provider import Provider, resolve
-from safelsvi.experiments.statistics import bootstrap_mean_ci
-from safelsvi.experiments.style import DPI, rc_params
+from safelsvi.experiments.style import rc_params
 
 __all__ = [
     "BAND_DESCRIPTION",
-    "DPI",
     "FIGURE_FUNCTIONS",
     "INDEX_FILE",
     "FigureInfo",
-    "Group",
-    "RunInfo",
     "band_points",
-    "bootstrap_mean_ci",
     "figure_functions",
-    "load_results",
     "make_figures",
-    "parse_setting",
     "plot_cumulative_regret",
     "plot_regret_vs_bound",
     "plot_safe_sets",
     "plot_violations",
     "render_figures",
 ]
-
-# DPI, Group, RunInfo, band_points, bootstrap_mean_ci, load_results and parse_setting are
-# re-exported for the tests, which read them here, and so are these two private names:
-_match_group = match_group
-
-
-def _bootstrap_params(group: Group) -> tuple[int, int]:
-    return group.bootstrap_params
-
 
 logger = logging.getLogger(__name__)
 
