@@ -161,7 +161,7 @@ def test_regret_bounds_hand_values():
 
 def test_out_of_range_arguments_are_refused_by_every_formula():
     for tau in (0.0, -0.5, float("nan")):
-        with pytest.raises(ValueError, match="tau must be > 0"):
+        with pytest.raises(ValueError, match="tau must be a finite number > 0"):
             theory.nu_paper(tau)
     for bad in (0.0, 1.0, -0.1, 1.5):
         with pytest.raises(ValueError, match="delta"):
@@ -171,6 +171,6 @@ def test_out_of_range_arguments_are_refused_by_every_formula():
     # the edges of the open interval (0, 1) are accepted just inside
     assert math.isfinite(theory.beta_2_logdet(0.1, 1.0, 1.0, 1 - 1e-12, 1.0))
     assert math.isfinite(theory.beta_2_logdet(0.1, 1.0, 1.0, 1e-300, 1.0))
-    for eps, iota in ((0.0, 1.0), (1.0, 0.0), (-1.0, 1.0)):
-        with pytest.raises(ValueError, match="epsilon and iota"):
+    for eps, iota, name in ((0.0, 1.0, "epsilon"), (1.0, 0.0, "iota"), (-1.0, 1.0, "epsilon")):
+        with pytest.raises(ValueError, match=f"{name} must be a finite number > 0"):
             theory.k_prime_lower_bound(2, 3, eps, iota, 1.0, 0.1)

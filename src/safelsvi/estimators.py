@@ -21,6 +21,8 @@ import math
 
 import numpy as np
 
+from safelsvi.validation import check_int, check_positive
+
 __all__ = ["RidgeRegression", "weighted_norms"]
 
 
@@ -42,15 +44,9 @@ class RidgeRegression:
     """
 
     def __init__(self, dim: int, lam: float, n_targets: int = 0, refactor_every: int = 256):
-        if dim < 1:
-            raise ValueError(f"dim must be >= 1, got {dim}")
-        if not (math.isfinite(lam) and lam > 0):
-            raise ValueError(f"lambda must be a finite number > 0, got {lam}")
-        if refactor_every < 1:
-            raise ValueError(f"refactor_every must be >= 1, got {refactor_every}")
-        self.dim = dim
-        self.lam = float(lam)
-        self.refactor_every = refactor_every
+        self.dim = dim = check_int("dim", dim, 1)
+        self.lam = check_positive("lambda", lam)
+        self.refactor_every = check_int("refactor_every", refactor_every, 1)
         self.gram = lam * np.eye(dim)
         self.inverse = np.eye(dim) / lam
         self.logdet = dim * math.log(lam)

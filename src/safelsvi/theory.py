@@ -20,6 +20,8 @@ import math
 
 import numpy as np
 
+from safelsvi.validation import check_positive, check_probability
+
 __all__ = [
     "C_BETA_DEFAULT",
     "IOTA_FRACTION",
@@ -42,11 +44,6 @@ __all__ = [
 C_BETA_DEFAULT = 1.0
 
 
-def _check_delta(delta: float) -> None:
-    if not (0.0 < delta < 1.0):
-        raise ValueError(f"delta must be in (0, 1), got {delta}")
-
-
 def beta_2_paper(sigma: float, d: int, episodes: int, horizon: int, lam: float,
                  delta: float, gamma_norm_bound: float | None = None) -> float:
     """beta_2 = sigma sqrt(d log((2 + 2 K H / lambda) / delta)) + sqrt(lambda) S (Section 4).
@@ -56,7 +53,7 @@ def beta_2_paper(sigma: float, d: int, episodes: int, horizon: int, lam: float,
     regression with probability 1 - delta; the safety lemma of Appendix D takes the union
     over the H steps (and, here, the m constraints): safe with probability >= 1 - H m delta.
     """
-    _check_delta(delta)
+    check_probability("delta", delta)
     s = math.sqrt(d) if gamma_norm_bound is None else gamma_norm_bound
     return sigma * math.sqrt(d * math.log((2.0 + 2.0 * episodes * horizon / lam) / delta)) + (
         math.sqrt(lam) * s
@@ -71,7 +68,7 @@ def beta_2_logdet(sigma: float, log_det_ratio: float, lam: float, delta: float,
     ``log det Lambda - d log lambda``.  Valid for every k simultaneously, like the paper's
     form, and much tighter while the data are few.
     """
-    _check_delta(delta)
+    check_probability("delta", delta)
     inner = 0.5 * log_det_ratio + math.log(1.0 / delta)
     return sigma * math.sqrt(2.0 * inner) + math.sqrt(lam) * gamma_norm_bound
 
@@ -79,21 +76,20 @@ def beta_2_logdet(sigma: float, log_det_ratio: float, lam: float, delta: float,
 def beta_1_paper(d: int, horizon: int, episodes: int, tau: float, delta: float,
                  c_beta: float = C_BETA_DEFAULT) -> float:
     """beta_1 = c_beta d H sqrt(log(d K / (tau delta))) (Theorems 5.1 and 5.4)."""
-    _check_delta(delta)
+    check_probability("delta", delta)
     return c_beta * d * horizon * math.sqrt(math.log(d * episodes / (tau * delta)))
 
 
 def beta_lsvi_ucb(d: int, horizon: int, episodes: int, delta: float,
                   c_beta: float = C_BETA_DEFAULT) -> float:
     """beta = c d H sqrt(iota), iota = log(2 d T / delta), T = K H (Jin et al. 2020, Thm 3.1)."""
-    _check_delta(delta)
+    check_probability("delta", delta)
     return c_beta * d * horizon * math.sqrt(math.log(2.0 * d * episodes * horizon / delta))
 
 
 def nu_paper(tau: float) -> float:
     """nu = 2 / tau, the weight of the safety bonus g (Theorems 5.1 and 5.4)."""
-    if not tau > 0:
-        raise ValueError(f"tau must be > 0, got {tau}")
+    check_positive("tau", tau)
     return 2.0 / tau
 
 
@@ -103,9 +99,9 @@ def k_prime_lower_bound(d: int, horizon: int, epsilon: float, iota: float, beta_
 
     K' >= max{8d/eps^2 log(dH/delta), 2d/eps^2 (16 beta_2^2/iota^2 - lambda)}.
     """
-    _check_delta(delta)
-    if not epsilon > 0 or not iota > 0:
-        raise ValueError(f"epsilon and iota must be > 0, got {epsilon}, {iota}")
+    check_probability("delta", delta)
+    check_positive("epsilon", epsilon)
+    check_positive("iota", iota)
     first = 8.0 * d / epsilon**2 * math.log(d * horizon / delta)
     second = 2.0 * d / epsilon**2 * (16.0 * beta_2**2 / iota**2 - lam)
     return math.ceil(max(first, second, 0.0))
@@ -120,8 +116,7 @@ IOTA_FRACTION = 0.1
 
 def iota_default(tau: float) -> float:
     """iota = IOTA_FRACTION * tau (the safe-set lemma needs 0 < iota < tau)."""
-    if not tau > 0:
-        raise ValueError(f"tau must be > 0, got {tau}")
+    check_positive("tau", tau)
     return IOTA_FRACTION * tau
 
 
@@ -194,7 +189,7 @@ def regret_bound_local_point(episodes: int, k_prime: int, horizon: int, d: int, 
     before the square root, a bound H times smaller; the statement is kept, the looser of
     the two, so that the comparison with measured regret never flatters the measurement.
     """
-    _check_delta(delta)
+    check_probability("delta", delta)
     k2 = episodes - k_prime
     if k2 <= 0:
         return float(episodes * horizon)
@@ -216,7 +211,7 @@ def regret_bound_star_convex(episodes: int, horizon: int, d: int, delta: float, 
     2H sqrt(K H log(d K H / delta))
         + 2 (beta_1 H + 3 beta_2 H^2 / (tau L)) sqrt(2 d K log(1 + K/(d lambda))).
     """
-    _check_delta(delta)
+    check_probability("delta", delta)
     h, k = horizon, episodes
     first = 2 * h * math.sqrt(k * h * math.log(d * k * h / delta))
     second = 2 * (beta_1 * h + 3 * beta_2 * h**2 / (tau * feature_bound)) * math.sqrt(

@@ -61,15 +61,17 @@ def is_real(value: Any) -> bool:
         value, (bool, np.bool_))
 
 
-def check_int(name: str, value: Any, minimum: int = 0, *, allow_none: bool = False,
-              error: type[Exception] = ValueError) -> Any:
-    """``value`` as an ``int`` >= ``minimum`` (None passes through with ``allow_none``)."""
+def check_int(name: str, value: Any, minimum: int = 0, *, maximum: int | None = None,
+              allow_none: bool = False, error: type[Exception] = ValueError) -> Any:
+    """``value`` as an ``int`` >= ``minimum`` (and <= ``maximum`` if given; None passes
+    through with ``allow_none``)."""
     if value is None and allow_none:
         return None
+    allowed = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
     if not is_int(value):
-        raise error(f"{name} must be an integer >= {minimum}, got {value!r}")
-    if value < minimum:
-        raise error(f"{name} must be an integer >= {minimum}, got {int(value)}")
+        raise error(f"{name} must be an integer {allowed}, got {value!r}")
+    if value < minimum or (maximum is not None and value > maximum):
+        raise error(f"{name} must be an integer {allowed}, got {int(value)}")
     return int(value)
 
 
@@ -91,14 +93,19 @@ def check_real(name: str, value: Any, low: float = -math.inf, high: float = math
 
 
 def check_positive(name: str, value: Any, *, allow_zero: bool = False,
-                   allow_none: bool = False, error: type[Exception] = ValueError) -> Any:
-    """``value`` as a finite ``float`` > 0 (>= 0 with ``allow_zero``; None with allow_none)."""
+                   allow_none: bool = False, why: str = "",
+                   error: type[Exception] = ValueError) -> Any:
+    """``value`` as a finite ``float`` > 0 (>= 0 with ``allow_zero``; None with allow_none).
+
+    ``why``, if given, is said in parentheses after the rule ("a0 = 0 must be safe").
+    """
     if value is None and allow_none:
         return None
     ok = is_real(value) and math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
     if not ok:
-        raise error(f"{name} must be a finite number {'>= 0' if allow_zero else '> 0'}, got "
-                    f"{value!r}")
+        reason = f" ({why})" if why else ""
+        raise error(f"{name} must be a finite number {'>= 0' if allow_zero else '> 0'}"
+                    f"{reason}, got {value!r}")
     return float(value)
 
 

@@ -165,9 +165,9 @@ def test_tau_range_of_the_proof():
 @pytest.mark.parametrize(
     "call, match",
     [
-        (lambda: covering_value(1.0, 1.0, 0.0), "tau must be > 0"),
+        (lambda: covering_value(1.0, 1.0, 0.0), "tau must be a finite number > 0"),
         (lambda: covering_value(1.0, 1.0, 0.5, "convex"), "action_set must be one of"),
-        (lambda: lemma_5_3_family(0), "n must be an int >= 1"),
+        (lambda: lemma_5_3_family(0), "n must be an integer >= 1"),
         (lambda: greedy_cover_size(-0.1, [1.0], [1.0], 0.5), "kappa must be"),
     ],
 )

@@ -43,7 +43,7 @@ from typing import Literal
 
 import numpy as np
 
-from safelsvi.validation import is_int, is_real
+from safelsvi.validation import check_int, check_positive
 
 __all__ = [
     "ACTION_SETS",
@@ -63,11 +63,7 @@ LEMMA_TAU = 2.0 / 3.0
 
 
 def _check_tau(tau: float) -> float:
-    if not (is_real(tau) and math.isfinite(tau)):
-        raise ValueError(f"tau must be a finite real > 0, got {tau!r}")
-    if tau <= 0:
-        raise ValueError(f"tau must be > 0 (a0 = 0 must be safe), got {tau}")
-    return float(tau)
+    return check_positive("tau", tau, why="a0 = 0 must be safe")
 
 
 def covering_value(
@@ -124,8 +120,7 @@ def greedy_cover(
     centers are members of the class (as in Lemma 5.3, V_kappa ⊂ V), every member is within
     kappa of one of them, and they are pairwise more than kappa apart.
     """
-    if not (math.isfinite(kappa) and kappa >= 0):
-        raise ValueError(f"kappa must be a finite real >= 0, got {kappa!r}")
+    kappa = check_positive("kappa", kappa, allow_zero=True)
     gammas = np.asarray(gammas, dtype=float).reshape(-1)
     states = np.asarray(states, dtype=float).reshape(-1)
     if states.size == 0:
@@ -160,8 +155,7 @@ def lemma_5_3_family(n: int, tau: float = LEMMA_TAU) -> np.ndarray:
         ValueError: if n < 1, or if the proof's argument is invalid at this tau and n, that is
             unless 2/3 <= tau < 2n / (3(n-1)) (see the module docstring).
     """
-    if not is_int(n) or n < 1:
-        raise ValueError(f"n must be an int >= 1, got {n!r}")
+    n = check_int("n", n, 1)
     tau = _check_tau(tau)
     upper = math.inf if n == 1 else 2.0 * n / (3.0 * (n - 1))
     if not (2.0 / 3.0 <= tau < upper):

@@ -96,7 +96,7 @@ from gymnasium.utils import seeding
 
 from safelsvi.envs.base import SafeLinearEnv
 from safelsvi.problem import LinearConstraint, Policy
-from safelsvi.validation import check_int, check_real, is_int
+from safelsvi.validation import check_int, check_real
 
 __all__ = ["GEOMETRIES", "LinearMDPEnv", "to_simplex"]
 
@@ -550,18 +550,10 @@ class LinearMDPEnv(SafeLinearEnv):
 
     # ------------------------------------------------------------------ helpers
     def _check_state(self, state: Any) -> int:
-        if not is_int(state):
-            raise ValueError(f"state must be an integer in [0, {self.n_states - 1}], got {state!r}")
-        if not 0 <= int(state) < self.n_states:
-            raise ValueError(f"state must be in [0, {self.n_states - 1}], got {state}")
-        return int(state)
+        return check_int("state", state, 0, maximum=self.n_states - 1)
 
     def _check_h(self, h: Any) -> int:
-        if not is_int(h):
-            raise ValueError(f"h must be an integer in [0, {self.horizon - 1}], got {h!r}")
-        if not 0 <= int(h) < self.horizon:
-            raise ValueError(f"h must be in [0, {self.horizon - 1}] (0-based step), got {h}")
-        return int(h)
+        return check_int("h (the 0-based step)", h, 0, maximum=self.horizon - 1)
 
     def _as_points(self, x: Any, what: str) -> np.ndarray:
         arr = np.asarray(x, dtype=np.float64)

@@ -79,6 +79,7 @@ from safelsvi.experiments.statistics import (
     bootstrap_ci,
     loglog_slope,
 )
+from safelsvi.validation import is_int, is_real
 
 __all__ = [
     "atomic_write_bytes",
@@ -179,10 +180,9 @@ def snapshot_arrays(snapshots: Mapping[int, Mapping[str, np.ndarray]]) -> dict[s
 def swept_column_types(values: Iterable[Any]) -> str:
     """``int64``, ``float64`` or ``string`` for a swept hyperparameter's values."""
     present = [v for v in values if v is not None]
-    if present and all(isinstance(v, int) and not isinstance(v, bool) for v in present):
+    if present and all(is_int(v) for v in present):
         return "int64"
-    if present and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                       for v in present):
+    if present and all(is_real(v) for v in present):
         return "float64"
     return "string"
 
