@@ -28,7 +28,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from safelsvi.agents import ALGORITHMS
-from safelsvi.agents.presets import PRESETS
+from safelsvi.agents.presets import PRESETS, TUNING_SEEDS
 from safelsvi.envs import ENVIRONMENTS, make
 from safelsvi.experiments import paper  # paper.f looked up at call time (tests patch it)
 from safelsvi.experiments.compare import compare_results
@@ -428,8 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--grid", action="append", metavar="NAME=LOW:HIGH:N|V1,V2",
                       help="a searched multiplier (beta_1_scale, nu_scale, lam) on a log grid "
                            "or a list; repeatable; default: the paper study's 5 x 5 grid")
-    tune.add_argument("--tuning-seeds", default="1000-1004", metavar="SEEDS",
-                      help="seeds of the trials (default 1000-1004)")
+    default_seeds = f"{min(TUNING_SEEDS)}-{max(TUNING_SEEDS)}"
+    tune.add_argument("--tuning-seeds", default=default_seeds, metavar="SEEDS",
+                      help=f"seeds of the trials (default {default_seeds})")
     tune.add_argument("--eval-seeds", default=None, metavar="SEEDS",
                       help="evaluation seeds to keep apart from the tuning seeds (checked)")
     tune.add_argument("--objective", default="auto", choices=("auto", "regret", "return"),

@@ -25,7 +25,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["DEFAULT_PRESET", "PRACTICAL_PROVENANCE", "PRESETS", "PRESET_FIELDS", "Preset"]
+__all__ = [
+    "DEFAULT_PRESET",
+    "PRACTICAL_PROVENANCE",
+    "PRESETS",
+    "PRESET_FIELDS",
+    "TUNING_SEEDS",
+    "Preset",
+]
 
 #: The config fields a preset fills when they are left unset (None).
 PRESET_FIELDS = ("beta_2_form", "lam", "beta_1_scale", "nu_scale")
@@ -40,13 +47,18 @@ class Preset:
     provenance: dict[str, Any] = field(default_factory=dict)
 
 
+#: The tuning seeds: the default of every study (``safelsvi tune``,
+#: :class:`~safelsvi.experiments.tune.TuningStudy`) and the seeds the practical preset was
+#: selected on.  Evaluation seeds are 0, 1, ...: far below, so never the same.
+TUNING_SEEDS = (1000, 1001, 1002, 1003, 1004)
+
 #: How the practical multipliers were selected (written by the study that froze them).
 PRACTICAL_PROVENANCE: dict[str, Any] = {
     "study": "safelsvi.experiments.paper.tuning_study()",
     "command": "safelsvi reproduce --tune --out results/paper",
     "grid": {"beta_1_scale": [1e-4, 1e-3, 1e-2, 1e-1, 1.0],
              "nu_scale": [1e-3, 10 ** -2.25, 10 ** -1.5, 10 ** -0.75, 1.0]},
-    "tuning_seeds": [1000, 1001, 1002, 1003, 1004],
+    "tuning_seeds": list(TUNING_SEEDS),
     "objective": "mean regret per episode over the last half of phase 2, divided by V*(s1), "
                  "averaged over the tuning seeds",
     "rule": "the grid point with the smallest mean objective over the five configurations "

@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from safelsvi.agents.presets import PRESETS
+from safelsvi.agents.presets import PRACTICAL_PROVENANCE, PRESETS
 from safelsvi.experiments.spec import ExperimentSpec, RunSpec
 from safelsvi.experiments.tune import TuningConfiguration, TuningStudy
 
@@ -78,14 +78,15 @@ FULL_SEEDS, QUICK_SEEDS = 20, 3
 #: Seeds of the every-episode family (Algorithm 1 exactly; about 5x the cost of a 2^k run):
 #: the first 10 evaluation seeds, so that the full pipeline fits 30 minutes on 2 cores.
 EVERY_EPISODE_SEEDS = 10
-#: The grid of the tuning study behind the ``practical`` preset: log grids of the two
-#: optimism multipliers, both including the theory's value 1.
-TUNING_GRID = {"beta_1_scale": [1e-4, 1e-3, 1e-2, 1e-1, 1.0],
-               "nu_scale": [float(v) for v in (1e-3, 10 ** -2.25, 10 ** -1.5, 10 ** -0.75, 1.0)]}
-#: Seeds of the tuning study; the reproduction evaluates on 0..n-1, disjoint from these.
-TUNING_SEEDS = (1000, 1001, 1002, 1003, 1004)
-#: Radii fixed in the study (guarantee level, not tuned) and the paper's update schedule.
-TUNING_FIXED = {"beta_2_form": "logdet", "lam": 0.05, "update_schedule": "doubling"}
+# The protocol of the tuning study behind the ``practical`` preset is the one its frozen
+# provenance declares (safelsvi/agents/presets.py, its one home), read from there:
+#: the grid: log grids of the two optimism multipliers, both including the theory's value 1;
+TUNING_GRID = {name: [float(v) for v in values]
+               for name, values in PRACTICAL_PROVENANCE["grid"].items()}
+#: the tuning seeds; the reproduction evaluates on 0..n-1, disjoint from these;
+TUNING_SEEDS = tuple(PRACTICAL_PROVENANCE["tuning_seeds"])
+#: the radii fixed in the study (guarantee level, not tuned) and the paper's update schedule.
+TUNING_FIXED = dict(PRACTICAL_PROVENANCE["fixed"])
 
 
 def tuning_configurations() -> list[Any]:

@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from safelsvi.agents import train
+from safelsvi.agents.presets import TUNING_SEEDS
 from safelsvi.experiments import results
 from safelsvi.experiments.runner import run_experiment
 from safelsvi.experiments.spec import (
@@ -157,7 +158,7 @@ class TuningStudy:
     name: str
     configurations: Sequence[TuningConfiguration]
     grid: Mapping[str, Sequence[float]]
-    tuning_seeds: Sequence[int] = (1000, 1001, 1002, 1003, 1004)
+    tuning_seeds: Sequence[int] = TUNING_SEEDS
     evaluation_seeds: Sequence[int] = ()
     objective: str = "auto"
     window: float = 0.5
