@@ -27,8 +27,8 @@ from safelsvi.agents.common import (
     debug_safety_enabled,
     true_safe,
 )
-from safelsvi.agents.planner import Planner, SafeSet
-from safelsvi.agents.storage import StepData
+from safelsvi.agents.planner import Planner, SafeSet, q_bonus, safety_bonus
+from safelsvi.agents.storage import StepData, quad
 from safelsvi.problem import SafeLinearMDP, is_exact
 
 __all__ = ["OptimisticLSVI"]
@@ -155,6 +155,52 @@ class OptimisticLSVI:
     def greedy_policy(self) -> Any:
         """pi_k as a callable (state, h) -> action, frozen at the current parameters."""
         return self.act
+
+    # ---------------------------------------------------------------- introspection
+    def plan_if_due(self) -> bool:
+        """Plan now if the update schedule plans before the next episode, so that
+        :meth:`greedy_policy` is pi_k as episode k will play it; whether it planned.
+
+        Does nothing in phase 1, nor before the first episode (the constants are resolved
+        at s1 then; with no data pi_1 is the same either way)."""
+        if not self._resolved or self.k < self.k_prime or not self._should_plan():
+            return False
+        self._plan()
+        return True
+
+    def bonus_profile(self, state: Any, h: int) -> dict[str, np.ndarray]:
+        """The optimism bonuses over the candidates at (s, h), a0 first (line 12).
+
+        ``q_bonus``: b^k_h = beta_1 ||phi||_{(Lambda^Q)^-1}; ``safety_bonus``: g^k_{h,nu} =
+        nu beta_2 ||x||_{(Lambda^gamma)^-1} H (zeros without a safe set); ``admissible``:
+        membership of A^k_h(s) ∪ {a0}.
+        """
+        if not self._resolved:
+            self._resolve(state)
+        cands = self._candidates(state, h)
+        _, admissible = self._greedy_arrays(cands, h)
+        params = self._params(h)
+        out = {"q_bonus": q_bonus(cands.phi, params, self.beta_1), "admissible": admissible}
+        if self.safe:
+            x = cands.phi - cands.phi[:1]
+            width = params.beta_2 * np.sqrt(quad(x, params.g_inverse))
+            out["safety_bonus"] = safety_bonus(
+                width, self.planner.nu_at(cands.upper, cands.lower), self.H)
+        else:
+            out["safety_bonus"] = np.zeros(len(cands.phi))
+        return out
+
+    def clipped_fraction(self) -> list[float]:
+        """Per step h < H - 1, the fraction of stored next states s' where V^k_{h+1}(s')
+        is clipped at H (NaN without data or without a safe set)."""
+        out = []
+        for h in range(self.H - 1):
+            if not self.steps[h].phi.n or not self.safe:
+                out.append(math.nan)
+                continue
+            v = self.planner.exact_next_values(h, self.beta_1)
+            out.append(float(np.mean(v >= self.H - 1e-12)))
+        return out
 
     # ---------------------------------------------------------------- one episode
     def _play(self, env: Any, obs: Any, phase: int,

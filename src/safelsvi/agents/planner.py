@@ -25,7 +25,7 @@ import numpy as np
 from safelsvi import kernels
 from safelsvi.agents.storage import StepData, quad
 
-__all__ = ["Params", "Planner", "SafeSet", "evaluate"]
+__all__ = ["Params", "Planner", "SafeSet", "evaluate", "q_bonus", "safety_bonus"]
 
 
 @dataclass
@@ -37,6 +37,17 @@ class Params:
     gamma: np.ndarray  # gamma^k_h, (d, m)
     g_inverse: np.ndarray  # (Lambda^{k,gamma}_h)^-1
     beta_2: float
+
+
+def q_bonus(phi: np.ndarray, p: Params, beta_1: float) -> np.ndarray:
+    """b^k_h = beta_1 ||phi||_{(Lambda^{k,Q}_h)^-1} (line 12), shape (...)."""
+    return beta_1 * np.sqrt(quad(phi, p.q_inverse))
+
+
+def safety_bonus(width: np.ndarray, nu: Any, horizon: int) -> np.ndarray:
+    """g^k_{h,nu} = nu beta_2 ||x||_{(Lambda^gamma)^-1} H (Eq. bonus_term_non_Convex) from
+    ``width`` = beta_2 ||x||; ``nu`` is one number or one per state (the leading axes)."""
+    return np.asarray(nu, dtype=float)[..., None] * width * horizon
 
 
 def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.ndarray,
@@ -56,13 +67,12 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
         Q of shape (..., n) and admissible of shape (..., n).
     """
     # Q^k_h(s,a) = <phi, w> + beta_1 ||phi||_{(Lambda^Q)^-1} + g   (line 12, bonus b^k_h)
-    q = phi @ p.w + beta_1 * np.sqrt(quad(phi, p.q_inverse))
+    q = phi @ p.w + q_bonus(phi, p, beta_1)
     if not with_safe_set:
         return q, valid
     x = phi - phi[..., :1, :]  # x = phi(s,a) - phi(s,a0)
     width = p.beta_2 * np.sqrt(quad(x, p.g_inverse))  # beta_2 ||x||_{(Lambda^gamma)^-1}
-    # g^k_{h,nu} = nu beta_2 ||x|| H   (Eq. bonus_term_non_Convex); nu: one, or per state
-    q = q + np.asarray(nu, dtype=float)[..., None] * width * horizon
+    q = q + safety_bonus(width, nu, horizon)
     pred = x @ p.gamma  # <x, gamma^k_h>, (..., n, m)
     w = width[..., None]
     # A^k_h(s): <x, gamma> + beta_2 ||x|| <= tau - tau0 (and the lower side when two-sided)
@@ -149,6 +159,21 @@ class Planner:
                     *terms, beta_1, p.beta_2, self.nu_at(upper[sl], lower[sl]), self.H, safe)
         data.end_sync(step, sync)
         return out
+
+    def exact_next_values(self, h: int, beta_1: float) -> np.ndarray:
+        """V^k_{h+1}(s'_tau) as :meth:`next_values` gives it, from exact quadratic forms
+        and without touching the caches (for diagnostics; not the fast path)."""
+        data, step = self.steps[h], self.steps[h + 1]
+        phi = data.next_phi.view
+        qq = kernels.exact_quadratic_forms(phi, step.q_reg.inverse, centred=False)
+        qg = kernels.exact_quadratic_forms(phi, step.g_reg.inverse, centred=True)
+        p = self.params(h + 1)
+        none_v, none_m = np.zeros((self.d, 0)), np.zeros((0, 0))
+        upper, lower = data.next_upper.view, data.next_lower.view
+        return kernels.next_state_values(phi, data.next_valid.view, upper, lower, qq, qg, p.w,
+                                         p.gamma, none_v, none_m, none_v, none_m, beta_1,
+                                         p.beta_2, self.nu_at(upper, lower), self.H,
+                                         self.with_safe_set)
 
     def q_and_admissible(self, phi: np.ndarray, upper: np.ndarray, lower: np.ndarray,
                          h: int, beta_1: float, nu: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -34,7 +34,6 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi import kernels
 from safelsvi.agents import make_agent, spawn_streams
 from safelsvi.envs import make
 from safelsvi.experiments.paper import CONFIGURATIONS, PHASE2_EPISODES
@@ -53,35 +52,12 @@ def optimism_profile(agent: Any) -> dict[str, Any]:
     s1 = p.start_state if hasattr(p, "start_state") else None
     out: dict[str, Any] = {"beta_1": agent.beta_1, "nu": agent.nu, "H": agent.H}
     if s1 is not None:
-        cands = agent._candidates(s1, 0)
-        params = agent._params(0)
-        _, adm = agent._greedy_arrays(cands, 0)
-        phi = cands.phi[adm]
-        x = phi - cands.phi[0]
-        q_bonus = agent.beta_1 * np.sqrt(np.maximum(
-            np.einsum("ij,jk,ik->i", phi, params.q_inverse, phi), 0.0))
-        g_bonus = agent.nu * params.beta_2 * agent.H * np.sqrt(np.maximum(
-            np.einsum("ij,jk,ik->i", x, params.g_inverse, x), 0.0))
-        out.update(q_bonus_median=float(np.median(q_bonus)),
-                   safety_bonus_median=float(np.median(g_bonus)),
+        bonuses = agent.bonus_profile(s1, 0)
+        adm = bonuses["admissible"]
+        out.update(q_bonus_median=float(np.median(bonuses["q_bonus"][adm])),
+                   safety_bonus_median=float(np.median(bonuses["safety_bonus"][adm])),
                    safe_set_size_s1=int(adm[1:].sum()))
-    clipped = []
-    for h in range(agent.H - 1):
-        data, step = agent.steps[h], agent.steps[h + 1]
-        if not data.phi.n or not agent.safe:
-            clipped.append(math.nan)
-            continue
-        phi = data.next_phi.view
-        qq = kernels.exact_quadratic_forms(phi, step.q_reg.inverse, centred=False)
-        qg = kernels.exact_quadratic_forms(phi, step.g_reg.inverse, centred=True)
-        params = agent._params(h + 1)
-        none_v, none_m = np.zeros((agent.d, 0)), np.zeros((0, 0))
-        v = kernels.next_state_values(phi, data.next_valid.view, data.next_upper.view,
-                                      data.next_lower.view, qq, qg, params.w, params.gamma,
-                                      none_v, none_m, none_v, none_m, agent.beta_1,
-                                      params.beta_2, agent.nu, agent.H, agent.safe)
-        clipped.append(float(np.mean(v >= agent.H - 1e-12)))
-    out["clipped_fraction"] = clipped
+    out["clipped_fraction"] = agent.clipped_fraction()
     return out
 
 
@@ -109,8 +85,7 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
         "q_bonus_median", "safety_bonus_median")}
     for k in range(episodes):
         if k in wanted and k >= agent.k_prime:
-            if agent._should_plan():  # pi_k as episode k plays it (its schedule's plan)
-                agent._plan()
+            agent.plan_if_due()  # pi_k as episode k plays it (its schedule's plan)
             v_pi = float(problem.policy_value(agent.greedy_policy()))
             v_safe = float(problem.restricted_optimal_value(agent.estimated_safe_set))
             prof = optimism_profile(agent)
