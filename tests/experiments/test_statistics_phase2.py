@@ -20,6 +20,7 @@ from safelsvi.experiments.statistics import (
     loglog_slope,
     phase2_cumulative_regret,
     phase2_slope,
+    seed_mean_phase2_curve,
     slope_ci,
     tail_length,
     tail_regret,
@@ -152,3 +153,13 @@ def test_bootstrap_mean_ci_is_bootstrap_ci_at_every_index():
     assert np.array_equal(m1, one[0]) and np.array_equal(l1, one[0]) and np.array_equal(h1, one[0])
     l1[0, 0] = 99.0  # the bounds are copies, not the mean itself
     assert m1[0, 0] == one[0, 0, 0]
+
+
+def test_seed_mean_phase2_curve_aligns_each_seed_at_its_own_start():
+    # seed 0 entered phase 2 two episodes later than seed 1: its curve is shorter
+    a = np.array([1.0, 0.5, 0.25])
+    b = np.array([2.0, 2.0, 1.0, 1.0, 3.0])
+    got = seed_mean_phase2_curve([a, b])
+    assert got.tolist() == [(1 + 2) / 2, (1.5 + 4) / 2, (1.75 + 5) / 2]
+    assert seed_mean_phase2_curve([a, np.zeros(0)]).size == 0  # a seed without phase 2
+    assert seed_mean_phase2_curve([]).size == 0

@@ -78,6 +78,7 @@ from safelsvi.experiments.statistics import (
     BOOTSTRAP_SEED,
     bootstrap_ci,
     loglog_slope,
+    seed_mean_phase2_curve,
 )
 from safelsvi.validation import is_int, is_real
 
@@ -326,14 +327,11 @@ def summarize(table: Any, run_configs: Sequence[Mapping[str, Any]]) -> list[dict
             sel = sel[np.argsort(cols["episode"][sel], kind="stable")]
             finals.append(float(cols["cumulative_regret"][sel][-1]))
             phase2 = sel[cols["phase"][sel] == 2]
-            curves.append(np.cumsum(cols["regret"][phase2]))
+            curves.append(cols["regret"][phase2])
             v = int(cols["violations"][sel].sum())
             violations += v
             seeds_violating += int(v > 0)
             episodes = max(episodes, len(sel))
-        length = min(len(c) for c in curves)
-        mean_curve = (np.mean([c[:length] for c in curves], axis=0) if length
-                      else np.zeros(0))
         cfgs = configs.get(key, [])
         notes: list[str] = []
         for cfg in cfgs:
@@ -355,7 +353,7 @@ def summarize(table: Any, run_configs: Sequence[Mapping[str, Any]]) -> list[dict
             "bootstrap_resamples": BOOTSTRAP_RESAMPLES,
             "total_violations": int(violations),
             "seeds_with_violation": int(seeds_violating),
-            "loglog_slope_phase2": loglog_slope(mean_curve),
+            "loglog_slope_phase2": loglog_slope(seed_mean_phase2_curve(curves)),
             "optimal_value": math.nan if optimal is None else float(optimal),
             "guarantee_void": bool(any(cfg.get("guarantee_void", False) for cfg in cfgs)),
             "guarantee_notes": notes,

@@ -38,6 +38,7 @@ __all__ = [
     "loglog_slope",
     "phase2_cumulative_regret",
     "phase2_slope",
+    "seed_mean_phase2_curve",
     "slope_ci",
     "tail_length",
     "tail_regret",
@@ -119,6 +120,19 @@ def phase2_cumulative_regret(regret: np.ndarray, phase2_start: int | None) -> np
     if phase2_start is None:
         return None
     return np.cumsum(regret[:, phase2_start:], axis=1)
+
+
+def seed_mean_phase2_curve(phase2_regrets: Sequence[np.ndarray]) -> np.ndarray:
+    """The seed-mean phase-2 cumulative regret from each seed's own phase-2 regrets.
+
+    Each seed's curve starts at its own phase-2 start (they differ with ``k_prime="auto"``)
+    and the mean runs over the shortest; empty when a seed has no phase 2.  summary.json's
+    ``loglog_slope_phase2`` is :func:`loglog_slope` of it.  (:func:`phase2_cumulative_regret`
+    aligns the seeds at one common start instead, the table's.)
+    """
+    curves = [np.cumsum(np.asarray(r, dtype=float)) for r in phase2_regrets]
+    length = min((len(c) for c in curves), default=0)
+    return np.mean([c[:length] for c in curves], axis=0) if length else np.zeros(0)
 
 
 def phase2_slope(phase2_regret: np.ndarray | None) -> float | None:
