@@ -156,3 +156,16 @@ def test_swept_column_types_follow_the_number_rules():
     assert swept_column_types([1, np.float64(0.5)]) == "float64"
     assert swept_column_types([True, 1]) == "string"  # a bool is not a number
     assert swept_column_types([None]) == "string"
+
+
+def test_check_env_arguments_follow_the_same_rules():
+    from safelsvi.checks import check_env
+    from safelsvi.envs.merge import MergeEnv
+
+    env = MergeEnv(grid_step=0.5)
+    for kwargs, match in (({"episodes": 0}, "check_env: episodes must be an integer >= 1"),
+                          ({"seeds": 2.0}, "check_env: seeds must be an integer >= 1"),
+                          ({"tol": 0.0}, "check_env: tol must be a finite number > 0"),
+                          ({"eps": -1.0}, "check_env: eps must be a finite number > 0")):
+        with pytest.raises(ValueError, match=match):
+            check_env(env, **kwargs)

@@ -56,7 +56,6 @@ Optional environment hooks that enable more checks
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -64,7 +63,7 @@ import numpy as np
 from safelsvi.checks.assumptions import KNOWN_ASSUMPTIONS, AssumptionChecks
 from safelsvi.checks.core import CheckContext, CheckReport, EnvCheckError, state_key
 from safelsvi.checks.protocol import INFO_KEYS, ProtocolChecks
-from safelsvi.validation import is_int, is_real
+from safelsvi.validation import check_int, check_positive
 
 __all__ = ["INFO_KEYS", "KNOWN_ASSUMPTIONS", "CheckReport", "EnvCheckError", "check_env"]
 
@@ -111,12 +110,9 @@ def check_env(
             and step, and the expected and observed values.
     """
     for name, value in (("episodes", episodes), ("rng_draws", rng_draws), ("seeds", seeds)):
-        if not is_int(value) or value < 1:
-            raise ValueError(f"check_env: {name} must be an int >= 1, got {value!r}")
-    if not is_real(tol) or not tol > 0:
-        raise ValueError(f"check_env: tol must be a real > 0, got {tol!r}")
-    if eps is not None and (not is_real(eps) or not (math.isfinite(eps) and eps > 0)):
-        raise ValueError(f"check_env: eps must be None or a finite real > 0, got {eps!r}")
+        check_int(f"check_env: {name}", value, 1)
+    check_positive("check_env: tol", tol)
+    check_positive("check_env: eps", eps, allow_none=True)
     ctx = CheckContext(env, float(tol), int(seed), int(rng_draws))
     protocol, assumptions = ProtocolChecks(ctx), AssumptionChecks(ctx)
     protocol.check_attributes()
