@@ -78,7 +78,9 @@ from safelsvi.experiments.statistics import (
     BOOTSTRAP_SEED,
     bootstrap_ci,
     loglog_slope,
+    seed_mean_phase2_curve,
 )
+from safelsvi.validation import is_int, is_real
 
 __all__ = [
     "atomic_write_bytes",
@@ -179,10 +181,9 @@ def snapshot_arrays(snapshots: Mapping[int, Mapping[str, np.ndarray]]) -> dict[s
 def swept_column_types(values: Iterable[Any]) -> str:
     """``int64``, ``float64`` or ``string`` for a swept hyperparameter's values."""
     present = [v for v in values if v is not None]
-    if present and all(isinstance(v, int) and not isinstance(v, bool) for v in present):
+    if present and all(is_int(v) for v in present):
         return "int64"
-    if present and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                       for v in present):
+    if present and all(is_real(v) for v in present):
         return "float64"
     return "string"
 
@@ -326,14 +327,11 @@ def summarize(table: Any, run_configs: Sequence[Mapping[str, Any]]) -> list[dict
             sel = sel[np.argsort(cols["episode"][sel], kind="stable")]
             finals.append(float(cols["cumulative_regret"][sel][-1]))
             phase2 = sel[cols["phase"][sel] == 2]
-            curves.append(np.cumsum(cols["regret"][phase2]))
+            curves.append(cols["regret"][phase2])
             v = int(cols["violations"][sel].sum())
             violations += v
             seeds_violating += int(v > 0)
             episodes = max(episodes, len(sel))
-        length = min(len(c) for c in curves)
-        mean_curve = (np.mean([c[:length] for c in curves], axis=0) if length
-                      else np.zeros(0))
         cfgs = configs.get(key, [])
         notes: list[str] = []
         for cfg in cfgs:
@@ -355,7 +353,7 @@ def summarize(table: Any, run_configs: Sequence[Mapping[str, Any]]) -> list[dict
             "bootstrap_resamples": BOOTSTRAP_RESAMPLES,
             "total_violations": int(violations),
             "seeds_with_violation": int(seeds_violating),
-            "loglog_slope_phase2": loglog_slope(mean_curve),
+            "loglog_slope_phase2": loglog_slope(seed_mean_phase2_curve(curves)),
             "optimal_value": math.nan if optimal is None else float(optimal),
             "guarantee_void": bool(any(cfg.get("guarantee_void", False) for cfg in cfgs)),
             "guarantee_notes": notes,
