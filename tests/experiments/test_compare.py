@@ -82,3 +82,25 @@ def test_the_compare_command_exits_0_when_identical_and_1_with_each_difference(
     assert capsys.readouterr().out.splitlines() == [f"summary.json: only in {reference_dir}"]
     assert main(["compare", str(reference_dir), str(tmp_path / "nowhere")]) == 2
     assert "is not a directory" in capsys.readouterr().err
+
+
+def test_nan_written_in_both_json_files_is_not_a_difference(reference_dir, reference_copy,
+                                                            tmp_path):
+    """An environment without V* writes NaN (json's NaN) in summary.json and the run
+    configs; the same NaN on both sides is identical, a number against NaN is not."""
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(reference_dir, other)
+    for root in (other, reference_copy):
+        path = root / "summary.json"
+        entries = json.loads(path.read_text())
+        entries[0]["optimal_value"] = float("nan")
+        path.write_text(json.dumps(entries))
+    assert compare_results(other, reference_copy) == []
+    path = reference_copy / "summary.json"
+    entries = json.loads(path.read_text())
+    entries[0]["optimal_value"] = 1.0
+    path.write_text(json.dumps(entries))
+    assert compare_results(other, reference_copy) == [
+        "summary.json: [0].optimal_value: nan vs 1.0"]

@@ -59,7 +59,7 @@ TARGETS: dict[str, dict] = {
     # the safe-set test and the bonuses (Algorithm 1, lines 11-12)
     "safe-set": {
         "module": "src/safelsvi/agents/planner.py",
-        "functions": ["evaluate"],
+        "functions": ["evaluate", "q_bonus", "safety_bonus"],
         "tests": SAFE_SET_TESTS,
     },
     # the exploration draw and its cap, and the thresholds it and the safe set compare with
@@ -79,8 +79,15 @@ TARGETS: dict[str, dict] = {
     },
     "theory": {
         "module": "src/safelsvi/theory.py",
-        "functions": ["beta_2_paper", "beta_2_logdet", "nu_paper", "_check_delta"],
+        "functions": ["beta_2_paper", "beta_2_logdet", "nu_paper", "iota_default"],
         "tests": ["tests/test_estimators.py"],
+    },
+    # the input rules the radii's arguments pass (delta in (0, 1), tau > 0, counts)
+    "validation": {
+        "module": "src/safelsvi/validation.py",
+        "functions": ["is_int", "is_real", "check_int", "check_real", "check_positive",
+                      "check_probability"],
+        "tests": ["tests/test_validation.py", "tests/test_estimators.py"],
     },
     "theory-regret": {
         "module": "src/safelsvi/theory.py",

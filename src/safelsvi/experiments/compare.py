@@ -19,6 +19,7 @@ verified by running the same command on the commit before and after and comparin
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -71,6 +72,8 @@ def _first_json_difference(a: Any, b: Any, where: str = "") -> str | None:
             d = _first_json_difference(x, y, f"{where}[{i}]")
             if d:
                 return d
+        return None
+    if isinstance(a, float) and math.isnan(a) and math.isnan(b):  # NaN as written twice
         return None
     return None if a == b else f"{where or '.'}: {a!r} vs {b!r}"
 
