@@ -169,3 +169,32 @@ def test_check_env_arguments_follow_the_same_rules():
                           ({"eps": -1.0}, "check_env: eps must be a finite number > 0")):
         with pytest.raises(ValueError, match=match):
             check_env(env, **kwargs)
+
+
+def test_the_rules_at_the_edges_the_first_tests_left_open():
+    # the default minimum of a count is 0
+    assert check_int("k", 0) == 0
+    # a closed interval refuses both sides, an open end its own bound (computed values, so
+    # that the bound and the value are equal but not the same object)
+    for bad in (-1.0, 2.0):
+        with pytest.raises(ValueError, match=r"x must be in \[0\.0, 1\.0\]"):
+            check_real("x", bad, 0.0, 1.0)
+    with pytest.raises(ValueError, match="x must be in"):
+        check_real("x", np.float64(0.0), 0.0, 1.0, low_open=True)
+    with pytest.raises(ValueError, match="x must be in"):
+        check_real("x", np.float64(1.0), 0.0, 1.0, high_open=True)
+    assert check_real("x", np.float64(0.5), 0.0, 1.0, low_open=True, high_open=True) == 0.5
+    # >= 0 accepts more than 0; None is refused unless allowed
+    assert check_positive("kappa", 0.5, allow_zero=True) == 0.5
+    with pytest.raises(ValueError, match="got None"):
+        check_positive("lam", None)
+
+
+def test_the_flags_are_keyword_only():
+    """``check_positive("x", v, True)`` would read as allow_zero by position: refused."""
+    with pytest.raises(TypeError):
+        check_int("k", 3, 1, 5)  # maximum by position
+    with pytest.raises(TypeError):
+        check_positive("x", 1.0, True)
+    with pytest.raises(TypeError):
+        check_probability("delta", 0.5, ValueError)

@@ -80,7 +80,7 @@ TARGETS: dict[str, dict] = {
     "theory": {
         "module": "src/safelsvi/theory.py",
         "functions": ["beta_2_paper", "beta_2_logdet", "nu_paper", "iota_default"],
-        "tests": ["tests/test_estimators.py"],
+        "tests": ["tests/test_estimators.py", "tests/test_validation.py"],
     },
     # the input rules the radii's arguments pass (delta in (0, 1), tau > 0, counts)
     "validation": {
