@@ -59,7 +59,7 @@ TARGETS: dict[str, dict] = {
     # the safe-set test and the bonuses (Algorithm 1, lines 11-12)
     "safe-set": {
         "module": "src/safelsvi/agents/planner.py",
-        "functions": ["evaluate", "q_bonus", "safety_bonus"],
+        "functions": ["evaluate", "q_bonus", "safety_width", "safety_bonus"],
         "tests": SAFE_SET_TESTS,
     },
     # the exploration draw and its cap, and the thresholds it and the safe set compare with

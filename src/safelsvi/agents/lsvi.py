@@ -27,8 +27,8 @@ from safelsvi.agents.common import (
     debug_safety_enabled,
     true_safe,
 )
-from safelsvi.agents.planner import Planner, SafeSet, q_bonus, safety_bonus
-from safelsvi.agents.storage import StepData, quad
+from safelsvi.agents.planner import Planner, SafeSet, q_bonus, safety_bonus, safety_width
+from safelsvi.agents.storage import StepData
 from safelsvi.problem import SafeLinearMDP, is_exact
 
 __all__ = ["OptimisticLSVI"]
@@ -182,8 +182,7 @@ class OptimisticLSVI:
         params = self._params(h)
         out = {"q_bonus": q_bonus(cands.phi, params, self.beta_1), "admissible": admissible}
         if self.safe:
-            x = cands.phi - cands.phi[:1]
-            width = params.beta_2 * np.sqrt(quad(x, params.g_inverse))
+            width = safety_width(cands.phi - cands.phi[:1], params)
             out["safety_bonus"] = safety_bonus(
                 width, self.planner.nu_at(cands.upper, cands.lower), self.H)
         else:

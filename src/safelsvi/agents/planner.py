@@ -25,7 +25,8 @@ import numpy as np
 from safelsvi import kernels
 from safelsvi.agents.storage import StepData, quad
 
-__all__ = ["Params", "Planner", "SafeSet", "evaluate", "q_bonus", "safety_bonus"]
+__all__ = ["Params", "Planner", "SafeSet", "evaluate", "q_bonus", "safety_bonus",
+           "safety_width"]
 
 
 @dataclass
@@ -42,6 +43,12 @@ class Params:
 def q_bonus(phi: np.ndarray, p: Params, beta_1: float) -> np.ndarray:
     """b^k_h = beta_1 ||phi||_{(Lambda^{k,Q}_h)^-1} (line 12), shape (...)."""
     return beta_1 * np.sqrt(quad(phi, p.q_inverse))
+
+
+def safety_width(x: np.ndarray, p: Params) -> np.ndarray:
+    """beta_2 ||x||_{(Lambda^{k,gamma}_h)^-1}, x = phi(s, a) - phi(s, a0): the half-width of
+    the confidence interval of <x, gamma*> (line 11), shape (...)."""
+    return p.beta_2 * np.sqrt(quad(x, p.g_inverse))
 
 
 def safety_bonus(width: np.ndarray, nu: Any, horizon: int) -> np.ndarray:
@@ -71,7 +78,7 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
     if not with_safe_set:
         return q, valid
     x = phi - phi[..., :1, :]  # x = phi(s,a) - phi(s,a0)
-    width = p.beta_2 * np.sqrt(quad(x, p.g_inverse))  # beta_2 ||x||_{(Lambda^gamma)^-1}
+    width = safety_width(x, p)
     q = q + safety_bonus(width, nu, horizon)
     pred = x @ p.gamma  # <x, gamma^k_h>, (..., n, m)
     w = width[..., None]
