@@ -332,8 +332,8 @@ def match_group(run: RunInfo, groups: Sequence[Group]) -> Group | None:
     def swept(g: Group) -> dict[str, Any]:  # None in a typed column: not set in that run
         return {k: v for k, v in g.params.items() if v is not None}
 
-    matching = [g for g in cands if swept(g) and all(
-        _same_value(value_of(k), v) for k, v in swept(g).items())]
+    matching = [g for g in cands if (values := swept(g)) and all(
+        _same_value(value_of(k), v) for k, v in values.items())]
     if len(matching) == 1:
         return matching[0]
     pool = matching or [g for g in cands if g.setting == "default"]
