@@ -57,14 +57,15 @@ class RidgeRegression:
     def update(self, x: np.ndarray, y: np.ndarray | float | None = None) -> None:
         """Add one sample x (shape (d,)) with fixed targets y (shape (n_targets,))."""
         x = np.asarray(x, dtype=float)
-        self.gram += np.outer(x, x)
+        column = x[:, None]  # outer products as broadcasts (np.outer's own arithmetic)
+        self.gram += column * x
         ax = self.inverse @ x
         denom = 1.0 + float(x @ ax)
         # Sherman-Morrison: (A + x x^T)^-1 = A^-1 - A^-1 x x^T A^-1 / (1 + x^T A^-1 x)
-        self.inverse -= np.outer(ax, ax) / denom
+        self.inverse -= (ax[:, None] * ax) / denom
         self.logdet += math.log(denom)  # matrix determinant lemma
         if y is not None and self.b.shape[1]:
-            self.b += np.outer(x, np.atleast_1d(np.asarray(y, dtype=float)))
+            self.b += column * np.atleast_1d(np.asarray(y, dtype=float))
         self.n += 1
         self._since_refactor += 1
         if self._since_refactor >= self.refactor_every:

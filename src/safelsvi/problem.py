@@ -53,6 +53,7 @@ __all__ = [
     "Policy",
     "ProblemError",
     "SafeLinearMDP",
+    "TabularPolicy",
     "constraint_bounds",
     "constraint_margins",
     "exceeds",
@@ -72,6 +73,27 @@ class ProblemError(ValueError, TypeError):
 
 #: A deterministic policy ``pi(state, h) -> action`` (the paper's pi(s, h), Section 2).
 Policy = Callable[[Any, int], Any]
+
+
+class TabularPolicy:
+    """A deterministic policy of a finite problem as a table: ``actions[h][s]``.
+
+    It is a :data:`Policy` (``pi(state, h)`` looks the action up), and an environment whose
+    ``policy_value`` recognises it may evaluate every state at once instead of calling it
+    once per state and step (``LinearMDPEnv`` does).
+
+    Args:
+        actions: shape (H, n_states, *action_shape): the action at step h in state s.
+    """
+
+    def __init__(self, actions: np.ndarray) -> None:
+        self.actions = np.asarray(actions)
+        if self.actions.ndim < 2:
+            raise ValueError(f"actions must have shape (H, n_states, ...), got "
+                             f"{self.actions.shape}")
+
+    def __call__(self, state: Any, h: int) -> np.ndarray:
+        return self.actions[h, int(state)].copy()
 
 
 #: Relative tolerance of norm comparisons (||phi|| <= L, S >= ||gamma*||, eps < tau/sqrt(d)):

@@ -165,7 +165,7 @@ def test_certificate_bounds_the_exact_maximum_over_the_visited_candidates(make_e
     agent = NCSLSVI(env, k_prime=k_prime, episodes=20, rng=np.random.default_rng(1), **FAST)
     visited: list[list] = [[] for _ in range(agent.H)]
     ratios = []
-    for _ in range(12):
+    for _ in range(k_prime):  # the certificate is computed in phase 1
         row = _play_logging(agent, env, visited)
         exact = _brute_force_certificate(agent, visited)
         assert np.all(row["certificate"] >= exact * (1 - 1e-9))
@@ -261,12 +261,13 @@ def test_cap_is_respected_reported_and_equals_the_fixed_run():
                   **FAST)
     assert fixed.config["phase1_end"] == 40 and fixed.config["phase1_end_reason"] == "fixed"
     assert np.array_equal(fixed["regret"], rec["regret"])
-    assert np.array_equal(fixed["certificate"], rec["certificate"])
+    assert np.array_equal(fixed["certificate"], rec["certificate"], equal_nan=True)
 
 
 def test_fixed_k_prime_records_the_certificate_for_diagnosis():
     rec = train(MergeEnv(grid_step=0.5), "ncs-lsvi", episodes=6, seed=0, k_prime=3, **FAST)
-    assert rec["certificate"].shape == (6, 3) and np.all(np.isfinite(rec["certificate"]))
+    assert rec["certificate"].shape == (6, 3) and np.all(np.isfinite(rec["certificate"][:3]))
+    assert np.all(np.isnan(rec["certificate"][3:]))  # phase 2: nothing stops on it
     assert rec.config["phase1_end"] == 3 and rec.config["phase1_end_reason"] == "fixed"
     assert rec.config["iota"] == pytest.approx(rec.config["tau"] / 10)
     slucb = train(MergeEnv(grid_step=0.5, collav=False), "slucb-qvi", episodes=2, seed=0, **FAST)

@@ -97,6 +97,8 @@ class Candidates:
     tau0: np.ndarray  # (m,) known constraint values of a0 (Assumption 2.3, Remark 2.4)
     upper: np.ndarray  # (m,) thresholds translated by a0's value: upper - tau0
     lower: np.ndarray  # (m,) lower - tau0
+    #: which candidates (a0 excluded) are truly safe, once an exact problem was asked
+    truly_safe: np.ndarray | None = None
 
     @property
     def n_candidates(self) -> int:

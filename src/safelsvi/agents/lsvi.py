@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 
 from safelsvi.agents.common import (
     Candidates,
@@ -27,11 +29,45 @@ from safelsvi.agents.common import (
     debug_safety_enabled,
     true_safe,
 )
-from safelsvi.agents.planner import Planner, SafeSet, q_bonus, safety_bonus, safety_width
+from safelsvi.agents.planner import (
+    Planner,
+    SafeSet,
+    evaluate,
+    q_bonus,
+    safety_bonus,
+    safety_width,
+)
 from safelsvi.agents.storage import StepData
-from safelsvi.problem import SafeLinearMDP, is_exact
+from safelsvi.problem import SafeLinearMDP, TabularPolicy, is_exact
 
 __all__ = ["OptimisticLSVI"]
+
+
+@dataclass
+class _Stacked:
+    """The candidate sets of every state of a finite problem at one step, padded."""
+
+    phi: np.ndarray  # (S, N, d), a0 first in each row, zeros on padding
+    valid: np.ndarray  # (S, N)
+    upper: np.ndarray  # (S, m)
+    lower: np.ndarray  # (S, m)
+    sizes: np.ndarray  # (S,) candidates + a0 per state
+    actions: np.ndarray  # (S, N, ...) the actions, padded with copies of a0
+
+    @classmethod
+    def of(cls, cands: list[Candidates]) -> _Stacked:
+        sizes = np.array([c.phi.shape[0] for c in cands])
+        n_max = int(sizes.max())
+        phi = np.zeros((len(cands), n_max, cands[0].phi.shape[1]))
+        valid = np.zeros(phi.shape[:2], dtype=bool)
+        actions = []
+        for s, c in enumerate(cands):
+            phi[s, :sizes[s]] = c.phi
+            valid[s, :sizes[s]] = True
+            pad = np.repeat(c.actions[:1], n_max - sizes[s], axis=0)
+            actions.append(np.concatenate([c.actions, pad], axis=0))
+        return cls(phi, valid, np.stack([c.upper for c in cands]),
+                   np.stack([c.lower for c in cands]), sizes, np.stack(actions))
 
 
 class OptimisticLSVI:
@@ -60,6 +96,17 @@ class OptimisticLSVI:
         self.planner = Planner(self.steps, self.H, self.d, self._lam, safe_set)
         self._resolved = False
         self.guarantee_notes: list[str] = []
+        # a finite state space (Discrete): candidate sets are cached per (s, h) and pi_k is
+        # evaluated as a table over every state at once
+        space = getattr(p, "observation_space", None)
+        self._n_states = int(space.n) if isinstance(space, spaces.Discrete) and int(
+            getattr(space, "start", 0)) == 0 else None
+        self._candidate_cache: dict[tuple[int, int], Candidates] = {}
+        # the greedy step (line 13) per (h, state) under the current parameters; cleared
+        # whenever w, the Gram matrices or gamma^k change (a plan or a stored transition)
+        self._greedy_memo: dict[tuple[int, Any], tuple[int, np.ndarray]] = {}
+        self._table_value: tuple[np.ndarray, float] | None = None  # last table and V^pi
+        self._stacks: dict[int, _Stacked] = {}  # per h: every state's candidates, padded
 
     @property
     def _lam(self) -> float:
@@ -97,7 +144,26 @@ class OptimisticLSVI:
 
     # ---------------------------------------------------------------- planning and acting
     def _candidates(self, state: Any, h: int) -> Candidates:
-        return candidate_set(self.problem, state, h, self.d)
+        """The candidate set at (s, h); cached per (s, h) on a finite state space (the
+        protocol's methods are functions of (s, h))."""
+        if self._n_states is None:
+            return candidate_set(self.problem, state, h, self.d)
+        key = (int(state), h)
+        cands = self._candidate_cache.get(key)
+        if cands is None:
+            cands = self._candidate_cache[key] = candidate_set(self.problem, state, h, self.d)
+        return cands
+
+    def _parameters_changed(self) -> None:
+        """w^k, the Gram matrices or gamma^k changed: forget the greedy steps computed."""
+        self._greedy_memo.clear()
+
+    @staticmethod
+    def _state_key(state: Any) -> Any:
+        if isinstance(state, (int, np.integer)):
+            return int(state)
+        arr = np.asarray(state)
+        return (arr.dtype.str, arr.shape, arr.tobytes())
 
     def _params(self, h: int) -> Any:
         """What Q^k_h and A^k_h(s) need at step h (:class:`~.planner.Params`)."""
@@ -105,6 +171,7 @@ class OptimisticLSVI:
 
     def _plan(self) -> None:
         """Lines 9-11: backward over h = H..1, regress w^k_h on r + V^k_{h+1}(s')."""
+        self._parameters_changed()
         self.planner.plan(self.beta_1)
 
     def _should_plan(self) -> bool:
@@ -125,9 +192,37 @@ class OptimisticLSVI:
                                              self.planner.nu_at(cands.upper, cands.lower))
 
     def _greedy(self, cands: Candidates, h: int) -> tuple[int, np.ndarray]:
-        """Line 13: a^k_h = argmax over A^k_h(s) ∪ {a0} of Q^k_h(s, a)."""
-        q, adm = self._greedy_arrays(cands, h)
-        return int(np.argmax(np.where(adm, q, -np.inf))), adm
+        """Line 13: a^k_h = argmax over A^k_h(s) ∪ {a0} of Q^k_h(s, a).
+
+        Computed once per (h, s) under the current parameters: the episode's play and the
+        exact evaluation of pi_k after it share it."""
+        key = (h, self._state_key(cands.state))
+        hit = self._greedy_memo.get(key)
+        if hit is None and self._n_states is not None:
+            self._greedy_row(h)  # every state of step h at once
+            hit = self._greedy_memo[key]
+        elif hit is None:
+            q, adm = self._greedy_arrays(cands, h)
+            hit = self._greedy_memo[key] = (int(np.argmax(np.where(adm, q, -np.inf))), adm)
+        return hit
+
+    def _greedy_row(self, h: int) -> None:
+        """Line 13 at every state of a finite state space at step h, in one batch."""
+        stack = self._stacked_candidates(h)
+        q, adm = evaluate(stack.phi, stack.valid, stack.upper, stack.lower, self._params(h),
+                          self.beta_1, self.planner.nu_at(stack.upper, stack.lower), self.H,
+                          self.safe)
+        best = np.argmax(np.where(adm, q, -np.inf), axis=1)
+        for s in range(self._n_states or 0):
+            self._greedy_memo[(h, s)] = (int(best[s]), adm[s, :stack.sizes[s]])
+
+    def _stacked_candidates(self, h: int) -> _Stacked:
+        """The candidate sets of every state at step h, padded to one (S, N, d) batch."""
+        stack = self._stacks.get(h)
+        if stack is None:
+            cands = [self._candidates(s, h) for s in range(self._n_states or 0)]
+            stack = self._stacks[h] = _Stacked.of(cands)
+        return stack
 
     def act(self, state: Any, h: int) -> Any:
         """The current greedy action at (s, h) (phase-2 policy), without learning."""
@@ -153,8 +248,46 @@ class OptimisticLSVI:
         return adm[1:]
 
     def greedy_policy(self) -> Any:
-        """pi_k as a callable (state, h) -> action, frozen at the current parameters."""
-        return self.act
+        """pi_k as a callable (state, h) -> action at the current parameters.
+
+        On a finite state space it is a :class:`~safelsvi.problem.TabularPolicy` (frozen:
+        the table of every state's greedy action), which an exact environment may evaluate
+        at every state at once; elsewhere it is :meth:`act`.
+        """
+        if self._n_states is None:
+            return self.act
+        return TabularPolicy(self._greedy_table()[1])
+
+    def _greedy_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """The greedy index and action at every (h, s) of a finite state space."""
+        if not self._resolved:
+            self._resolve(getattr(self.problem, "start_state", 0))
+        H, n = self.H, self._n_states
+        assert n is not None
+        index = np.empty((H, n), dtype=np.int64)
+        actions = []
+        states = np.arange(n)
+        for h in range(H):
+            memo = self._greedy_memo
+            if (h, 0) not in memo:
+                self._greedy_row(h)
+            index[h] = [memo[(h, s)][0] for s in range(n)]
+            actions.append(self._stacked_candidates(h).actions[states, index[h]])
+        return index, np.stack(actions)
+
+    def _policy_value(self) -> float:
+        """V^{pi_k}(s1) from the environment's exact oracle, with pi_k as it is now.
+
+        On a finite state space pi_k is a table of greedy indices into the cached candidate
+        sets: the value is computed again only when the table changed."""
+        if self._n_states is None:
+            return float(self.problem.policy_value(self.greedy_policy()))
+        index, actions = self._greedy_table()
+        if self._table_value is not None and np.array_equal(self._table_value[0], index):
+            return self._table_value[1]
+        value = float(self.problem.policy_value(TabularPolicy(actions)))
+        self._table_value = (index, value)
+        return value
 
     # ---------------------------------------------------------------- introspection
     def plan_if_due(self) -> bool:
@@ -227,8 +360,11 @@ class OptimisticLSVI:
             if admissible is not None:
                 sizes.append(int(admissible[1:].sum()))
                 if exact:
-                    truly = p.is_safe(obs, cands.actions[1:], h) if hasattr(p, "is_safe") else (
-                        true_safe(p, obs, cands.actions[1:], h))
+                    if cands.truly_safe is None:  # kept with a cached candidate set
+                        cands.truly_safe = (p.is_safe(obs, cands.actions[1:], h)
+                                            if hasattr(p, "is_safe")
+                                            else true_safe(p, obs, cands.actions[1:], h))
+                    truly = cands.truly_safe
                     bad = int(np.sum(admissible[1:] & ~truly))
                     unsafe_in_set += bad
                     if debug and bad:
@@ -254,7 +390,7 @@ class OptimisticLSVI:
         # pi_k is evaluated before its own data enters the regressions
         values = np.array(step_values)
         if exact and phase == 2:
-            policy_value = float(p.policy_value(self.greedy_policy()))
+            policy_value = self._policy_value()
         else:
             policy_value = float(np.sum(step_rewards))
         for h, (c, action, reward, cost, nxt) in enumerate(transitions):
@@ -270,4 +406,5 @@ class OptimisticLSVI:
                          dtype=float)[0]
         x = phi - c.phi[0]  # x^tau_h = phi(s, a) - phi(s, a0)   (Eq. Alg_Est_W_1_gamma)
         cost_target = np.atleast_1d(np.asarray(cost, dtype=float)) - c.tau0  # Remark 2.4
+        self._parameters_changed()
         self.steps[h].add(phi, x, reward, cost_target, nxt)

@@ -183,7 +183,12 @@ class NCSLSVI(OptimisticLSVI):
         """Per step h, beta_2 max_x ||x||_{(Lambda^gamma_h)^-1} bounded over the differences
         at every state visited so far (:func:`safelsvi.theory.safe_set_certificate`), under
         the data the next episode's safe set uses; ends an auto phase 1 once <= iota/4 at
-        every h (the safe-set lemma's hypothesis, Appendix C)."""
+        every h (the safe-set lemma's hypothesis, Appendix C).
+
+        Phase 1 only, where it decides (auto K') or diagnoses (fixed K') the end of the
+        exploration: nothing stops on it in phase 2, whose rows hold NaN."""
+        if phase == 2:
+            return np.full(self.H, np.nan)
         for h, cands in enumerate(visited):
             self.certificate.observe(h, cands.phi)
         values = np.array([self.certificate.value(h, self._beta_2(h), self.steps[h].g_reg.inverse,

@@ -42,7 +42,8 @@ STEP_COLUMNS = {
     "certificate": "(K, H) after the episode's data: beta_2 max_x ||x||_{(Lambda^gamma_h)^-1} "
                    "bounded over the candidate differences at the states visited so far "
                    "(theory.safe_set_certificate); the safe-set lemma holds once <= iota/4 "
-                   "(record.config['certificate_threshold']); NaN for LSVI-UCB",
+                   "(record.config['certificate_threshold']); phase 1 only (NaN in phase 2, where "
+                   "nothing stops on it, and for LSVI-UCB)",
 }
 
 

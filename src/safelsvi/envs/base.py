@@ -34,7 +34,12 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from safelsvi.problem import LinearConstraint, Policy, constraint_margins, true_margins
+from safelsvi.problem import (
+    LinearConstraint,
+    Policy,
+    constraint_bounds,
+    true_margins,
+)
 
 __all__ = ["SafeLinearEnv", "SixTupleView"]
 
@@ -165,32 +170,60 @@ class SafeLinearEnv(gym.Env):
         action = self._validate_action(state, action, h)
         applied, extra = self._applied_action(state, action, h)
         extra = {"applied_action": self._copy_state(np.asarray(applied)), **extra}
-        batch = self._as_batch(applied)
         true_reward = float(self._mean_reward(state, applied, h))
-        true_values = np.asarray(self.true_constraint_values(state, batch, h), dtype=float)[0]
+        true_values = self._true_values(state, applied, h)
         rng = self.np_random
         reward = true_reward + (rng.normal(0.0, self.reward_noise) if self.reward_noise else 0.0)
         noise = (rng.normal(0.0, self.cost_noise, size=true_values.shape) if self.cost_noise
                  else 0.0)
         observed = true_values + noise
-        reference = (np.asarray(self.safe_action_constraint_values(state, h), dtype=float)
-                     if any(c.relative for c in self.constraints) else None)
-        margins = constraint_margins(true_values, self.constraints, h, reference)
+        margins = self._step_margins(state, true_values, h)
         self._state = self._next_state(state, applied, h)
         self._h = h + 1
         terminated = self._h >= self.horizon
+        per_constraint = margins.tolist()  # m numbers: Python's min and sum are the cheapest
+        violated = sum(1 for v in per_constraint if v < 0.0)
         info = {
             # safety-gymnasium: one indicator cost per violated constraint, 0.0 when safe
-            "cost": float(np.sum(margins < 0.0)),
+            "cost": float(violated),
             "constraint_value": observed,
             "true_constraint_value": true_values,
-            "margin": float(np.min(margins)),
-            "violation": bool(np.any(margins < 0.0)),
+            "margin": float(min(per_constraint)),
+            "violation": violated > 0,
             "true_reward": true_reward,
             "h": h,
             **extra,
         }
         return self._copy_state(self._state), float(reward), terminated, False, info
+
+    def _true_values(self, state: Any, applied: Any, h: int) -> np.ndarray:
+        """Noise-free constraint values of the validated action ``applied``, shape (m,).
+
+        A hook: by default the public :meth:`true_constraint_values` on a batch of one."""
+        batch = self._as_batch(applied)
+        return np.asarray(self.true_constraint_values(state, batch, h), dtype=float)[0]
+
+    def _step_margins(self, state: Any, values: np.ndarray, h: int) -> np.ndarray:
+        """:func:`~safelsvi.problem.constraint_margins` of one step's values, with the
+        bounds of step h kept from the first step that needed them."""
+        constraints = self.constraints
+        cache = self.__dict__.get("_bounds_cache")
+        if cache is None or cache[0] is not constraints:
+            cache = self.__dict__["_bounds_cache"] = (constraints, {})
+        bounds = cache[1].get(h)
+        if bounds is None:
+            relative = any(c.relative for c in constraints)
+            if any(c.step_dependent for c in constraints):
+                lower, upper = constraint_bounds(constraints, h)
+            else:
+                lower, upper = constraint_bounds(constraints)
+            mask = np.array([c.relative for c in constraints])
+            bounds = cache[1][h] = (relative, mask, lower, upper)
+        relative, mask, lower, upper = bounds
+        if relative:  # bounds on c - c(a0) (Remark 2.4)
+            reference = np.asarray(self.safe_action_constraint_values(state, h), dtype=float)
+            values = values - np.where(mask, reference, 0.0)
+        return np.minimum(upper - values, values - lower)
 
     def _as_batch(self, action: Any) -> np.ndarray:
         """A batch of one action, in the layout ``features`` expects."""

@@ -95,7 +95,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 
 from safelsvi.envs.base import SafeLinearEnv
-from safelsvi.problem import LinearConstraint, Policy
+from safelsvi.problem import LinearConstraint, Policy, TabularPolicy
 from safelsvi.validation import check_int, check_real
 
 __all__ = ["GEOMETRIES", "LinearMDPEnv", "to_simplex"]
@@ -550,9 +550,13 @@ class LinearMDPEnv(SafeLinearEnv):
 
     # ------------------------------------------------------------------ helpers
     def _check_state(self, state: Any) -> int:
+        if type(state) is int and 0 <= state < self.n_states:  # the common case, at once
+            return state
         return check_int("state", state, 0, maximum=self.n_states - 1)
 
     def _check_h(self, h: Any) -> int:
+        if type(h) is int and 0 <= h < self.horizon:
+            return h
         return check_int("h (the 0-based step)", h, 0, maximum=self.horizon - 1)
 
     def _as_points(self, x: Any, what: str) -> np.ndarray:
@@ -754,29 +758,59 @@ class LinearMDPEnv(SafeLinearEnv):
         simplex point; with
         ``strict_feature_set`` it must lie in F_s).  Safety is not checked.
         """
-        actions = np.empty((self.horizon, self.n_states, self.feature_dim))
-        for h in range(self.horizon):
-            for s in range(self.n_states):
-                actions[h, s] = self._validate_action(s, policy(s, h), h)
+        if isinstance(policy, TabularPolicy):  # every state at once, checked once
+            actions = self._validate_table(policy.actions)
+        else:
+            actions = np.empty((self.horizon, self.n_states, self.feature_dim))
+            for h in range(self.horizon):
+                for s in range(self.n_states):
+                    actions[h, s] = self._validate_action(s, policy(s, h), h)
+        # phi(s, pi(s, h)) for every (h, s): the per-state permutation of each action
+        phi_all = np.take_along_axis(actions, self.feature_permutations[None, :, :], axis=2)
         V = np.zeros(self.n_states)
         for h in reversed(range(self.horizon)):
-            phi = np.stack(
-                [self._features_of(s, actions[h, s][None, :])[0] for s in range(self.n_states)]
-            )
+            phi = phi_all[h]
             V = phi @ self._theta[h] + (phi @ self._mu[h]) @ V
         return float(V[self.start_state])
+
+    def _validate_table(self, table: Any) -> np.ndarray:
+        """:meth:`_validate_action` on a (H, n_states, d) table of actions at once."""
+        shape = (self.horizon, self.n_states, self.feature_dim)
+        a = np.array(table, dtype=np.float64)
+        if a.shape != shape:
+            raise ValueError(f"a tabular policy must have shape {shape}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("a tabular policy's actions must have finite entries")
+        if a.min() < -SIMPLEX_TOL or a.max() > 1.0 + SIMPLEX_TOL:
+            raise ValueError(
+                f"action must lie in the action space [0, 1]^{self.feature_dim} (tolerance "
+                f"{SIMPLEX_TOL}); got min {a.min():.3g}, max {a.max():.3g}")
+        a = to_simplex(a)
+        if self.strict_feature_set:
+            for h in range(self.horizon):
+                for s in range(self.n_states):
+                    if not self.in_feature_set(s, self._features_of(s, a[h, s][None, :]), h)[0]:
+                        raise ValueError(
+                            f"action's feature is not in the feature set F_s of state {s} "
+                            "(strict_feature_set=True)")
+        return a
 
     # ------------------------------------------------------------------ model hooks
     def _initial_state(self) -> int:
         return self.start_state
 
+    # the model hooks of ``step`` get a state and an action it has validated (the action
+    # is its simplex point), so they take phi(s, a) = a[perm_s] directly
     def _mean_reward(self, state: Any, action: Any, h: int) -> float:
-        return float(self.true_rewards(state, np.asarray(action)[None, :], h)[0])
+        return float((self._features_of(state, action[None, :]) @ self._theta[h])[0])
+
+    def _true_values(self, state: Any, applied: Any, h: int) -> np.ndarray:
+        return self._features_of(state, applied[None, :]) @ self._gamma[h]
 
     def _next_state(self, state: Any, action: Any, h: int) -> int:
-        p = self.transition_probabilities(state, np.asarray(action)[None, :], h)[0]
+        p = (self._features_of(state, action[None, :]) @ self._mu[h])[0]
         p = np.clip(p, 0.0, None)
-        return int(self.np_random.choice(self.n_states, p=p / p.sum()))
+        return _draw(self.np_random, p / p.sum())
 
     def _applied_action(self, state: Any, action: Any, h: int) -> tuple[Any, dict[str, Any]]:
         return action, {"applied_action": action.copy()}
@@ -794,14 +828,18 @@ class LinearMDPEnv(SafeLinearEnv):
             raise ValueError(f"action must be a float array of shape ({d},): {exc}") from None
         if a.shape != (d,):
             raise ValueError(f"action must have shape ({d},), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must have finite entries, got {a}")
-        if a.min() < -SIMPLEX_TOL or a.max() > 1.0 + SIMPLEX_TOL:
+        low, high = float(a.min()), float(a.max())
+        if not (low >= -SIMPLEX_TOL and high <= 1.0 + SIMPLEX_TOL):  # NaN fails here too
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"action must have finite entries, got {a}")
             raise ValueError(
                 f"action must lie in the action space [0, 1]^{d} (tolerance {SIMPLEX_TOL}); "
-                f"got min {a.min():.3g}, max {a.max():.3g}"
+                f"got min {low:.3g}, max {high:.3g}"
             )
-        a = to_simplex(a)
+        # to_simplex on one row: clip at 0, then a / sum(a) (the centroid for a = 0)
+        a = np.clip(a, 0.0, None)
+        total = float(a.sum())
+        a = a / total if total > 0 else np.full(d, 1.0 / d)
         if self.strict_feature_set:
             s = self._check_state(state)
             if not self.in_feature_set(s, self._features_of(s, a[None, :]), h)[0]:
@@ -810,6 +848,15 @@ class LinearMDPEnv(SafeLinearEnv):
                     "(strict_feature_set=True)"
                 )
         return a
+
+
+def _draw(rng: np.random.Generator, p: np.ndarray) -> int:
+    """An index drawn from the distribution ``p``: ``rng.choice(len(p), p=p)`` without its
+    argument checks (``p`` is a distribution by construction), the same inverse-CDF draw
+    from the same one uniform of the stream (tests/envs compare the two)."""
+    cdf = p.cumsum()
+    cdf /= cdf[-1]
+    return int(cdf.searchsorted(rng.random(), side="right"))
 
 
 def _with_note(check: Callable[[], float], note: str) -> float:
