@@ -332,7 +332,7 @@ def test_same_seed_same_record_different_seed_different_record():
     c = train("LinearMDP-v0", "ncs-lsvi", episodes=25, seed=4, k_prime=5, **FAST)
     for col in a.columns:
         if col != "wall_time_s":
-            assert np.array_equal(a[col], b[col]), col
+            assert np.array_equal(a[col], b[col], equal_nan=True), col
     assert not np.array_equal(a["return"], c["return"])
 
 

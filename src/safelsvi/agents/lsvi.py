@@ -88,8 +88,12 @@ class OptimisticLSVI:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         p = self.problem
         self.H, self.d, self.m = int(p.horizon), int(p.feature_dim), len(p.constraints)
+        # the 2^k schedule plans rarely: its next-state candidates are kept as shared blocks
+        # (memory linear in the transitions, storage.SharedCandidates)
+        shared = getattr(self.config, "update_schedule", "every") == "doubling"
         self.steps = [
-            StepData(self.d, self.m, self._lam, self._refactor_every, store_next=h < self.H - 1)
+            StepData(self.d, self.m, self._lam, self._refactor_every, store_next=h < self.H - 1,
+                     shared=shared)
             for h in range(self.H)
         ]
         self.k = 0  # episodes played
@@ -172,7 +176,11 @@ class OptimisticLSVI:
     def _plan(self) -> None:
         """Lines 9-11: backward over h = H..1, regress w^k_h on r + V^k_{h+1}(s')."""
         self._parameters_changed()
-        self.planner.plan(self.beta_1)
+        # under the 2^k schedule the next plan is j episodes away (j: this plan's 1-based
+        # phase-2 index), so its syncs are exact once j > d: the per-pair caches then go
+        j = self.k - self.k_prime + 1
+        keep = self.config.update_schedule != "doubling" or j <= self.d
+        self.planner.plan(self.beta_1, keep_cache=keep)
 
     def _should_plan(self) -> bool:
         """The update schedule (item 5): every episode, every 2^k, or determinant doubling."""

@@ -130,13 +130,19 @@ class Planner:
         """nu of the safety bonus at states with these thresholds (0 without a safe set)."""
         return self.safe_set.nu_at(upper, lower) if self.safe_set is not None else 0.0
 
-    def plan(self, beta_1: float) -> None:
-        """Lines 9-11: backward over h = H..1, regress w^k_h on r + V^k_{h+1}(s')."""
+    def plan(self, beta_1: float, keep_cache: bool = True) -> None:
+        """Lines 9-11: backward over h = H..1, regress w^k_h on r + V^k_{h+1}(s').
+
+        ``keep_cache=False``: the next plan's syncs will be exact (more than d samples
+        apart), so the per-pair caches are dropped after this one
+        (:meth:`~.storage.StepData.drop_cache`)."""
         for h in reversed(range(self.H)):
             data = self.steps[h]
             y = data.reward.view.copy()
             if h + 1 < self.H and data.phi.n:
                 y += self.next_values(h, beta_1)
+                if not keep_cache:
+                    data.drop_cache()
             # w^k_h = (Lambda^{k,Q}_h)^-1 sum_tau phi_tau y_tau   (Eq. Alg_Est_Lambda_1)
             self.w[h] = data.q_reg.solve(data.phi.view.T @ y) if data.phi.n else np.zeros(self.d)
             self.q_inverse[h] = data.q_reg.inverse.copy()
@@ -151,33 +157,55 @@ class Planner:
         """
         data, step = self.steps[h], self.steps[h + 1]
         safe = self.with_safe_set
-        sync = data.begin_sync(step, safe)
-        phi, valid = data.next_phi.view, data.next_valid.view
         upper, lower = data.next_upper.view, data.next_lower.view
-        qq, qg = data.qq.view, data.qg.view
         p = self.params(h + 1)
+        if data.qq is None or data.qg is None:  # caches dropped: exact forms, not kept
+            return self._transient_next_values(h, beta_1, p)
+        sync = data.begin_sync(step, safe)
+        qq, qg = data.qq.view, data.qg.view
         out = np.empty(sync.n)
         # rows [0, old) apply the Woodbury terms, rows [old, n) are already exact
         for start, stop, terms in sync.blocks():
             for lo in range(start, stop, sync.chunk):
                 sl = slice(lo, min(stop, lo + sync.chunk))
+                phi, valid = data.next_chunk(lo, sl.stop)
                 out[sl] = kernels.next_state_values(
-                    phi[sl], valid[sl], upper[sl], lower[sl], qq[sl], qg[sl], p.w, p.gamma,
+                    phi, valid, upper[sl], lower[sl], qq[sl], qg[sl], p.w, p.gamma,
                     *terms, beta_1, p.beta_2, self.nu_at(upper[sl], lower[sl]), self.H, safe)
         data.end_sync(step, sync)
+        return out
+
+    def _transient_next_values(self, h: int, beta_1: float, p: Params) -> np.ndarray:
+        """:meth:`next_values` with exact forms computed batch by batch and not kept."""
+        data, step = self.steps[h], self.steps[h + 1]
+        safe = self.with_safe_set
+        upper, lower = data.next_upper.view, data.next_lower.view
+        n, rows = data.phi.n, data.chunk_rows
+        none_v, none_m = np.zeros((self.d, 0)), np.zeros((0, 0))
+        out = np.empty(n)
+        for lo in range(0, n, rows):
+            sl = slice(lo, min(n, lo + rows))
+            phi, valid = data.next_chunk(lo, sl.stop)
+            qq = kernels.exact_quadratic_forms(phi, step.q_reg.inverse, centred=False)
+            qg = (kernels.exact_quadratic_forms(phi, step.g_reg.inverse, centred=True)
+                  if safe else np.zeros_like(qq))
+            out[sl] = kernels.next_state_values(
+                phi, valid, upper[sl], lower[sl], qq, qg, p.w, p.gamma, none_v, none_m,
+                none_v, none_m, beta_1, p.beta_2, self.nu_at(upper[sl], lower[sl]), self.H,
+                safe)
         return out
 
     def exact_next_values(self, h: int, beta_1: float) -> np.ndarray:
         """V^k_{h+1}(s'_tau) as :meth:`next_values` gives it, from exact quadratic forms
         and without touching the caches (for diagnostics; not the fast path)."""
         data, step = self.steps[h], self.steps[h + 1]
-        phi = data.next_phi.view
+        phi, valid = data.next_chunk(0, data.phi.n)
         qq = kernels.exact_quadratic_forms(phi, step.q_reg.inverse, centred=False)
         qg = kernels.exact_quadratic_forms(phi, step.g_reg.inverse, centred=True)
         p = self.params(h + 1)
         none_v, none_m = np.zeros((self.d, 0)), np.zeros((0, 0))
         upper, lower = data.next_upper.view, data.next_lower.view
-        return kernels.next_state_values(phi, data.next_valid.view, upper, lower, qq, qg, p.w,
+        return kernels.next_state_values(phi, valid, upper, lower, qq, qg, p.w,
                                          p.gamma, none_v, none_m, none_v, none_m, beta_1,
                                          p.beta_2, self.nu_at(upper, lower), self.H,
                                          self.with_safe_set)
