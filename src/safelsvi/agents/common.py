@@ -23,9 +23,9 @@ import numpy as np
 from safelsvi.problem import (
     ProblemError,
     SafeLinearMDP,
+    constraint_bounds,
     constraint_margins,
     missing_members,
-    translated_bounds,
     true_margins,
 )
 
@@ -83,8 +83,27 @@ def translated_thresholds(problem: Any, state: Any, h: int
     if tau0.shape != (m,) or not np.all(np.isfinite(tau0)):
         raise ProblemError(f"safe_action_constraint_values(state, h={h}) must be {m} "
                            f"finite numbers, got {tau0.tolist()}")
-    lower, upper = translated_bounds(problem.constraints, h, tau0)
+    lower, upper = _translate(problem.constraints, h, tau0)
     return tau0, upper, lower
+
+
+_BOUNDS: dict[tuple[int, int], tuple[Any, np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _translate(constraints: Any, h: int, tau0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~safelsvi.problem.translated_bounds`, its per-step arrays built once per
+    constraints tuple (a frozen description of the problem)."""
+    key = (id(constraints), h)
+    hit = _BOUNDS.get(key)
+    if hit is None or hit[0] is not constraints:
+        lower, upper = constraint_bounds(constraints, h)
+        absolute = np.array([not c.relative for c in constraints])
+        if len(_BOUNDS) > 4096:
+            _BOUNDS.clear()
+        hit = _BOUNDS[key] = (constraints, absolute, lower, upper)
+    _, absolute, lower, upper = hit
+    shift = np.where(absolute, tau0, 0.0)
+    return lower - shift, upper - shift
 
 
 @dataclass

@@ -108,7 +108,7 @@ class OptimisticLSVI:
         self._candidate_cache: dict[tuple[int, int], Candidates] = {}
         # the greedy step (line 13) per (h, state) under the current parameters; cleared
         # whenever w, the Gram matrices or gamma^k change (a plan or a stored transition)
-        self._greedy_memo: dict[tuple[int, Any], tuple[int, np.ndarray]] = {}
+        self._greedy_memo: dict[tuple[int, Any], tuple[int, np.ndarray, Any]] = {}
         self._table_value: tuple[np.ndarray, float] | None = None  # last table and V^pi
         self._stacks: dict[int, _Stacked] = {}  # per h: every state's candidates, padded
 
@@ -211,8 +211,9 @@ class OptimisticLSVI:
             hit = self._greedy_memo[key]
         elif hit is None:
             q, adm = self._greedy_arrays(cands, h)
-            hit = self._greedy_memo[key] = (int(np.argmax(np.where(adm, q, -np.inf))), adm)
-        return hit
+            i = int(np.argmax(np.where(adm, q, -np.inf)))
+            hit = self._greedy_memo[key] = (i, adm, cands.actions[i])
+        return hit[0], hit[1]
 
     def _greedy_row(self, h: int) -> None:
         """Line 13 at every state of a finite state space at step h, in one batch."""
@@ -222,7 +223,8 @@ class OptimisticLSVI:
                           self.safe)
         best = np.argmax(np.where(adm, q, -np.inf), axis=1)
         for s in range(self._n_states or 0):
-            self._greedy_memo[(h, s)] = (int(best[s]), adm[s, :stack.sizes[s]])
+            self._greedy_memo[(h, s)] = (int(best[s]), adm[s, :stack.sizes[s]],
+                                         stack.actions[s, best[s]])
 
     def _stacked_candidates(self, h: int) -> _Stacked:
         """The candidate sets of every state at step h, padded to one (S, N, d) batch."""
@@ -236,6 +238,9 @@ class OptimisticLSVI:
         """The current greedy action at (s, h) (phase-2 policy), without learning."""
         if not self._resolved:
             self._resolve(state)
+        hit = self._greedy_memo.get((h, self._state_key(state)))
+        if hit is not None:  # the episode's play or an earlier call computed it
+            return hit[2].copy()
         cands = self._candidates(state, h)
         i, _ = self._greedy(cands, h)
         return cands.actions[i]
