@@ -239,8 +239,11 @@ class MergeEnv(SafeLinearEnv):
 
     def _reward_batch(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
         """Normalised progress towards the goal point, clipped to [0, 1]."""
-        before = np.linalg.norm(states[..., 0:2] - self.goal, axis=-1)
-        after = np.linalg.norm(next_states[..., 0:2] - self.goal, axis=-1)
+        # ||p - goal|| as np.linalg.norm(..., axis=-1) computes it, without its dispatch
+        to_goal = states[..., 0:2] - self.goal
+        before = np.sqrt(np.add.reduce(to_goal * to_goal, axis=-1))
+        to_goal = next_states[..., 0:2] - self.goal
+        after = np.sqrt(np.add.reduce(to_goal * to_goal, axis=-1))
         return np.clip((before - after) / (math.sqrt(2.0) * self.speed_limit), 0.0, 1.0)
 
     def _constraint_batch(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -258,9 +261,13 @@ class MergeEnv(SafeLinearEnv):
 
     def _mean_reward(self, state: Any, action: Any, h: int) -> float:
         nxt = self._transition_batch(state, action)
+        self._step_next = (state, action, nxt)  # step asks for s' next: computed once
         return float(self._reward_batch(state, nxt))
 
     def _next_state(self, state: Any, action: Any, h: int) -> np.ndarray:
+        pending = self.__dict__.pop("_step_next", None)
+        if pending is not None and pending[0] is state and pending[1] is action:
+            return pending[2]
         return self._transition_batch(state, action)
 
     def _validate_action(self, state: Any, action: Any, h: int) -> np.ndarray:
