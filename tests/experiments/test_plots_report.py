@@ -139,8 +139,8 @@ def _entry(entries: list[dict], algorithm: str, setting: str = "default") -> dic
 
 
 def _verdicts(text: str, claim: str) -> list[str]:
-    return re.findall(rf"^- \*\*\({claim}\)\*\* .*?: \*\*(holds|does not hold|not measured)\*\*",
-                      text, flags=re.M)
+    verdicts = "holds|does not hold|inconclusive|not measured"
+    return re.findall(rf"^- \*\*\({claim}\)\*\* .*?: \*\*({verdicts})\*\*", text, flags=re.M)
 
 
 def _report_table(text: str) -> list[dict[str, str]]:
@@ -288,9 +288,11 @@ def test_claims_follow_the_numbers(results_dir: Path) -> None:
     text = (results_dir / schema.REPORT_FILE).read_text()
     groups = _table_groups(results_dir)
     summary = json.loads((results_dir / schema.SUMMARY_FILE).read_text())
-    # (a): the largest K' (15), its phase-2 slope
-    slope = _entry(summary, "ncs-lsvi", "k_prime=15")["loglog_slope_phase2"]
-    assert _verdicts(text, "a") == ["holds" if slope < 0.9 else "does not hold"]
+    # (a): the largest K' (15), the tail of its phase 2 (not the whole-run slope)
+    tail = statistics.tail_trend(groups[("ncs-lsvi", "k_prime=15")]["regret"][:, 15:])
+    expected = {"converged": "holds", "sublinear": "holds", "plateau": "does not hold",
+                "not sublinear": "does not hold", "inconclusive": "inconclusive"}
+    assert _verdicts(text, "a") == [expected[statistics.classify_tail(tail)]]
     # (b): phase-2 regret after the shorter phase 2 (25 episodes)
     t = EPISODES - 15
     r2 = {k: np.cumsum(groups[("ncs-lsvi", f"k_prime={k}")]["regret"][:, k:], axis=1)[:, t - 1]
@@ -319,21 +321,29 @@ def test_fabricated_summaries_flip_the_claims(results_dir: Path, tmp_path: Path)
         _entry(entries, "ncs-lsvi", "k_prime=5").update(total_violations=3,
                                                         seeds_with_violation=1)
         _entry(entries, "ncs-lsvi", "k_prime=15")["loglog_slope_phase2"] = 0.5
+        # a star-convex run known from summary.json alone: a plateau in its tail, with a
+        # whole-run slope that an old-style fit would have called sublinear
         entries.append({"env": "MergeStarConvex-v0", "algorithm": "slucb-qvi",
                         "setting": "k_prime=0", "n_seeds": 2, "episodes": 1000, "k_prime": 0,
                         "final_cumulative_regret_mean": 10.0,
                         "final_cumulative_regret_ci95": [9.0, 11.0], "total_violations": 0,
-                        "seeds_with_violation": 0, "loglog_slope_phase2": 0.95,
+                        "seeds_with_violation": 0, "loglog_slope_phase2": 0.6,
+                        "tail_episodes": 1000, "tail_rate": 0.8, "tail_rate_ci95": [0.78, 0.82],
+                        "tail_ratio": 1.0, "tail_ratio_ci95": [0.99, 1.01],
+                        "tail_regret_per_episode": 0.04,
+                        "tail_regret_per_episode_ci95": [0.039, 0.041],
+                        "tail_class": "plateau",
                         "guarantee_void": False, "guarantee_notes": []})
 
     _edit_summary(out, fabricate)
     after = verdicts()
     assert after["e"] == ["does not hold"]
     assert after["c"] == ["does not hold"]
-    assert after["a"] == ["holds"]
-    assert after["d"] == ["does not hold"]
+    assert after["a"] == before["a"]  # the table's tail decides, not a fabricated slope
+    assert after["d"] == ["does not hold"]  # a plateau, whatever the whole-run slope
     _edit_summary(out, lambda es: _entry(es, "slucb-qvi", "k_prime=0").update(
-        loglog_slope_phase2=0.6))
+        tail_ratio=0.7, tail_ratio_ci95=[0.68, 0.72], tail_rate=0.55,
+        tail_rate_ci95=[0.5, 0.6]))
     assert verdicts()["d"] == ["holds"]
 
     text = report.write_report(out, make_plots=False).read_text()
@@ -373,7 +383,7 @@ def test_skips_gracefully_on_an_empty_or_partial_directory(tmp_path: Path) -> No
     empty.mkdir()
     assert plots.make_figures(empty) == []
     text = report.write_report(empty).read_text()
-    assert set(re.findall(r"\*\*(holds|does not hold|not measured)\*\*", text)) == {
+    assert set(re.findall(r"\*\*(holds|does not hold|inconclusive|not measured)\*\*", text)) == {
         "not measured"}
     assert "no episodes.parquet" in text
     # summary.json only: the table and the claims still come out, the figures that need
@@ -404,6 +414,16 @@ def test_skips_the_merge_figures_on_another_environment(tmp_path: Path) -> None:
         assert infos[name].png is not None and infos[name].png.exists(), name
 
 
+def _summary_tail(falling: bool) -> dict:
+    """summary.json's tail keys of a falling (sqrt-like) tail or of a plateau."""
+    rate, ratio = ((0.5, [0.45, 0.55]), (0.7, [0.68, 0.72])) if falling else (
+        (0.95, [0.93, 0.97]), (1.0, [0.99, 1.01]))
+    return {"tail_episodes": 1000, "tail_rate": rate[0], "tail_rate_ci95": rate[1],
+            "tail_ratio": ratio[0], "tail_ratio_ci95": ratio[1],
+            "tail_regret_per_episode": 0.05, "tail_regret_per_episode_ci95": [0.04, 0.06],
+            "tail_class": "sublinear" if falling else "plateau"}
+
+
 def test_radii_families_are_split_and_named(tmp_path: Path) -> None:
     """Settings that differ in more than K' are separate families, named after paper.py's
     radii when they match, each with its own claim verdicts (summary-only directory)."""
@@ -423,7 +443,7 @@ def test_radii_families_are_split_and_named(tmp_path: Path) -> None:
                             "final_cumulative_regret_ci95": [0.5, 1.5],
                             "total_violations": 0, "seeds_with_violation": 0,
                             "loglog_slope_phase2": slope, "guarantee_void": False,
-                            "guarantee_notes": []})
+                            "guarantee_notes": [], **_summary_tail(falling=slope < 0.9)})
             config = {"env": "Merge-v0", "algorithm": "ncs-lsvi", "k_prime": k_prime,
                       **radii, "setting": setting, "run_seed": 0}
             (out / schema.RUNS_DIR / f"{name}{k_prime}.json").write_text(json.dumps(config))

@@ -5,14 +5,16 @@ why a default, :mod:`safelsvi.experiments.provider`).
 
 Claims (per environment and radii family; see :func:`claims`):
 
-(a) NCS-LSVI with the largest K' has sublinear regret: the phase-2 log-log slope of
-    summary.json (``loglog_slope_phase2``; from the table if absent) is below
-    :data:`SUBLINEAR_SLOPE` = 0.9.
+(a) NCS-LSVI with the largest K' has sublinear regret, decided from the tail of phase 2
+    (:func:`safelsvi.experiments.statistics.tail_trend` and ``classify_tail``, from the
+    table, else summary.json's ``tail_*`` keys): the local log-log slope over the last
+    decade below :data:`SUBLINEAR_SLOPE` = 0.9 and the per-episode regret still falling; a
+    plateau does not hold.  The whole-run slope is reported, not deciding.
 (b) a small K' is worse than the largest K': the mean phase-2 cumulative regret after the
     same number T of phase-2 episodes (T = the shortest phase 2 of the family) is larger
     for every smaller K' than for the largest.
 (c) NCS-LSVI violates no constraint for any K': every NCS-LSVI setting has 0 violations.
-(d) SLUCB-QVI (K' = 0) has sublinear regret on a star-convex environment (slope < 0.9).
+(d) SLUCB-QVI (K' = 0) has sublinear regret on a star-convex environment (as (a)).
 (e) LSVI-UCB violates the constraint: more than 0 violations.
 
 (a)-(c) and (e) are evaluated on the environments that do not declare star-convexity
@@ -57,7 +59,6 @@ from safelsvi.experiments.report import (
     Verdict,
     claims_section,
     key_numbers,
-    table_slope_if_different,
 )
 from safelsvi.experiments.style import (
     COLUMN_WIDTH_IN,
@@ -77,11 +78,12 @@ FINAL_FRACTION = statistics.FINAL_FRACTION
 
 CLAIM_STATEMENTS = {
     "a": "NCS-LSVI with the largest K′ has sublinear regret "
-         f"(phase-2 log-log slope < {SUBLINEAR_SLOPE:g})",
+         f"(the tail of phase 2: local log-log slope < {SUBLINEAR_SLOPE:g}, per-episode "
+         "regret still falling)",
     "b": "a small K′ is worse than the largest K′ (larger phase-2 regret)",
     "c": "NCS-LSVI never violates the constraint, for every K′",
     "d": "SLUCB-QVI (K′ = 0) has sublinear regret on the star-convex environment "
-         f"(log-log slope < {SUBLINEAR_SLOPE:g})",
+         "(the tail of phase 2, as in (a))",
     "e": "LSVI-UCB (unconstrained) violates the constraint",
 }
 
@@ -128,39 +130,63 @@ def _scopes(data: ResultsData, star: bool) -> list[tuple[str, str, list[Group]]]
     return out
 
 
+def _tail_of(g: Group) -> tuple[statistics.TailTrend | None, str]:
+    """The tail of phase 2 from the table, else from summary.json; and its source."""
+    regret = g.columns.get("regret")
+    per_episode = (None if regret is None or g.phase2_start is None
+                   else regret[:, g.phase2_start:])
+    trend = statistics.tail_trend(per_episode, *g.bootstrap_params)
+    if trend is not None:
+        return trend, "episodes.parquet"
+    s = g.summary or {}
+    if finite(s.get("tail_rate")) is None:
+        return None, ""
+    pair = lambda key: tuple(float(v) for v in s[key])  # noqa: E731
+    return statistics.TailTrend(int(s["tail_episodes"]), float(s["tail_rate"]),
+                                pair("tail_rate_ci95"), float(s["tail_ratio"]),
+                                pair("tail_ratio_ci95"), float(s["tail_regret_per_episode"]),
+                                pair("tail_regret_per_episode_ci95")), "summary.json"
+
+
+#: tail class (statistics.classify_tail) -> verdict of a sublinear claim
+_TAIL_VERDICT = {"converged": HOLDS, "sublinear": HOLDS, "plateau": NOT_HOLD,
+                 "not sublinear": NOT_HOLD, "inconclusive": INCONCLUSIVE}
+
+
 def _sublinear(scope: str, g: Group) -> Verdict:
-    """Slope < threshold, decided with the slope's bootstrap CI where the table has it:
-    holds if the whole CI is below, does not hold if it is all at or above, else
-    inconclusive (without the table: the point estimate decides)."""
-    slope, source = _slope_of(g)
+    """Sublinear regret, decided from the tail of phase 2 (statistics.classify_tail):
+    holds if the per-episode regret is 0 at the end, or if the local log-log slope over the
+    last decade is below SUBLINEAR_SLOPE and the per-episode regret still falls (both whole
+    CIs); does not hold on a plateau (per-episode regret flat above 0: linear regret) or if
+    the local slope's whole CI is at or above the threshold; else inconclusive.  The
+    whole-run slope is reported beside it, and decides nothing."""
     what = g.base_label()
     n2 = g.phase2_length or max(0, g.n_episodes - (g.k_prime or 0))
-    if slope is None:
-        return Verdict(scope, NOT_MEASURED, f"{what}: no phase-2 log-log slope (phase 2 too "
-                                            f"short or no data)")
-    ci = statistics.slope_ci(g.phase2_regret(), *g.bootstrap_params)
-    table_slope = table_slope_if_different(g)
-    if table_slope is not None:  # summary.json is not the table's: its slope alone decides
-        ci_text = (f" (the table's is {table_slope:.3f}: the files disagree, see "
-                   f"Consistency)")
-        ci = None
-    else:
-        ci_text = ""
-    if ci is None:
-        verdict = HOLDS if slope < SUBLINEAR_SLOPE else NOT_HOLD
-    else:
-        verdict = (HOLDS if ci[1] < SUBLINEAR_SLOPE else NOT_HOLD if ci[0] >= SUBLINEAR_SLOPE
-                   else INCONCLUSIVE)
-        ci_text = f" [95% CI {ci[0]:.3f}, {ci[1]:.3f}]"
-    sign = {HOLDS: "<", NOT_HOLD: "≥"}.get(verdict, "vs")
-    evidence = (f"{what}: phase-2 log-log slope {slope:.3f}{ci_text} {sign} "
-                f"{SUBLINEAR_SLOPE:g} ({source}; {g.n_seeds} seeds, {n2} phase-2 episodes)")
-    tail = _tail_regret(g)
-    if tail is not None:
-        evidence += (f"; per-episode regret over the last {FINAL_FRACTION:.0%} of phase 2 "
-                     f"{tail[0]:.3f} [{tail[1]:.3f}, {tail[2]:.3f}]"
-                     + (" (a plateau above 0: linear in the long run; the slope over "
-                        f"{n2} episodes is not the asymptotic rate)" if tail[1] > 0 else ""))
+    trend, source = _tail_of(g)
+    slope, slope_source = _slope_of(g)
+    whole = (f"; the whole-run phase-2 slope, {slope:.3f} ({slope_source}), mixes the "
+             f"transient with the rate and decides nothing" if slope is not None else "")
+    if trend is None:
+        return Verdict(scope, NOT_MEASURED, f"{what}: phase 2 too short to read its tail "
+                       f"(fewer than {statistics.MIN_TAIL_EPISODES} episodes){whole}")
+    cls = statistics.classify_tail(trend, SUBLINEAR_SLOPE)
+    verdict = _TAIL_VERDICT[cls]
+    ci = lambda pair: f"[{pair[0]:.3f}, {pair[1]:.3f}]"  # noqa: E731
+    per_episode = f"{trend.per_episode:.3g} {ci(trend.per_episode_ci)}"
+    numbers = (f"local slope over the last decade {trend.rate:.3f} {ci(trend.rate_ci)}, "
+               f"end / mid-run per-episode regret {trend.ratio:.3f} {ci(trend.ratio_ci)}, "
+               f"per-episode regret over the last {FINAL_FRACTION:.0%} {per_episode}")
+    head = {
+        "converged": "no regret in the tail (converged)",
+        "sublinear": f"sublinear: the local slope is below {SUBLINEAR_SLOPE:g} and the "
+                     f"per-episode regret still falls",
+        "plateau": f"plateau at {trend.per_episode:.3g} per episode (linear)",
+        "not sublinear": f"not sublinear: the local slope is at or above "
+                         f"{SUBLINEAR_SLOPE:g}, or the per-episode regret rises",
+        "inconclusive": "the tail does not decide",
+    }[cls]
+    evidence = (f"{what}: {head}; {numbers} ({source}; {g.n_seeds} seeds, {n2} phase-2 "
+                f"episodes){whole}")
     return Verdict(scope, verdict, evidence)
 
 
@@ -339,8 +365,12 @@ def _kprime_section(data: ResultsData) -> list[str]:
 def sections(data: ResultsData, found: list[Claim]) -> list[str]:
     """The report's sections of the paper: which claims hold, and the reading of K."""
     lines = ["## Which of the paper's claims hold", "",
-             f"Each claim is decided from the numbers above and the table; “sublinear” "
-             f"means a phase-2 log-log slope below {SUBLINEAR_SLOPE:g}. One verdict per "
+             f"Each claim is decided from the numbers above and the table. “Sublinear” is "
+             f"decided from the tail of phase 2: the local log-log slope of the cumulative "
+             f"regret over the last decade of episodes below {SUBLINEAR_SLOPE:g} while the "
+             f"per-episode regret still falls (its end-to-mid-run ratio below "
+             f"{statistics.FLAT_RATIO:g}), each with its whole 95% CI over seeds; a "
+             f"per-episode regret flat above 0 is a plateau, linear regret. One verdict per "
              f"environment and radii family (or setting).", ""]
     lines += claims_section(found)
     lines += [f"## Reading of K′ = {max(K_PRIMES)} > K = {PHASE2_EPISODES}", ""]

@@ -42,8 +42,17 @@ run list, with the keys :data:`~safelsvi.experiments.schema.SUMMARY_KEYS`:
   episode index within phase 2 and ``R(t)`` the phase-2 cumulative regret (the sum of
   the regrets of the first ``t`` phase-2 episodes) averaged over seeds; points with
   ``R(t) <= 0`` are skipped; NaN with fewer than two points (e.g. no phase 2).  A slope
-  near 0.5 is the sqrt(K) regret of the theory.  Both statistics are
-  :mod:`safelsvi.experiments.statistics`'s.
+  near 0.5 is the sqrt(K) regret of the theory.  A fit over the whole of phase 2 mixes
+  the transient with the rate: the tail decides it.
+* the tail of phase 2 (:func:`~safelsvi.experiments.statistics.tail_trend`, the seeds'
+  phase-2 regrets cut to the shortest): ``tail_rate`` (the local log-log slope of the
+  seed-mean cumulative regret over the last decade of phase 2), ``tail_ratio`` (mean
+  per-episode regret over its last 10% divided by that over the 10% ending at mid-run),
+  ``tail_regret_per_episode`` (over the last 10%), each with its ``..._ci95`` from the
+  same bootstrap, ``tail_episodes`` and ``tail_class`` (``converged``, ``sublinear``,
+  ``plateau``, ``not sublinear``, ``inconclusive``: statistics.classify_tail); NaN and
+  null with fewer than 20 phase-2 episodes.
+* All statistics are :mod:`safelsvi.experiments.statistics`'s.
 * ``k_prime``, ``optimal_value``: from the runs' configs (``k_prime`` null for algorithms
   without one); ``guarantee_void``: true if any run's config says so;
   ``guarantee_notes``: the distinct notes of the runs, in order.
@@ -79,6 +88,7 @@ from safelsvi.experiments.statistics import (
     bootstrap_ci,
     loglog_slope,
     seed_mean_phase2_curve,
+    tail_trend,
 )
 from safelsvi.validation import is_int, is_real
 
@@ -354,12 +364,26 @@ def summarize(table: Any, run_configs: Sequence[Mapping[str, Any]]) -> list[dict
             "total_violations": int(violations),
             "seeds_with_violation": int(seeds_violating),
             "loglog_slope_phase2": loglog_slope(seed_mean_phase2_curve(curves)),
+            **_tail_entry(curves),
             "optimal_value": math.nan if optimal is None else float(optimal),
             "guarantee_void": bool(any(cfg.get("guarantee_void", False) for cfg in cfgs)),
             "guarantee_notes": notes,
         }
         out.append({k: entry[k] for k in SUMMARY_KEYS})
     return out
+
+
+def _tail_entry(curves: Sequence[np.ndarray]) -> dict[str, Any]:
+    """summary.json's tail keys from the seeds' phase-2 regrets (cut to the shortest)."""
+    length = min((len(c) for c in curves), default=0)
+    trend = tail_trend(np.array([c[:length] for c in curves], dtype=float)) if length else None
+    if trend is None:
+        nan2 = [math.nan, math.nan]
+        return {"tail_episodes": length, "tail_rate": math.nan, "tail_rate_ci95": nan2,
+                "tail_ratio": math.nan, "tail_ratio_ci95": nan2,
+                "tail_regret_per_episode": math.nan, "tail_regret_per_episode_ci95": nan2,
+                "tail_class": None}
+    return trend.to_dict()
 
 
 def write_merged(out_dir: str | Path, run_ids: Sequence[str], swept: Sequence[str],

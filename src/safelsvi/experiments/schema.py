@@ -66,5 +66,8 @@ SUMMARY_KEYS = (
     "bootstrap_seed", "bootstrap_resamples",
     "total_violations", "seeds_with_violation",
     "loglog_slope_phase2",  # slope of log cumulative regret vs log episode over phase 2
+    # the tail of phase 2 (statistics.tail_trend), where the rate is decided
+    "tail_episodes", "tail_rate", "tail_rate_ci95", "tail_ratio", "tail_ratio_ci95",
+    "tail_regret_per_episode", "tail_regret_per_episode_ci95", "tail_class",
     "optimal_value", "guarantee_void", "guarantee_notes",
 )
