@@ -287,7 +287,7 @@ def test_report_table_equals_numbers_recomputed_from_the_table(results_dir: Path
 def test_claims_follow_the_numbers(results_dir: Path) -> None:
     text = (results_dir / schema.REPORT_FILE).read_text()
     groups = _table_groups(results_dir)
-    summary = json.loads((results_dir / schema.SUMMARY_FILE).read_text())
+    json.loads((results_dir / schema.SUMMARY_FILE).read_text())
     # (a): the largest K' (15), the tail of its phase 2 (not the whole-run slope)
     tail = statistics.tail_trend(groups[("ncs-lsvi", "k_prime=15")]["regret"][:, 15:])
     expected = {"converged": "holds", "sublinear": "holds", "plateau": "does not hold",
