@@ -402,9 +402,11 @@ class OptimisticLSVI:
             obs, cands = next_obs, nxt
         # pi_k is evaluated before its own data enters the regressions
         values = np.array(step_values)
-        if exact and phase == 2:
+        if exact and phase == 2 and not getattr(p, "deterministic", False):
             policy_value = self._policy_value()
         else:
+            # the phase-1 estimate; or, where the environment declares deterministic
+            # transitions, exactly V^{pi_k}(s1): the episode was pi_k's noise-free rollout
             policy_value = float(np.sum(step_rewards))
         for h, (c, action, reward, cost, nxt) in enumerate(transitions):
             self._store(h, c, action, reward, cost, nxt)

@@ -192,6 +192,9 @@ class MergeEnv(SafeLinearEnv):
         )
         self.exploration_radius = self.epsilon * self.feature_scale
         self.declared_assumptions: tuple[str, ...] = ("2.3",) + (() if self.collav else ("3.1",))
+        # s' is a function of (s, a): an episode of a deterministic policy is its exact
+        # noise-free rollout, so V^pi(s1) is that episode's sum of true rewards
+        self.deterministic = True
 
         self.action_space = spaces.Box(
             -self.action_limit, self.action_limit, shape=(2,), dtype=np.float64
