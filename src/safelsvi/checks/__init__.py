@@ -52,6 +52,14 @@ Optional environment hooks that enable more checks
 ``info["applied_action"]``
     if ``step`` reports it, the action the system actually applied (used for the check of
     ``info["true_constraint_value"]``).
+``true_rewards(state, actions, h)``, ``next_states(state, actions, h)``
+    noise-free rewards of a batch of actions, and (deterministic environments) their next
+    states: with ``transition_probabilities`` they let check_env measure how far the
+    problem is from a linear MDP (:mod:`safelsvi.checks.misspecification`), reported in
+    ``CheckReport.misspecification`` whatever the environment declares.
+``deterministic``
+    True when s' is a function of (s, a): the learners then read V^pi(s1) off the episode
+    pi played instead of a second rollout.
 """
 
 from __future__ import annotations
@@ -62,6 +70,7 @@ import numpy as np
 
 from safelsvi.checks.assumptions import KNOWN_ASSUMPTIONS, AssumptionChecks
 from safelsvi.checks.core import CheckContext, CheckReport, EnvCheckError, state_key
+from safelsvi.checks.misspecification import describe, measure_misspecification
 from safelsvi.checks.protocol import INFO_KEYS, ProtocolChecks
 from safelsvi.validation import check_int, check_positive
 
@@ -137,4 +146,6 @@ def check_env(
     protocol.check_seeding()
     protocol.check_sampler(radius)
     assumptions.check_assumptions(radius)
+    measured = measure_misspecification(ctx)
+    ctx.report.misspecification = {**measured, "lines": describe(measured)}
     return ctx.report

@@ -37,13 +37,18 @@ class CheckReport:
     checked: list[tuple[Any, int]] = field(default_factory=list)
     #: whether every state of a finite observation space was checked at every step
     all_states: bool = False
+    #: how far the problem is from a linear MDP at the checked states (reward fit,
+    #: transition fit or rank argument; :mod:`safelsvi.checks.misspecification`)
+    misspecification: dict[str, Any] = field(default_factory=dict)
 
     def __str__(self) -> str:
+        from_lines = self.misspecification.get("lines", [])
         cover = "every state at every step" if self.all_states else "visited states"
         lines = [f"check_env: {len(self.passed)} checks passed, {len(self.skipped)} skipped, "
                  f"at {self.states_checked} (state, h) pairs ({cover})"]
         lines += [f"  passed   {name}" for name in self.passed]
         lines += [f"  skipped  {name}: {reason}" for name, reason in self.skipped]
+        lines += [f"  measured {line}" for line in from_lines]
         return "\n".join(lines)
 
 

@@ -271,6 +271,7 @@ class LinearMDPEnv(SafeLinearEnv):
         self.declared_assumptions: tuple[str, ...] = (
             ("2.1", "2.3", "3.1", "3.2") if geometry == "star" else ("2.1", "2.3", "3.2")
         )
+        self.linear_mdp = True  # exactly (Assumption 2.1): the regret theorems apply
         self.observation_space = spaces.Discrete(self.n_states)
         self.action_space = spaces.Box(0.0, 1.0, shape=(d,), dtype=np.float64)
 

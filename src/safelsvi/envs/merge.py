@@ -195,6 +195,13 @@ class MergeEnv(SafeLinearEnv):
         # s' is a function of (s, a): an episode of a deterministic policy is its exact
         # noise-free rollout, so V^pi(s1) is that episode's sum of true rewards
         self.deterministic = True
+        # Not a linear MDP for its features (Assumption 2.1 fails): the candidates of one
+        # state lead to as many distinct next states while phi(s, .) has rank 2 or 3, so
+        # P(.|s,a) = <phi(s,a), mu> is impossible, and the reward (progress to the goal) is
+        # not linear in phi.  Only the constraint is (c = <phi, gamma*>): the safety
+        # guarantee holds, the regret bounds of Theorems 5.1 and 5.4 do not apply.
+        # check_env measures both (its report's misspecification).
+        self.linear_mdp = False
 
         self.action_space = spaces.Box(
             -self.action_limit, self.action_limit, shape=(2,), dtype=np.float64
@@ -362,6 +369,24 @@ class MergeEnv(SafeLinearEnv):
             if ok[0]:
                 return u[0]
         return allowed(centers[bins[:1]])[0][0]
+
+    def _applied_batch(self, state: np.ndarray, actions: np.ndarray, h: int) -> np.ndarray:
+        """The actions the system applies (a0 where Collav overrides), shape (n, 2)."""
+        actions = np.asarray(actions, dtype=float).reshape(-1, 2)
+        masked = self.is_masked(state, actions, h)
+        if masked.any():
+            actions = np.where(masked[:, None], self.safe_action(state, h)[None, :], actions)
+        return actions
+
+    def next_states(self, state: Any, actions: np.ndarray, h: int) -> np.ndarray:
+        """s' for a batch of actions (the dynamics are deterministic), shape (n, 4)."""
+        state = np.asarray(state, dtype=float)
+        return self._transition_batch(state[None, :], self._applied_batch(state, actions, h))
+
+    def true_rewards(self, state: Any, actions: np.ndarray, h: int) -> np.ndarray:
+        """Noise-free r(s, a) for a batch of actions, shape (n,)."""
+        state = np.asarray(state, dtype=float)
+        return self._reward_batch(state[None, :], self.next_states(state, actions, h))
 
     def true_constraint_values(self, state: Any, actions: np.ndarray, h: int) -> np.ndarray:
         actions = np.asarray(actions, dtype=float).reshape(-1, 2)

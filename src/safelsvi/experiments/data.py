@@ -291,6 +291,16 @@ class ResultsData:
         groups = self.groups_of(env)
         return self.problem(env, groups[0].env_kwargs if groups else {})
 
+    def is_linear_mdp(self, env: str) -> bool | None:
+        """Whether the environment is a linear MDP for its features (Assumption 2.1):
+        True if it declares 2.1, False if it says it is not (``linear_mdp = False``),
+        None if it says neither (or cannot be built)."""
+        problem = self.problem_of(env)
+        if "2.1" in (getattr(problem, "declared_assumptions", None) or ()):
+            return True
+        flag = getattr(problem, "linear_mdp", None)
+        return None if flag is None else bool(flag)
+
     def is_star_convex(self, env: str) -> bool:
         """Whether the environment declares Assumption 3.1 (star-convex feature sets)."""
         return "3.1" in (getattr(self.problem_of(env), "declared_assumptions", None) or ())

@@ -362,6 +362,29 @@ def _kprime_section(data: ResultsData) -> list[str]:
     return lines
 
 
+def _coverage_section(data: ResultsData) -> list[str]:
+    """Which of the claims the theorems cover, per environment (Assumption 2.1 or not)."""
+    lines = ["## What the theorems cover", ""]
+    for env in data.envs():
+        linear = data.is_linear_mdp(env)
+        if linear:
+            text = ("a linear MDP for its features (Assumption 2.1): the safety guarantee "
+                    "and the regret bounds of Theorems 5.1 and 5.4 both apply, so a "
+                    "sublinear claim tests the theorems")
+        elif linear is False:
+            text = ("not a linear MDP for its features (Assumption 2.1 fails; only the "
+                    "constraint is linear in phi): the safety guarantee applies, so claims "
+                    "(c) and (e) test it; the regret bounds do not, so the sublinear and K′ "
+                    "claims (a), (b), (d) are measurements, not tests of a theorem "
+                    "(`safelsvi.check_env` measures the misspecification)")
+        else:
+            text = ("declares neither way whether it is a linear MDP (Assumption 2.1): "
+                    "whether the regret bounds apply is not known here")
+        lines.append(f"- **{env}**: {text}.")
+    lines.append("")
+    return lines
+
+
 def sections(data: ResultsData, found: list[Claim]) -> list[str]:
     """The report's sections of the paper: which claims hold, and the reading of K."""
     lines = ["## Which of the paper's claims hold", "",
@@ -373,6 +396,7 @@ def sections(data: ResultsData, found: list[Claim]) -> list[str]:
              f"per-episode regret flat above 0 is a plateau, linear regret. One verdict per "
              f"environment and radii family (or setting).", ""]
     lines += claims_section(found)
+    lines += _coverage_section(data)
     lines += [f"## Reading of K′ = {max(K_PRIMES)} > K = {PHASE2_EPISODES}", ""]
     lines += _kprime_section(data)
     return lines
