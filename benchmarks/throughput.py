@@ -127,6 +127,8 @@ def measure(case: str, tree: Path) -> dict[str, Any]:
 def _commit(tree: Path) -> str:
     status = subprocess.run(["git", "-C", str(tree), "status", "--porcelain", "--", "src"],
                             capture_output=True, text=True).stdout.strip()
+    # a checkout with uncommitted sources is marked, so that no figure is filed under a
+    # commit it was not measured on
     sha = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"],
                          capture_output=True, text=True).stdout.strip()
     return sha + ("+dirty" if status else "")
@@ -139,6 +141,8 @@ def main(argv: list[str] | None = None) -> None:
                         help=f"among {', '.join(CASES)} (default: lmdp5000 paper)")
     parser.add_argument("--against", metavar="REV", help="also measure commit REV, "
                         "interleaved, and print the median ratio this/REV")
+    parser.add_argument("--this", metavar="REV", dest="this",
+                        help="measure commit REV (a worktree) instead of this checkout")
     parser.add_argument("--repeat", type=int, default=1, help="rounds per case (default 1)")
     parser.add_argument("--record", action="store_true",
                         help=f"append the figures to {RESULTS.relative_to(ROOT)}")
@@ -150,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
     unknown = [c for c in args.cases if c not in CASES]
     if unknown:
         parser.error(f"unknown case {unknown[0]!r}; known: {', '.join(CASES)}")
-    here = _tree(None)
+    here = _tree(args.this)
     other = _tree(args.against) if args.against else None
     rows = []
     for case in args.cases:
