@@ -18,6 +18,7 @@ from safelsvi.agents.presets import DEFAULT_PRESET, PRESET_FIELDS, PRESETS
 from safelsvi.validation import check_int, check_positive, check_probability, is_real, suggest
 
 __all__ = [
+    "EXPLORATIONS",
     "UPDATE_SCHEDULES",
     "Hyperparameters",
     "LSVIUCBConfig",
@@ -33,6 +34,8 @@ __all__ = [
 UPDATE_SCHEDULES = ("every", "doubling", "det-doubling")
 BETA_2_FORMS = ("paper", "logdet")
 NU_FORMS = ("s1", "per-state")
+#: How phase 2 is optimistic in Q (the safe set is the same either way)
+EXPLORATIONS = ("ucb", "phe")
 
 
 def _help(text: str, **kwargs: Any) -> Any:
@@ -278,6 +281,16 @@ class NCSLSVIConfig(Hyperparameters):
         default="every")
     refactor_every: int = _help(
         "exact refactorisation period of the incremental inverses", default=256)
+    exploration: str = _help(
+        "optimism in Q over the estimated safe set: 'ucb' (Algorithm 1, line 12: the bonus "
+        "beta_1 ||phi||_{(Lambda^Q)^-1}) or 'phe' (randomised, LSVI-PHE of Ishfaq et al. "
+        "2021 in the linear case: Q is the max over phe_samples draws w ~ N(w_hat, "
+        "(phe_scale beta_1)^2 (Lambda^Q)^-1), drawn at each plan, and no bonus b).  The "
+        "safe set A^k_h(s), beta_2, the safety bonus g and phase 1 are the same for both",
+        default="ucb")
+    phe_samples: int = _help("M, the perturbed fits of exploration='phe' (>= 1)", default=8)
+    phe_scale: float = _help(
+        "the draws' standard deviation in units of beta_1 for exploration='phe'", default=1.0)
 
     def validate(self) -> None:
         if self.k_prime != "auto":
@@ -298,6 +311,9 @@ class NCSLSVIConfig(Hyperparameters):
         _positive("nu_scale", self.nu_scale, allow_none=True, allow_zero=True)
         _choice("nu_form", self.nu_form, NU_FORMS)
         _positive("tau", self.tau, allow_none=True)
+        _choice("exploration", self.exploration, EXPLORATIONS)
+        _integer("phe_samples", self.phe_samples, 1)
+        _positive("phe_scale", self.phe_scale, allow_zero=True)
         if self.beta_2_form is not None:
             _choice("beta_2_form", self.beta_2_form, BETA_2_FORMS)
 

@@ -180,7 +180,33 @@ class OptimisticLSVI:
         # phase-2 index), so its syncs are exact once j > d: the per-pair caches then go
         j = self.k - self.k_prime + 1
         keep = self.config.update_schedule != "doubling" or j <= self.d
-        self.planner.plan(self.beta_1, keep_cache=keep)
+        self.planner.plan(self._bonus_beta, keep_cache=keep, perturbation=self._perturbation())
+
+    @property
+    def _phe(self) -> bool:
+        """Randomised optimism (LSVI-PHE) instead of the UCB bonus b^k_h."""
+        return getattr(self.config, "exploration", "ucb") == "phe"
+
+    @property
+    def _bonus_beta(self) -> float:
+        """beta_1 of the Q bonus b^k_h = beta_1 ||phi||: 0 under LSVI-PHE."""
+        return 0.0 if self._phe else self.beta_1
+
+    def _perturbation(self) -> Any:
+        """LSVI-PHE (Ishfaq et al. 2021, linear case): at step h, M offsets
+        sigma z L^T with z ~ N(0, I) and L L^T = (Lambda^Q_h)^-1, sigma = phe_scale beta_1,
+        so that w_hat + offset ~ N(w_hat, sigma^2 (Lambda^Q_h)^-1); drawn from the agent's
+        Generator at each plan (None under the UCB bonus)."""
+        if not self._phe:
+            return None
+        sigma = float(self.config.phe_scale) * self.beta_1
+        draws = int(self.config.phe_samples)
+
+        def offsets(h: int, inverse: np.ndarray) -> np.ndarray:
+            z = self.rng.standard_normal((draws, self.d))
+            return sigma * z @ np.linalg.cholesky(0.5 * (inverse + inverse.T)).T
+
+        return offsets
 
     def _should_plan(self) -> bool:
         """The update schedule (item 5): every episode, every 2^k, or determinant doubling."""
@@ -196,7 +222,7 @@ class OptimisticLSVI:
     def _greedy_arrays(self, cands: Candidates, h: int) -> tuple[np.ndarray, np.ndarray]:
         """Q^k_h(s, .) and the membership of A^k_h(s) ∪ {a0} over the candidates (a0 first)."""
         return self.planner.q_and_admissible(cands.phi, cands.upper, cands.lower, h,
-                                             self.beta_1,
+                                             self._bonus_beta,
                                              self.planner.nu_at(cands.upper, cands.lower))
 
     def _greedy(self, cands: Candidates, h: int) -> tuple[int, np.ndarray]:
@@ -219,7 +245,7 @@ class OptimisticLSVI:
         """Line 13 at every state of a finite state space at step h, in one batch."""
         stack = self._stacked_candidates(h)
         q, adm = evaluate(stack.phi, stack.valid, stack.upper, stack.lower, self._params(h),
-                          self.beta_1, self.planner.nu_at(stack.upper, stack.lower), self.H,
+                          self._bonus_beta, self.planner.nu_at(stack.upper, stack.lower), self.H,
                           self.safe)
         best = np.argmax(np.where(adm, q, -np.inf), axis=1)
         for s in range(self._n_states or 0):
@@ -256,7 +282,8 @@ class OptimisticLSVI:
         actions = np.asarray(actions)
         phi = np.concatenate([cands.phi[:1], np.asarray(
             self.problem.features(state, actions, h), dtype=float)], axis=0)
-        _, adm = self.planner.q_and_admissible(phi, cands.upper, cands.lower, h, self.beta_1,
+        _, adm = self.planner.q_and_admissible(phi, cands.upper, cands.lower, h,
+                                               self._bonus_beta,
                                                self.nu)
         return adm[1:]
 
@@ -326,7 +353,8 @@ class OptimisticLSVI:
         cands = self._candidates(state, h)
         _, admissible = self._greedy_arrays(cands, h)
         params = self._params(h)
-        out = {"q_bonus": q_bonus(cands.phi, params, self.beta_1), "admissible": admissible}
+        out = {"q_bonus": q_bonus(cands.phi, params, self._bonus_beta),
+               "admissible": admissible}
         if self.safe:
             width = safety_width(cands.phi - cands.phi[:1], params)
             out["safety_bonus"] = safety_bonus(
@@ -343,7 +371,7 @@ class OptimisticLSVI:
             if not self.steps[h].phi.n or not self.safe:
                 out.append(math.nan)
                 continue
-            v = self.planner.exact_next_values(h, self.beta_1)
+            v = self.planner.exact_next_values(h, self._bonus_beta)
             out.append(float(np.mean(v >= self.H - 1e-12)))
         return out
 

@@ -33,7 +33,7 @@ __all__ = ["Params", "Planner", "SafeSet", "evaluate", "q_bonus", "safety_bonus"
 class Params:
     """What Q^k_h and A^k_h(s) need at step h (Algorithm 1, lines 10-12)."""
 
-    w: np.ndarray  # w^k_h, (d,)
+    w: np.ndarray  # w^k_h, (d,); or (M, d) perturbed fits, Q the max over them (LSVI-PHE)
     q_inverse: np.ndarray  # (Lambda^{k,Q}_h)^-1 frozen at the last update
     gamma: np.ndarray  # gamma^k_h, (d, m)
     g_inverse: np.ndarray  # (Lambda^{k,gamma}_h)^-1
@@ -73,8 +73,10 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
     Returns:
         Q of shape (..., n) and admissible of shape (..., n).
     """
-    # Q^k_h(s,a) = <phi, w> + beta_1 ||phi||_{(Lambda^Q)^-1} + g   (line 12, bonus b^k_h)
-    q = phi @ p.w + q_bonus(phi, p, beta_1)
+    # Q^k_h(s,a) = <phi, w> + beta_1 ||phi||_{(Lambda^Q)^-1} + g   (line 12, bonus b^k_h);
+    # with M perturbed fits (LSVI-PHE) the max over them of <phi, w_m>, and beta_1 = 0
+    lin = phi @ p.w if p.w.ndim == 1 else np.max(phi @ p.w.T, axis=-1)
+    q = lin + q_bonus(phi, p, beta_1)
     if not with_safe_set:
         return q, valid
     x = phi - phi[..., :1, :]  # x = phi(s,a) - phi(s,a0)
@@ -130,12 +132,15 @@ class Planner:
         """nu of the safety bonus at states with these thresholds (0 without a safe set)."""
         return self.safe_set.nu_at(upper, lower) if self.safe_set is not None else 0.0
 
-    def plan(self, beta_1: float, keep_cache: bool = True) -> None:
+    def plan(self, beta_1: float, keep_cache: bool = True,
+             perturbation: Callable[[int, np.ndarray], np.ndarray] | None = None) -> None:
         """Lines 9-11: backward over h = H..1, regress w^k_h on r + V^k_{h+1}(s').
 
         ``keep_cache=False``: the next plan's syncs will be exact (more than d samples
         apart), so the per-pair caches are dropped after this one
-        (:meth:`~.storage.StepData.drop_cache`)."""
+        (:meth:`~.storage.StepData.drop_cache`).  ``perturbation(h, inverse)``: LSVI-PHE's
+        (M, d) offsets of the fit at step h, given (Lambda^Q_h)^-1; w^k_h is then the
+        (M, d) array w_hat + offsets, and Q the max over its rows."""
         for h in reversed(range(self.H)):
             data = self.steps[h]
             y = data.reward.view.copy()
@@ -147,6 +152,8 @@ class Planner:
             self.w[h] = data.q_reg.solve(data.phi.view.T @ y) if data.phi.n else np.zeros(self.d)
             self.q_inverse[h] = data.q_reg.inverse.copy()
             self.planned_logdet[h] = data.q_reg.logdet
+            if perturbation is not None:
+                self.w[h] = self.w[h][None, :] + perturbation(h, self.q_inverse[h])
 
     def next_values(self, h: int, beta_1: float) -> np.ndarray:
         """V^k_{h+1}(s'_tau) = min(max_{a in A^k_{h+1}(s') ∪ {a0}} Q^k_{h+1}(s', a), H).
@@ -169,10 +176,26 @@ class Planner:
             for lo in range(start, stop, sync.chunk):
                 sl = slice(lo, min(stop, lo + sync.chunk))
                 phi, valid = data.next_chunk(lo, sl.stop)
-                out[sl] = kernels.next_state_values(
-                    phi, valid, upper[sl], lower[sl], qq[sl], qg[sl], p.w, p.gamma,
-                    *terms, beta_1, p.beta_2, self.nu_at(upper[sl], lower[sl]), self.H, safe)
+                out[sl] = self._over_draws(
+                    p.w, terms, sync.none,
+                    lambda w, t, phi=phi, valid=valid, sl=sl: kernels.next_state_values(
+                        phi, valid, upper[sl], lower[sl], qq[sl], qg[sl], w, p.gamma, *t,
+                        beta_1, p.beta_2, self.nu_at(upper[sl], lower[sl]), self.H, safe))
         data.end_sync(step, sync)
+        return out
+
+    @staticmethod
+    def _over_draws(w: np.ndarray, terms: tuple, none: tuple,
+                    values: Callable[[np.ndarray, tuple], np.ndarray]) -> np.ndarray:
+        """``values(w, terms)`` for one fit; the max over the rows of an (M, d) ``w``
+        (max_a max_m = max_m max_a, and min(., H) commutes with the max).  The Woodbury
+        ``terms`` update the cached forms in place: the first draw applies them, the
+        others find the forms current."""
+        if w.ndim == 1:
+            return values(w, terms)
+        out = values(np.ascontiguousarray(w[0]), terms)
+        for row in w[1:]:
+            np.maximum(out, values(np.ascontiguousarray(row), none), out=out)
         return out
 
     def _transient_next_values(self, h: int, beta_1: float, p: Params) -> np.ndarray:
@@ -189,10 +212,13 @@ class Planner:
             qq = kernels.exact_quadratic_forms(phi, step.q_reg.inverse, centred=False)
             qg = (kernels.exact_quadratic_forms(phi, step.g_reg.inverse, centred=True)
                   if safe else np.zeros_like(qq))
-            out[sl] = kernels.next_state_values(
-                phi, valid, upper[sl], lower[sl], qq, qg, p.w, p.gamma, none_v, none_m,
-                none_v, none_m, beta_1, p.beta_2, self.nu_at(upper[sl], lower[sl]), self.H,
-                safe)
+            none = (none_v, none_m, none_v, none_m)
+            out[sl] = self._over_draws(
+                p.w, none, none,
+                lambda w, t, phi=phi, valid=valid, sl=sl, qq=qq, qg=qg:
+                kernels.next_state_values(phi, valid, upper[sl], lower[sl], qq, qg, w,
+                                          p.gamma, *t, beta_1, p.beta_2,
+                                          self.nu_at(upper[sl], lower[sl]), self.H, safe))
         return out
 
     def exact_next_values(self, h: int, beta_1: float) -> np.ndarray:
@@ -205,10 +231,13 @@ class Planner:
         p = self.params(h + 1)
         none_v, none_m = np.zeros((self.d, 0)), np.zeros((0, 0))
         upper, lower = data.next_upper.view, data.next_lower.view
-        return kernels.next_state_values(phi, valid, upper, lower, qq, qg, p.w,
-                                         p.gamma, none_v, none_m, none_v, none_m, beta_1,
-                                         p.beta_2, self.nu_at(upper, lower), self.H,
-                                         self.with_safe_set)
+        none = (none_v, none_m, none_v, none_m)
+        return self._over_draws(
+            p.w, none, none,
+            lambda w, t: kernels.next_state_values(phi, valid, upper, lower, qq, qg, w,
+                                                   p.gamma, *t, beta_1, p.beta_2,
+                                                   self.nu_at(upper, lower), self.H,
+                                                   self.with_safe_set))
 
     def q_and_admissible(self, phi: np.ndarray, upper: np.ndarray, lower: np.ndarray,
                          h: int, beta_1: float, nu: Any) -> tuple[np.ndarray, np.ndarray]:
