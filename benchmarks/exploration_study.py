@@ -1,0 +1,157 @@
+"""Which optimism learns on exact linear MDPs: a declared study on the *tuning* instances.
+
+``python -m benchmarks.exploration_study OUT [--episodes N] [--quick]``
+
+Protocol (written to ``OUT/protocol.json`` before the first run):
+
+* problems: the tuning instances of ``safelsvi.experiments.linear_benchmark`` (instance
+  seeds 101, 102; with ``--quick`` seed 101, d in {6, 10}, H = 3), never the evaluation
+  instances;
+* learning seeds: the library's tuning seeds (``presets.TUNING_SEEDS``, 1000-1004; the
+  first three with ``--quick``), never the evaluation seeds 0-19;
+* algorithms: NCS-LSVI (K' = 100) on both geometries, SLUCB-QVI on the star-convex one,
+  the 2^k schedule, the practical preset's safety side untouched (beta_2 log-det,
+  lambda = 0.05, S, sigma, delta as the preset);
+* settings (the map: every one is reported): the UCB bonus with beta_1_scale in
+  ``UCB_SCALES`` (1e-4 is the practical preset's), and LSVI-PHE (``exploration="phe"``,
+  8 draws, phe_scale 1, so sigma = beta_1) with beta_1_scale in ``PHE_SCALES``;
+* objective: per (instance, algorithm), the mean regret per episode over the last 10% of
+  the run divided by V*; a setting's score is the mean of the objective over the
+  (instance, algorithm) pairs; the tail's class (statistics.classify_tail) is reported;
+* rule: the setting with the smallest score among those with 0 violations; ties to the
+  earlier setting in the list.
+
+Outputs: ``OUT/protocol.json``, the results directory ``OUT/results`` (an ordinary one),
+``OUT/study.md`` (the map: score per setting and per pair, the tail classes, the winner).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safelsvi.agents.presets import TUNING_SEEDS
+from safelsvi.experiments import linear_benchmark as lb
+from safelsvi.experiments import statistics
+from safelsvi.experiments.runner import run_experiment
+from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+
+UCB_SCALES = (1e-4, 1e-3, 1e-2, 1e-1)
+PHE_SCALES = (1e-3, 1e-2, 1e-1)
+
+
+def settings() -> list[tuple[str, dict[str, Any]]]:
+    out = [(f"ucb beta_1_scale={s:g}", {"beta_1_scale": s}) for s in UCB_SCALES]
+    out += [(f"phe beta_1_scale={s:g}", {"beta_1_scale": s, "exploration": "phe",
+                                         "phe_samples": 8, "phe_scale": 1.0})
+            for s in PHE_SCALES]
+    return out
+
+
+def spec(quick: bool, episodes: int) -> ExperimentSpec:
+    seeds = TUNING_SEEDS[:3] if quick else TUNING_SEEDS
+    runs = []
+    for inst in lb.instances("tuning", quick):
+        for algorithm, base in lb._algorithms(inst.geometry):
+            for _, hyper in settings():
+                for seed in seeds:
+                    runs.append(RunSpec(env="LinearMDP-v0", env_kwargs=inst.env_kwargs,
+                                        algorithm=algorithm, hyperparameters={**base, **hyper},
+                                        seed=seed, episodes=episodes))
+    return ExperimentSpec(name="exploration-study", runs=runs, root_seed=0)
+
+
+def _read(out: Path) -> list[dict[str, Any]]:
+    import pyarrow.parquet as pq
+
+    cols = {k: np.asarray(v) for k, v in pq.read_table(out / "episodes.parquet")
+            .to_pydict().items()}
+    configs = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))]
+    rows: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for cfg in configs:
+        kw = cfg["env_kwargs"]
+        inst = lb.Instance(kw["geometry"], int(kw["d"]), int(kw["horizon"]), int(kw["seed"]))
+        name = next(n for n, h in settings()
+                    if all(cfg.get(k) == v for k, v in h.items()) and
+                    (cfg.get("exploration", "ucb") == h.get("exploration", "ucb")))
+        key = (inst.name, cfg["algorithm"], name)
+        rows.setdefault(key, {"instance": inst.name, "algorithm": cfg["algorithm"],
+                              "setting": name, "v_star": float(cfg["optimal_value"]),
+                              "setting_label": cfg["setting"]})
+    for row in rows.values():
+        sel = (cols["algorithm"] == row["algorithm"]) & (cols["setting"] == row["setting_label"])
+        seeds = sorted(set(cols["seed"][sel].tolist()))
+        regret = np.array([cols["regret"][sel & (cols["seed"] == s)][
+            np.argsort(cols["episode"][sel & (cols["seed"] == s)])] for s in seeds])
+        phase = np.array([cols["phase"][sel & (cols["seed"] == s)][
+            np.argsort(cols["episode"][sel & (cols["seed"] == s)])] for s in seeds])
+        start = int(np.argmax(np.all(phase == 2, axis=0)))
+        tail = statistics.tail_length(regret.shape[1])
+        row["objective"] = float(regret[:, -tail:].mean()) / row["v_star"]
+        trend = statistics.tail_trend(regret[:, start:])
+        row["tail_class"] = statistics.classify_tail(trend) if trend else None
+        row["ratio"] = trend.ratio if trend else float("nan")
+        row["violations"] = int(cols["violations"][sel].sum())
+    return list(rows.values())
+
+
+def report(out: Path, protocol: dict[str, Any]) -> Path:
+    rows = _read(out / "results")
+    pairs = sorted({(r["instance"], r["algorithm"]) for r in rows})
+    names = [n for n, _ in settings()]
+    score = {n: float(np.mean([r["objective"] for r in rows if r["setting"] == n]))
+             for n in names}
+    clean = [n for n in names if all(r["violations"] == 0 for r in rows if r["setting"] == n)]
+    winner = min(clean, key=lambda n: (score[n], names.index(n))) if clean else None
+    lines = ["# Exploration study on the tuning instances", "",
+             f"Protocol: `protocol.json` (written before the first run). Rule: {protocol['rule']}",
+             "", f"**Selected: {winner}** (score {score.get(winner, float('nan')):.4f})", "",
+             "| setting | score (mean regret/V*, last 10%) | " +
+             " | ".join(f"{i} {a}" for i, a in pairs) + " | violations |",
+             "|---|---:|" + "---:|" * len(pairs) + "---:|"]
+    for n in names:
+        cells = []
+        for pair in pairs:
+            r = next(r for r in rows if (r["instance"], r["algorithm"]) == pair and
+                     r["setting"] == n)
+            cells.append(f"{100 * r['objective']:.2f}% ({r['tail_class']}, {r['ratio']:.2f})")
+        viol = sum(r["violations"] for r in rows if r["setting"] == n)
+        lines.append(f"| {n} | {100 * score[n]:.2f}% | " + " | ".join(cells) + f" | {viol} |")
+    lines += ["", "Cells: tail regret per episode as % of V* (tail class, end / mid-run "
+              "ratio of per-episode regret)."]
+    path = out / "study.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.exploration_study")
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--episodes", type=int, default=5000)
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    protocol = {"problems": [i.name for i in lb.instances("tuning", args.quick)],
+                "seeds": list(TUNING_SEEDS[:3] if args.quick else TUNING_SEEDS),
+                "episodes": args.episodes, "settings": dict(settings()),
+                "objective": "mean regret per episode over the last 10% of the run / V*, "
+                             "averaged over (instance, algorithm)",
+                "rule": "smallest score among settings with 0 violations; ties to the "
+                        "earlier setting"}
+    path = args.out / "protocol.json"
+    if not path.exists():
+        path.write_text(json.dumps(protocol, indent=1))
+    elif json.loads(path.read_text()) != json.loads(json.dumps(protocol)):
+        sys.exit(f"{path} declares another protocol")
+    run_experiment(spec(args.quick, args.episodes), args.out / "results", backend="local",
+                   quiet=True)
+    print(report(args.out, protocol))
+
+
+if __name__ == "__main__":
+    main()
