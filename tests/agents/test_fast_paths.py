@@ -103,3 +103,15 @@ def test_shared_blocks_rebuild_the_per_pair_layout_bit_for_bit():
     assert len(store.blocks) <= 4  # the grid, and the small sets (with 0.0 or -0.0)
     part, _ = store.chunk(5, 12, n_max)
     assert np.array_equal(part, got[5:12])
+
+
+def test_the_next_state_draw_is_generator_choice_without_its_checks():
+    from safelsvi.envs.linear_mdp import _draw
+
+    rng = np.random.default_rng(11)
+    for trial in range(300):
+        p = rng.dirichlet(np.full(int(rng.integers(2, 30)), 0.3))
+        a, b = np.random.default_rng(trial), np.random.default_rng(trial)
+        draws = [_draw(a, p) for _ in range(20)]
+        assert draws == [int(b.choice(len(p), p=p)) for _ in range(20)]
+        assert a.random() == b.random()  # the streams stay aligned
