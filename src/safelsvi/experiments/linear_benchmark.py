@@ -210,9 +210,16 @@ def _figure(rows: list[dict[str, Any]], fig_dir: Path) -> Path:
         axes[1].loglog(t, np.maximum(np.cumsum(per_episode), 1e-6), **kw)
         axes[2].plot(np.arange(1, r["regret"].shape[1] + 1),
                      np.cumsum(r["violations"].sum(axis=0)), **kw)
-    k = np.geomspace(10, max(r["regret"].shape[1] for r in rows), 20)
-    axes[0].loglog(k, 0.5 / np.sqrt(k), color="k", lw=1.2, ls=":", label=r"$\propto k^{-1/2}$")
-    axes[1].loglog(k, np.sqrt(k), color="k", lw=1.2, ls=":", label=r"$\propto \sqrt{K}$")
+    # the theorems' rate, anchored at the median curve at k = 10
+    k = np.geomspace(10, max(r["regret"].shape[1] - r["phase2_start"] for r in rows), 20)
+    at10 = np.median([r["regret"][:, r["phase2_start"]:][:, :10].mean() / r["v_star"]
+                      for r in rows])
+    axes[0].loglog(k, at10 * np.sqrt(10 / k), color="k", lw=1.2, ls=":",
+                   label=r"$\propto k^{-1/2}$")
+    axes[1].loglog(k, 10 * at10 * np.sqrt(k / 10), color="k", lw=1.2, ls=":",
+                   label=r"$\propto \sqrt{K}$")
+    total = max(int(r["violations"].sum()) for r in rows)
+    axes[2].set_ylim(0, max(1, 1.1 * total))
     axes[0].set(xlabel="phase-2 episode k", ylabel="regret per episode / V*")
     axes[1].set(xlabel="phase-2 episodes K", ylabel="cumulative regret / V*")
     axes[2].set(xlabel="episode", ylabel="cumulative violations")
