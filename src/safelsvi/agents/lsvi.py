@@ -33,6 +33,7 @@ from safelsvi.agents.planner import (
     Planner,
     SafeSet,
     evaluate,
+    q_base,
     q_bonus,
     safety_bonus,
     safety_width,
@@ -111,6 +112,11 @@ class OptimisticLSVI:
         self._greedy_memo: dict[tuple[int, Any], tuple[int, np.ndarray, Any]] = {}
         self._table_value: tuple[np.ndarray, float] | None = None  # last table and V^pi
         self._stacks: dict[int, _Stacked] = {}  # per h: every state's candidates, padded
+        # finite states, per h: the greedy index and admissible mask of every state
+        self._greedy_rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # finite states, per h: <phi, w> + b^k_h of every candidate, fixed between plans
+        # (kept with the w it was computed from: a plan replaces w^k_h)
+        self._q_base: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def _lam(self) -> float:
@@ -161,6 +167,7 @@ class OptimisticLSVI:
     def _parameters_changed(self) -> None:
         """w^k, the Gram matrices or gamma^k changed: forget the greedy steps computed."""
         self._greedy_memo.clear()
+        self._greedy_rows.clear()
 
     @staticmethod
     def _state_key(state: Any) -> Any:
@@ -230,27 +237,36 @@ class OptimisticLSVI:
 
         Computed once per (h, s) under the current parameters: the episode's play and the
         exact evaluation of pi_k after it share it."""
+        if self._n_states is not None:  # every state of step h at once
+            best, adm = self._greedy_row(h)
+            s = int(cands.state)
+            return int(best[s]), adm[s, :self._stacks[h].sizes[s]]
         key = (h, self._state_key(cands.state))
         hit = self._greedy_memo.get(key)
-        if hit is None and self._n_states is not None:
-            self._greedy_row(h)  # every state of step h at once
-            hit = self._greedy_memo[key]
-        elif hit is None:
+        if hit is None:
             q, adm = self._greedy_arrays(cands, h)
             i = int(np.argmax(np.where(adm, q, -np.inf)))
             hit = self._greedy_memo[key] = (i, adm, cands.actions[i])
         return hit[0], hit[1]
 
-    def _greedy_row(self, h: int) -> None:
-        """Line 13 at every state of a finite state space at step h, in one batch."""
+    def _greedy_row(self, h: int) -> tuple[np.ndarray, np.ndarray]:
+        """Line 13 at every state of a finite state space at step h, in one batch: the
+        greedy index (S,) and the admissible mask (S, N), kept until the parameters change.
+        <phi, w> + b^k_h changes only at a plan and is kept until the next one."""
+        row = self._greedy_rows.get(h)
+        if row is not None:
+            return row
         stack = self._stacked_candidates(h)
-        q, adm = evaluate(stack.phi, stack.valid, stack.upper, stack.lower, self._params(h),
+        params = self._params(h)
+        kept = self._q_base.get(h)
+        if kept is None or kept[0] is not params.w:
+            kept = self._q_base[h] = (params.w, q_base(stack.phi, params, self._bonus_beta))
+        base = kept[1]
+        q, adm = evaluate(stack.phi, stack.valid, stack.upper, stack.lower, params,
                           self._bonus_beta, self.planner.nu_at(stack.upper, stack.lower), self.H,
-                          self.safe)
-        best = np.argmax(np.where(adm, q, -np.inf), axis=1)
-        for s in range(self._n_states or 0):
-            self._greedy_memo[(h, s)] = (int(best[s]), adm[s, :stack.sizes[s]],
-                                         stack.actions[s, best[s]])
+                          self.safe, base=base)
+        row = self._greedy_rows[h] = (np.argmax(np.where(adm, q, -np.inf), axis=1), adm)
+        return row
 
     def _stacked_candidates(self, h: int) -> _Stacked:
         """The candidate sets of every state at step h, padded to one (S, N, d) batch."""
@@ -264,6 +280,9 @@ class OptimisticLSVI:
         """The current greedy action at (s, h) (phase-2 policy), without learning."""
         if not self._resolved:
             self._resolve(state)
+        if self._n_states is not None:
+            best, _ = self._greedy_row(h)
+            return self._stacked_candidates(h).actions[int(state), best[int(state)]].copy()
         hit = self._greedy_memo.get((h, self._state_key(state)))
         if hit is not None:  # the episode's play or an earlier call computed it
             return hit[2].copy()
@@ -308,10 +327,7 @@ class OptimisticLSVI:
         actions = []
         states = np.arange(n)
         for h in range(H):
-            memo = self._greedy_memo
-            if (h, 0) not in memo:
-                self._greedy_row(h)
-            index[h] = [memo[(h, s)][0] for s in range(n)]
+            index[h] = self._greedy_row(h)[0]
             actions.append(self._stacked_candidates(h).actions[states, index[h]])
         return index, np.stack(actions)
 

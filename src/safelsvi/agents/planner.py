@@ -25,7 +25,7 @@ import numpy as np
 from safelsvi import kernels
 from safelsvi.agents.storage import StepData, quad
 
-__all__ = ["Params", "Planner", "SafeSet", "evaluate", "q_bonus", "safety_bonus",
+__all__ = ["Params", "Planner", "SafeSet", "evaluate", "q_base", "q_bonus", "safety_bonus",
            "safety_width"]
 
 
@@ -57,9 +57,16 @@ def safety_bonus(width: np.ndarray, nu: Any, horizon: int) -> np.ndarray:
     return np.asarray(nu, dtype=float)[..., None] * width * horizon
 
 
+def q_base(phi: np.ndarray, p: Params, beta_1: float) -> np.ndarray:
+    """<phi, w^k_h> + b^k_h (line 12 without the safety bonus; with M perturbed fits the max
+    over them of <phi, w_m>): what of Q changes only when w is recomputed, shape (...)."""
+    lin = phi @ p.w if p.w.ndim == 1 else np.max(phi @ p.w.T, axis=-1)
+    return lin + q_bonus(phi, p, beta_1)
+
+
 def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.ndarray,
-             p: Params, beta_1: float, nu: Any, horizon: int, with_safe_set: bool
-             ) -> tuple[np.ndarray, np.ndarray]:
+             p: Params, beta_1: float, nu: Any, horizon: int, with_safe_set: bool,
+             base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Q^k_h and the admissibility of A^k_h(s) ∪ {a0} for batches of candidate sets.
 
     Args:
@@ -69,14 +76,14 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
         with_safe_set: False for the planner without a safe set (LSVI-UCB): Q has the
             bonus beta_1 ||phi|| alone and every valid candidate is admissible (the
             kernel's ``safe``).
+        base: :func:`q_base` of these features and parameters, if already computed.
 
     Returns:
         Q of shape (..., n) and admissible of shape (..., n).
     """
     # Q^k_h(s,a) = <phi, w> + beta_1 ||phi||_{(Lambda^Q)^-1} + g   (line 12, bonus b^k_h);
     # with M perturbed fits (LSVI-PHE) the max over them of <phi, w_m>, and beta_1 = 0
-    lin = phi @ p.w if p.w.ndim == 1 else np.max(phi @ p.w.T, axis=-1)
-    q = lin + q_bonus(phi, p, beta_1)
+    q = q_base(phi, p, beta_1) if base is None else base
     if not with_safe_set:
         return q, valid
     x = phi - phi[..., :1, :]  # x = phi(s,a) - phi(s,a0)
