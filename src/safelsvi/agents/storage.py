@@ -100,12 +100,22 @@ class SharedCandidates:
         self.blocks: list[np.ndarray] = []  # (d, n_g): varying coordinates, 0 elsewhere
         self.masks: list[np.ndarray] = []  # (d,) the coordinates shared by the candidates
         self._index: dict[tuple[int, bytes, bytes], int] = {}
+        # arrays already split (finite problems pass their cached candidate sets again):
+        # id -> (the array, its block); the candidate sets are never written to
+        self._seen: dict[int, tuple[np.ndarray, int]] = {}
         self.gid = Grow((), dtype=np.int64)
         self.a0 = Grow((d,))
         self.const = Grow((d,))
         self.n_max = 1
 
     def add(self, phi: np.ndarray) -> None:
+        known = self._seen.get(id(phi))
+        if known is not None and known[0] is phi:  # the same array again (a cached set)
+            g = known[1]
+            self.gid.append(g)
+            self.a0.append(phi[0])
+            self.const.append(phi[1] if phi.shape[0] > 1 else np.zeros(self.d))
+            return
         cands = phi[1:]
         n = cands.shape[0]
         bits = cands.view(np.int64)  # bit equality: -0.0 and 0.0 are not merged
@@ -123,6 +133,8 @@ class SharedCandidates:
         self.a0.append(phi[0])
         self.const.append(cands[0] if n else np.zeros(self.d))
         self.n_max = max(self.n_max, n + 1)
+        if len(self._seen) < 4096:
+            self._seen[id(phi)] = (phi, g)  # the array is kept alive with its id
 
     def chunk(self, lo: int, hi: int, n_max: int) -> tuple[np.ndarray, np.ndarray]:
         """Rows [lo, hi) as the per-pair layout stores them: (rows, d, n_max) features
