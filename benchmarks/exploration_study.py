@@ -1,6 +1,7 @@
 """Which optimism learns on exact linear MDPs: a declared study on the *tuning* instances.
 
 ``python -m benchmarks.exploration_study OUT [--episodes N] [--quick]``
+``python -m benchmarks.exploration_study OUT --evaluate SETTING [--evaluate SETTING] ...``
 
 Protocol (written to ``OUT/protocol.json`` before the first run):
 
@@ -43,6 +44,17 @@ from safelsvi.experiments.spec import ExperimentSpec, RunSpec
 
 UCB_SCALES = (1e-4, 1e-3, 1e-2, 1e-1)
 PHE_SCALES = (1e-3, 1e-2, 1e-1)
+#: problems of another shape than the family's (other d, number of actions and H), as a
+#: user's own would be: "bring your own", never tuned on
+OTHER_SHAPE = tuple(lb.Instance(g, 8, 4, 301) for g in lb.GEOMETRIES)
+OTHER_ACTIONS = 30
+
+
+def _env_kwargs(inst: lb.Instance) -> dict[str, Any]:
+    if inst in OTHER_SHAPE:
+        return {"geometry": inst.geometry, "d": inst.d, "horizon": inst.horizon,
+                "n_actions": OTHER_ACTIONS, "seed": inst.seed}
+    return inst.env_kwargs
 
 
 def settings() -> list[tuple[str, dict[str, Any]]]:
@@ -53,17 +65,27 @@ def settings() -> list[tuple[str, dict[str, Any]]]:
     return out
 
 
-def spec(quick: bool, episodes: int) -> ExperimentSpec:
-    seeds = TUNING_SEEDS[:3] if quick else TUNING_SEEDS
+def problems(split: str, quick: bool) -> list[lb.Instance]:
+    """The tuning instances; or the evaluation instances and the problems of another shape."""
+    if split == "tuning":
+        return lb.instances("tuning", quick)
+    return lb.instances("evaluation", quick) + list(OTHER_SHAPE)
+
+
+def spec(quick: bool, episodes: int, split: str = "tuning",
+         chosen: list[str] | None = None) -> ExperimentSpec:
+    seeds = (TUNING_SEEDS if split == "tuning" else lb.EVALUATION_SEEDS)[:3 if quick else None]
     runs = []
-    for inst in lb.instances("tuning", quick):
+    for inst in problems(split, quick):
         for algorithm, base in lb._algorithms(inst.geometry):
-            for _, hyper in settings():
+            for name, hyper in settings():
+                if chosen is not None and name not in chosen:
+                    continue
                 for seed in seeds:
-                    runs.append(RunSpec(env="LinearMDP-v0", env_kwargs=inst.env_kwargs,
+                    runs.append(RunSpec(env="LinearMDP-v0", env_kwargs=_env_kwargs(inst),
                                         algorithm=algorithm, hyperparameters={**base, **hyper},
                                         seed=seed, episodes=episodes))
-    return ExperimentSpec(name="exploration-study", runs=runs, root_seed=0)
+    return ExperimentSpec(name=f"exploration-study-{split}", runs=runs, root_seed=0)
 
 
 def _read(out: Path) -> list[dict[str, Any]]:
@@ -103,14 +125,18 @@ def _read(out: Path) -> list[dict[str, Any]]:
 def report(out: Path, protocol: dict[str, Any]) -> Path:
     rows = _read(out / "results")
     pairs = sorted({(r["instance"], r["algorithm"]) for r in rows})
-    names = [n for n, _ in settings()]
+    names = [n for n, _ in settings() if n in {r["setting"] for r in rows}]
     score = {n: float(np.mean([r["objective"] for r in rows if r["setting"] == n]))
              for n in names}
     clean = [n for n in names if all(r["violations"] == 0 for r in rows if r["setting"] == n)]
     winner = min(clean, key=lambda n: (score[n], names.index(n))) if clean else None
-    lines = ["# Exploration study on the tuning instances", "",
+    split = protocol.get("split", "tuning")
+    title = ("Exploration study on the tuning instances" if split == "tuning" else
+             "The selected setting against the default on problems no selection saw")
+    lines = [f"# {title}", "",
              f"Protocol: `protocol.json` (written before the first run). Rule: {protocol['rule']}",
-             "", f"**Selected: {winner}** (score {score.get(winner, float('nan')):.4f})", "",
+             "", (f"**Selected: {winner}** (score {score.get(winner, float('nan')):.4f})"
+                  if split == "tuning" else f"Lowest score: {winner}"), "",
              "| setting | score (mean regret/V*, last 10%) | " +
              " | ".join(f"{i} {a}" for i, a in pairs) + " | violations |",
              "|---|---:|" + "---:|" * len(pairs) + "---:|"]
@@ -134,11 +160,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("out", type=Path)
     parser.add_argument("--episodes", type=int, default=5000)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--evaluate", metavar="SETTING", action="append", default=None,
+                        help="evaluate these settings (names as in study.md) on the "
+                             "evaluation instances and the problems of another shape, "
+                             "with the evaluation seeds, instead of tuning")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    protocol = {"problems": [i.name for i in lb.instances("tuning", args.quick)],
-                "seeds": list(TUNING_SEEDS[:3] if args.quick else TUNING_SEEDS),
-                "episodes": args.episodes, "settings": dict(settings()),
+    split = "evaluation" if args.evaluate else "tuning"
+    seeds = (TUNING_SEEDS if split == "tuning" else lb.EVALUATION_SEEDS)[
+        :3 if args.quick else None]
+    protocol = {"split": split,
+                "problems": [i.name for i in problems(split, args.quick)],
+                "seeds": list(seeds), "episodes": args.episodes,
+                "settings": {n: h for n, h in settings()
+                             if args.evaluate is None or n in args.evaluate},
                 "objective": "mean regret per episode over the last 10% of the run / V*, "
                              "averaged over (instance, algorithm)",
                 "rule": "smallest score among settings with 0 violations; ties to the "
@@ -148,8 +183,8 @@ def main(argv: list[str] | None = None) -> None:
         path.write_text(json.dumps(protocol, indent=1))
     elif json.loads(path.read_text()) != json.loads(json.dumps(protocol)):
         sys.exit(f"{path} declares another protocol")
-    run_experiment(spec(args.quick, args.episodes), args.out / "results", backend="local",
-                   quiet=True)
+    run_experiment(spec(args.quick, args.episodes, split, args.evaluate), args.out / "results",
+                   backend="local", quiet=True)
     print(report(args.out, protocol))
 
 

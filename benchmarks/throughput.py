@@ -115,6 +115,18 @@ def _tree(rev: str | None) -> Path:
     return path
 
 
+WARMUP = ("import warnings, safelsvi; warnings.simplefilter('ignore'); "
+          "safelsvi.train('LinearMDP-v0', 'ncs-lsvi', 30, k_prime=5, "
+          "update_schedule='doubling'); safelsvi.train('Merge-v0', 'ncs-lsvi', 20, k_prime=5)")
+
+
+def warm_up(tree: Path) -> None:
+    """Compile (or load) the tree's Numba kernels once, outside every measurement."""
+    env = dict(os.environ, PYTHONPATH=str(tree / "src"))
+    subprocess.run([sys.executable, "-c", WARMUP], check=True, capture_output=True, env=env,
+                   cwd=str(tree))
+
+
 def measure(case: str, tree: Path) -> dict[str, Any]:
     """One fresh process on ``tree``'s sources."""
     env = dict(os.environ, PYTHONPATH=str(tree / "src"))
@@ -156,6 +168,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"unknown case {unknown[0]!r}; known: {', '.join(CASES)}")
     here = _tree(args.this)
     other = _tree(args.against) if args.against else None
+    for tree in [here] + ([other] if other is not None else []):
+        warm_up(tree)
     rows = []
     for case in args.cases:
         mine, theirs = [], []

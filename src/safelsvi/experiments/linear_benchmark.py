@@ -44,7 +44,9 @@ from typing import Any
 import numpy as np
 
 from safelsvi.experiments import statistics
+from safelsvi.experiments.runner import run_experiment
 from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+from safelsvi.experiments.style import FULL_WIDTH_IN, new_figure, save
 
 __all__ = [
     "DIMENSIONS",
@@ -189,8 +191,6 @@ def _table(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def _figure(rows: list[dict[str, Any]], fig_dir: Path) -> Path:
-    from safelsvi.experiments.style import FULL_WIDTH_IN, new_figure, save
-
     fig = new_figure(FULL_WIDTH_IN, 2.6)
     axes = fig.subplots(1, 3)
     colours = {"local-point": "tab:blue", "star": "tab:orange"}
@@ -255,8 +255,6 @@ def write_benchmark(out: str | Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from safelsvi.experiments.runner import run_experiment
-
     parser = argparse.ArgumentParser(prog="python -m safelsvi.experiments.linear_benchmark",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, type=Path)
