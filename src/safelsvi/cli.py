@@ -426,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--k-prime", default=None, metavar="LIST",
                       help="K' of each configuration: 300 or 1,300,2000 (one study)")
     tune.add_argument("--grid", action="append", metavar="NAME=LOW:HIGH:N|V1,V2",
-                      help="a searched multiplier (beta_1_scale, nu_scale, lam) on a log grid "
+                      help="a searched multiplier (beta_1_scale, nu_scale) on a log grid "
                            "or a list; repeatable; default: the paper study's 5 x 5 grid")
     default_seeds = f"{min(TUNING_SEEDS)}-{max(TUNING_SEEDS)}"
     tune.add_argument("--tuning-seeds", default=default_seeds, metavar="SEEDS",

@@ -177,6 +177,7 @@ def _cli(*args, cwd=None):
 
 @pytest.mark.parametrize(("extra", "match"), [
     (["--grid", "beta_2_scale=0.5,1"], "beta_2_scale decides safety"),
+    (["--grid", "lam=0.01,1"], "lam decides safety"),
     (["--grid", "nu_scale=-1,1"], "finite numbers > 0"),
     (["--grid", "nu_scale="], "--grid"),
     (["--eval-seeds", "1000-1001"], "overlap"),

@@ -4,14 +4,15 @@ Only beta_2 enters the estimated safe set A^k_h(s) (Section 4); beta_1 (the Q bo
 line 12) and nu (the weight of the safety bonus g^k_{h,nu}) do not.  Scaling them changes
 the constants of the regret bounds of Theorems 5.1 and 5.4 and never the safety guarantee,
 so every trial of a study over them is as safe as the algorithm itself.  A study refuses
-the parameters that decide safety: beta_2, its scale and form, S, sigma and delta.
+the parameters that decide safety: beta_2, its scale and form, S, sigma, delta and
+lambda (which enters Lambda^gamma, gamma^k and beta_2).
 
 The protocol, declared before any number is seen and written to ``study.json`` first:
 
 * **configurations**: what is tuned (environment, algorithm, fixed hyperparameters such as
   K' and the update schedule, episodes);
 * **search space**: a grid of positive multipliers, ``beta_1_scale`` (on Theorem 5.4's
-  beta_1) and ``nu_scale`` (on nu = 2/tau), optionally ``lam``;
+  beta_1) and ``nu_scale`` (on nu = 2/tau);
 * **objective** (smaller is better), one number per trial (configuration, grid point,
   tuning seed): ``"regret"``, the mean regret per episode over the last
   ``window`` fraction of phase 2 divided by V*(s1) (exact environments), or ``"return"``,
@@ -70,11 +71,12 @@ __all__ = [
     "run_study",
 ]
 
-#: Parameters a study may search over (multipliers of the formulas; lambda optionally).
-TUNABLE = ("beta_1_scale", "nu_scale", "lam")
-#: Parameters that decide safety: never tuned for regret.
+#: Parameters a study may search over (multipliers of the formulas).
+TUNABLE = ("beta_1_scale", "nu_scale")
+#: Parameters that decide safety: never tuned for regret.  lambda is one of them: it enters
+#: Lambda^gamma_h, gamma^k_h and beta_2 (Section 4), that is the estimated safe set.
 SAFETY_SIDE = ("beta_2", "beta_2_scale", "beta_2_form", "gamma_norm_bound", "sigma", "delta",
-               "tau", "epsilon")
+               "tau", "epsilon", "lam")
 OBJECTIVES = ("auto", "regret", "return")
 RULES = ("pooled", "per-configuration")
 #: The theory's point: both multipliers 1 (Theorem 5.4's beta_1, nu = 2/tau).
