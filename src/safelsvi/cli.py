@@ -273,14 +273,30 @@ def _write_figures_and_report(out_dir: Any, args: argparse.Namespace) -> None:
         _note(args, f"{function}: {shown}")
 
 
+def _warn_tuning_seeds(spec: Any) -> None:
+    """One line on stderr when an experiment's seeds are tuning seeds: its runs replay the
+    streams the practical preset was selected on, so they are not held out."""
+    overlap = sorted({run.seed for run in spec.runs} & set(TUNING_SEEDS))
+    if overlap:
+        which = (f"seed {overlap[0]} is a tuning seed" if len(overlap) == 1 else
+                 f"seeds {', '.join(map(str, overlap))} are tuning seeds")
+        print(f"safelsvi: warning: {which} "
+              f"(presets.TUNING_SEEDS): these runs replay the tuning streams and are not "
+              f"held-out evaluations", file=sys.stderr)
+
+
 def _run(args: argparse.Namespace) -> int:
-    out = _execute(_run_spec(args), args)
+    spec = _run_spec(args)
+    _warn_tuning_seeds(spec)
+    out = _execute(spec, args)
     _note(args, f"results in {out}")
     return 0
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    out = _execute(_with_preset(load_sweep(args.spec), args.preset), args)
+    spec = _with_preset(load_sweep(args.spec), args.preset)
+    _warn_tuning_seeds(spec)
+    out = _execute(spec, args)
     _note(args, f"results in {out}")
     return 0
 

@@ -202,6 +202,25 @@ def test_run_cli_takes_a_preset_and_records_it(tmp_path):
     assert cfg["preset"] == "theory" and cfg["lam"] == 1.0 and cfg["nu_scale"] == 1.0
 
 
+def test_run_and_sweep_warn_in_one_line_when_their_seeds_are_tuning_seeds(tmp_path):
+    args = ("LinearMDP-v0", "ncs-lsvi", "--episodes", "3", "--k-prime", "1", "--backend",
+            "serial", "--quiet")
+    res = _cli("run", *args, "--seeds", "999-1001", "--out", str(tmp_path / "a"))
+    assert res.returncode == 0, res.stderr
+    warning = [line for line in res.stderr.splitlines() if "warning" in line]
+    assert warning == [line for line in warning if "seeds 1000, 1001 are tuning seeds" in line]
+    assert len(warning) == 1
+    clean = _cli("run", *args, "--seeds", "0-1", "--out", str(tmp_path / "b"))
+    assert clean.returncode == 0 and "tuning seeds" not in clean.stderr
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "s"\nseeds = [1004]\n[[grid]]\nenv = "LinearMDP-v0"\n'
+                     'algorithm = "safe-baseline"\nepisodes = 2\n')
+    res = _cli("sweep", str(sweep), "--backend", "serial", "--quiet", "--out",
+               str(tmp_path / "c"))
+    assert res.returncode == 0, res.stderr
+    assert "seed 1004 is a tuning seed" in res.stderr
+
+
 def test_a_users_module_env_id_runs(tmp_path):
     (tmp_path / "my_envs.py").write_text(
         "import gymnasium as gym\n"
