@@ -479,3 +479,25 @@ class ScalarConstraintValue(RingRobotEnv):
 def test_cost_semantics_are_checked(variant, message):
     with pytest.raises(EnvCheckError, match=message):
         check_env(variant())
+
+
+# ---------------------------------------------------------------------------- gamma_norm
+def _ring_with_norm(norm):
+    env = RingRobotEnv()
+    env.constraints = (LinearConstraint("wear", upper=(0.4, 0.35, 0.3, 0.3), gamma_norm=norm,
+                                        relative=True),)
+    return env
+
+
+def test_a_declared_gamma_norm_below_the_true_one_fails():
+    with pytest.raises(EnvCheckError, match=r"declares gamma_norm = 0\.01 at h=0"):
+        check_env(_ring_with_norm(0.01))
+    # on the differences x = (a - a0)(e_{n+s} - e_s) gamma*_h acts with norm
+    # g_h ||k|| / sqrt(2): the example declares exactly that, and 1% below it at h = 3 fails
+    env = RingRobotEnv()
+    true = env.constraints[0].gamma_norm
+    assert "declared gamma_norm bounds ||gamma*_h|| on the feature differences" in \
+        check_env(env).passed
+    low = (*true[:3], 0.99 * true[3])
+    with pytest.raises(EnvCheckError, match="at h=3"):
+        check_env(_ring_with_norm(low))

@@ -42,7 +42,9 @@ Optional environment hooks that enable more checks
     the exact linear model: probabilities of shape ``(n, S)``, ``mu`` of shape ``(d, S)``
     (or ``(S, d)``), ``theta`` of shape ``(d,)``, ``gamma`` of shape ``(d,)`` or ``(m, d)``.
     With all four, Assumption 2.1 is checked exactly; otherwise the constraint values are
-    checked to be linear in phi by least squares.
+    checked to be linear in phi by least squares.  With ``gamma(h)``, a constraint's
+    declared ``gamma_norm`` is checked against the norm of gamma*_h on the span of the
+    feature differences x = phi(s, a) - phi(s, a0) (what the safety regression sees).
 ``in_feature_set(state, x, h)`` and ``feature_set_samples(state, h, n, rng)``
     membership of points ``x`` of shape ``(n, d)`` in F_s (a boolean array of shape ``(n,)``)
     and ``n`` points of F_s; they enable the geometric checks of Assumptions 3.1 and 3.2.
@@ -146,6 +148,7 @@ def check_env(
     protocol.check_seeding()
     protocol.check_sampler(radius)
     assumptions.check_assumptions(radius)
+    assumptions.check_gamma_norm()
     measured = measure_misspecification(ctx)
     ctx.report.misspecification = {**measured, "lines": describe(measured)}
     return ctx.report

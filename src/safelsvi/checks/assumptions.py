@@ -79,6 +79,45 @@ class AssumptionChecks:
         if "3.2" in declared:
             self.check_local_point(eps)
 
+    def check_gamma_norm(self) -> None:
+        """A declared ``gamma_norm`` bounds the norm of gamma*_h (``gamma(h)``, when offered)
+        where it acts: on the feature differences x = phi(s, a) - phi(s, a0) that the
+        safety regression sees (Section 4, Remark 2.4).  The checked part is the projection
+        of gamma*_h onto the span of the differences at the checked states: a declared norm
+        below it is false, and beta_2 (through S, which the agent compares with it) would
+        then rest on a wrong bound."""
+        ctx = self.ctx
+        name = "declared gamma_norm bounds ||gamma*_h|| on the feature differences"
+        declared = [c.gamma_norm is not None for c in ctx.constraints]
+        gamma = ctx.hook("gamma")
+        if not any(declared):
+            ctx.skipped(name, "no constraint declares gamma_norm")
+            return
+        if gamma is None:
+            ctx.skipped(name, "no gamma(h) hook")
+            return
+        for h in sorted({v.h for v in ctx.visits}):
+            diffs = [v.phi - v.phi0[None, :] for v in ctx.visits if v.h == h]
+            X = np.vstack(diffs) if diffs else np.zeros((0, ctx.d))
+            if not len(X) or not np.any(X):
+                continue
+            _, sing, vt = np.linalg.svd(X, full_matrices=False)
+            basis = vt[sing > 1e-10 * sing[0]]  # the span of the differences
+            G = np.asarray(gamma(h), dtype=float)
+            G = G.reshape(1, ctx.d) if G.shape == (ctx.d,) else G
+            G = G.T if G.shape == (ctx.d, ctx.m) and ctx.m != ctx.d else G
+            for j, c in enumerate(ctx.constraints):
+                bound = c.gamma_norm_at(h)
+                if bound is None:
+                    continue
+                acting = float(np.linalg.norm(basis @ G[j]))
+                if exceeds(acting, bound, ctx.tol):
+                    ctx.fail(f"constraint {c.name!r} declares gamma_norm = {bound:.6g} at "
+                             f"h={h}, but gamma(h) has norm {acting:.6g} on the feature "
+                             f"differences (its projection on their span, {len(basis)} of "
+                             f"{ctx.d} dimensions)")
+        ctx.passed(name)
+
     def check_linear(self) -> None:
         ctx = self.ctx
         name = ASSUMPTION_NAMES["2.1"]
