@@ -501,3 +501,13 @@ def test_a_declared_gamma_norm_below_the_true_one_fails():
     low = (*true[:3], 0.99 * true[3])
     with pytest.raises(EnvCheckError, match="at h=3"):
         check_env(_ring_with_norm(low))
+
+
+def test_an_unsafe_a0_of_a_relative_constraint_is_quoted_in_relative_values():
+    env = RingRobotEnv()
+    env.constraints = (LinearConstraint("wear", lower=0.1, upper=0.4, relative=True),)
+    with pytest.raises(EnvCheckError) as info:
+        check_env(env)
+    text = str(info.value)
+    assert "value of constraint 'wear' relative to a0's known value (0.15) is 0," in text
+    assert "expected in [0.1, 0.4]" in text and "true value" not in text

@@ -142,9 +142,12 @@ class ProtocolChecks:
                 j = int(np.argmin(margins))
                 c = ctx.constraints[j]
                 lo, up = c.bounds(h if c.step_dependent else None)
+                # a relative constraint bounds c - c(a0): quote that value, not c itself
+                value = (f"value of constraint {c.name!r} relative to a0's known value "
+                         f"({known[j]:.10g}) is {true0[j] - known[j]:.10g}" if c.relative else
+                         f"true value of constraint {c.name!r} is {true0[j]:.10g}")
                 ctx.fail(f"safe_action() at {where}: a0 = {fmt(a0)} is unsafe (Assumption 2.3): "
-                         f"true value of constraint {c.name!r} is {true0[j]:.10g}, expected in "
-                         f"[{lo}, {up}]")
+                         f"{value}, expected in [{lo}, {up}]")
             if not ctx.close(known, true0):
                 ctx.fail(f"safe_action_constraint_values() at {where}: expected the true value "
                          f"of a0 = {fmt(a0)}, {fmt(true0)} (Assumption 2.3 / Remark 2.4), "
