@@ -23,6 +23,7 @@ SeedSequence, and every worker runs BLAS single-threaded.
 from __future__ import annotations
 
 import concurrent.futures
+import concurrent.futures.process
 import multiprocessing
 import os
 import threading
@@ -105,25 +106,74 @@ def _thread_env() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def run_local(tasks: Sequence[Mapping[str, Any]], *, workers: int | None = None,
-              ray_address: str | None = None, progress: Any) -> None:
-    n = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
+#: Pools of all the workers a run may break (a worker killed: SIGKILL, the OOM killer)
+#: before the unfinished runs go one per process; and the times one run may kill its own
+#: process there before the experiment stops on it.
+POOL_RESTARTS = 2
+RUN_RETRIES = 2
+
+
+class _PoolBroken(Exception):
+    """A worker process died; ``unfinished`` are the tasks without a result."""
+
+    def __init__(self, unfinished: list[Mapping[str, Any]]) -> None:
+        super().__init__(f"{len(unfinished)} runs unfinished")
+        self.unfinished = unfinished
+
+
+def _pool_round(tasks: Sequence[Mapping[str, Any]], n: int, progress: Any) -> None:
+    """The tasks on a fresh pool of n workers; _PoolBroken if a worker dies."""
     context = multiprocessing.get_context("spawn")
     with _thread_env(), concurrent.futures.ProcessPoolExecutor(
             max_workers=n, mp_context=context, initializer=_init_worker) as pool:
         futures = {pool.submit(execute_run, task): task for task in tasks}
+        done: set[Any] = set()
         try:
             for future in concurrent.futures.as_completed(futures):
                 task = futures[future]
                 try:
                     result = future.result()
+                except concurrent.futures.process.BrokenProcessPool:
+                    raise _PoolBroken([t for f, t in futures.items() if f not in done]) from None
                 except Exception as exc:
                     raise _failed(task, exc) from exc
+                done.add(future)
                 progress.run_finished(task, result)
         except BaseException:
             for future in futures:
                 future.cancel()
             raise
+
+
+def run_local(tasks: Sequence[Mapping[str, Any]], *, workers: int | None = None,
+              ray_address: str | None = None, progress: Any) -> None:
+    """The tasks on a process pool.  A worker that dies takes the pool with it: the runs
+    without a result are run again on a fresh pool (every finished run's files are kept,
+    and a run rerun from its seed gives the same files), up to ``POOL_RESTARTS`` times;
+    then each unfinished run goes alone in its own process, so that a run that keeps
+    killing its process is found and named (RunFailedError, after ``RUN_RETRIES``
+    retries) while the others finish."""
+    n = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
+    remaining = list(tasks)
+    for _ in range(POOL_RESTARTS + 1):
+        try:
+            _pool_round(remaining, n, progress)
+            return
+        except _PoolBroken as broken:
+            remaining = broken.unfinished
+    failed = None
+    for task in remaining:  # one process per run: a death is that run's
+        for attempt in range(RUN_RETRIES + 1):
+            try:
+                _pool_round([task], 1, progress)
+                break
+            except _PoolBroken:
+                if attempt == RUN_RETRIES:
+                    failed = failed or task
+    if failed is not None:
+        raise RunFailedError(f"run {failed['run_id']} lost its worker process "
+                             f"{RUN_RETRIES + 1} times in a row (killed: SIGKILL, or out of "
+                             f"memory?); every other run finished and is kept")
 
 
 # --------------------------------------------------------------------------------- ray
@@ -149,7 +199,9 @@ def run_ray(tasks: Sequence[Mapping[str, Any]], *, workers: int | None = None,
             ray.init(num_cpus=workers or 2, include_dashboard=False, **common)
         started = True
     try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(execute_run)
+        # a task whose worker dies is retried by Ray (system failures only; an exception
+        # the run raises is not retried), RUN_RETRIES times as on the local pool
+        remote = ray.remote(num_cpus=1, max_retries=RUN_RETRIES)(execute_run)
         if not started:  # a Ray initialised elsewhere: the thread limits go per task
             remote = remote.options(runtime_env={"env_vars": dict(THREAD_ENV)})
         refs = {}
