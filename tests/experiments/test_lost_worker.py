@@ -69,7 +69,8 @@ def _die(task, callback=None):  # a run that kills its own process, every time
 
 def test_a_run_that_keeps_killing_its_worker_is_named(monkeypatch):
     class Progress:
-        finished: list = []
+        def __init__(self):
+            self.finished = []
 
         def run_finished(self, task, result):
             self.finished.append(task["run_id"])
