@@ -129,7 +129,8 @@ def candidate_set(problem: Any, state: Any, h: int, d: int) -> Candidates:
     a0 = problem.safe_action(state, h)
     cands = np.asarray(problem.candidate_actions(state, h))
     actions = np.concatenate([np.asarray(a0)[None, ...], cands], axis=0)
-    phi = np.asarray(problem.features(state, actions, h), dtype=float)
+    # a copy the candidate set owns (an environment may reuse its output buffer)
+    phi = np.array(problem.features(state, actions, h), dtype=float)
     if phi.shape != (actions.shape[0], d):
         raise ProblemError(f"features(state, actions, h={h}) returned shape {phi.shape}, "
                            f"expected {(actions.shape[0], d)}")

@@ -92,9 +92,11 @@ class OptimisticLSVI:
         # the 2^k schedule plans rarely: its next-state candidates are kept as shared blocks
         # (memory linear in the transitions, storage.SharedCandidates)
         shared = getattr(self.config, "update_schedule", "every") == "doubling"
+        space = getattr(p, "observation_space", None)
+        finite = isinstance(space, spaces.Discrete) and int(getattr(space, "start", 0)) == 0
         self.steps = [
             StepData(self.d, self.m, self._lam, self._refactor_every, store_next=h < self.H - 1,
-                     shared=shared)
+                     shared=shared, cached_candidates=finite)
             for h in range(self.H)
         ]
         self.k = 0  # episodes played
@@ -103,9 +105,7 @@ class OptimisticLSVI:
         self.guarantee_notes: list[str] = []
         # a finite state space (Discrete): candidate sets are cached per (s, h) and pi_k is
         # evaluated as a table over every state at once
-        space = getattr(p, "observation_space", None)
-        self._n_states = int(space.n) if isinstance(space, spaces.Discrete) and int(
-            getattr(space, "start", 0)) == 0 else None
+        self._n_states = int(space.n) if finite else None
         self._candidate_cache: dict[tuple[int, int], Candidates] = {}
         # the greedy step (line 13) per (h, state) under the current parameters; cleared
         # whenever w, the Gram matrices or gamma^k change (a plan or a stored transition)

@@ -95,8 +95,9 @@ class SharedCandidates:
     values) block.  :meth:`chunk` rebuilds the kernel's (rows, d, n_max) batch exactly.
     """
 
-    def __init__(self, d: int) -> None:
+    def __init__(self, d: int, remember: bool = False) -> None:
         self.d = d
+        self.remember = remember  # the same candidate arrays come again (a finite problem)
         self.blocks: list[np.ndarray] = []  # (d, n_g): varying coordinates, 0 elsewhere
         self.masks: list[np.ndarray] = []  # (d,) the coordinates shared by the candidates
         self._index: dict[tuple[int, bytes, bytes], int] = {}
@@ -133,7 +134,7 @@ class SharedCandidates:
         self.a0.append(phi[0])
         self.const.append(cands[0] if n else np.zeros(self.d))
         self.n_max = max(self.n_max, n + 1)
-        if len(self._seen) < 4096:
+        if self.remember and len(self._seen) < 4096:
             self._seen[id(phi)] = (phi, g)  # the array is kept alive with its id
 
     def chunk(self, lo: int, hi: int, n_max: int) -> tuple[np.ndarray, np.ndarray]:
@@ -192,7 +193,7 @@ class StepData:
     """Everything stored for step h, from both phases (Algorithm 1: all data is used)."""
 
     def __init__(self, d: int, m: int, lam: float, refactor_every: int, store_next: bool,
-                 shared: bool = False):
+                 shared: bool = False, cached_candidates: bool = False):
         self.q_reg = RidgeRegression(d, lam, 0, refactor_every)  # Lambda^{k,Q}_h
         self.g_reg = RidgeRegression(d, lam, m, refactor_every)  # Lambda^{k,gamma}_h, gamma^k_h
         self.phi = Grow((d,))
@@ -207,7 +208,7 @@ class StepData:
         self.next_upper = Grow((m,))
         self.next_lower = Grow((m,))
         # the shared-block layout (the per-pair arrays above then stay empty)
-        self.shared = SharedCandidates(d) if shared else None
+        self.shared = SharedCandidates(d, remember=cached_candidates) if shared else None
         # cached forms; None once dropped (every later sync is then exact and transient)
         self.qq: Grow | None = Grow((1,))  # cached ||phi'||^2 in (Lambda^Q_{h+1})^-1
         self.qg: Grow | None = Grow((1,))  # cached ||x'||^2 in (Lambda^gamma_{h+1})^-1
