@@ -89,37 +89,19 @@ def spec(quick: bool, episodes: int, split: str = "tuning",
 
 
 def _read(out: Path) -> list[dict[str, Any]]:
-    import pyarrow.parquet as pq
-
-    cols = {k: np.asarray(v) for k, v in pq.read_table(out / "episodes.parquet")
-            .to_pydict().items()}
-    configs = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))]
-    rows: dict[tuple[str, str, str], dict[str, Any]] = {}
-    for cfg in configs:
-        kw = cfg["env_kwargs"]
-        inst = lb.Instance(kw["geometry"], int(kw["d"]), int(kw["horizon"]), int(kw["seed"]))
-        name = next(n for n, h in settings()
-                    if all(cfg.get(k) == v for k, v in h.items()) and
-                    (cfg.get("exploration", "ucb") == h.get("exploration", "ucb")))
-        key = (inst.name, cfg["algorithm"], name)
-        rows.setdefault(key, {"instance": inst.name, "algorithm": cfg["algorithm"],
-                              "setting": name, "v_star": float(cfg["optimal_value"]),
-                              "setting_label": cfg["setting"]})
-    for row in rows.values():
-        sel = (cols["algorithm"] == row["algorithm"]) & (cols["setting"] == row["setting_label"])
-        seeds = sorted(set(cols["seed"][sel].tolist()))
-        regret = np.array([cols["regret"][sel & (cols["seed"] == s)][
-            np.argsort(cols["episode"][sel & (cols["seed"] == s)])] for s in seeds])
-        phase = np.array([cols["phase"][sel & (cols["seed"] == s)][
-            np.argsort(cols["episode"][sel & (cols["seed"] == s)])] for s in seeds])
-        start = int(np.argmax(np.all(phase == 2, axis=0)))
+    """The benchmark's rows (linear_benchmark._rows), named by setting, with the objective."""
+    rows = lb._rows(out)
+    for row in rows:
+        cfg = row["config"]
+        row["setting"] = next(n for n, h in settings()
+                              if all(cfg.get(k) == v for k, v in h.items()) and
+                              cfg.get("exploration", "ucb") == h.get("exploration", "ucb"))
+        regret, trend = row["regret"], row["trend"]
         tail = statistics.tail_length(regret.shape[1])
         row["objective"] = float(regret[:, -tail:].mean()) / row["v_star"]
-        trend = statistics.tail_trend(regret[:, start:])
-        row["tail_class"] = statistics.classify_tail(trend) if trend else None
         row["ratio"] = trend.ratio if trend else float("nan")
-        row["violations"] = int(cols["violations"][sel].sum())
-    return list(rows.values())
+        row["violations"] = int(row["violations"].sum())
+    return rows
 
 
 def report(out: Path, protocol: dict[str, Any]) -> Path:

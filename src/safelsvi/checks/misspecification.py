@@ -47,6 +47,22 @@ def _fit(rows: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, Any] | None:
             "value_range": [float(np.min(Y)), float(np.max(Y))]}
 
 
+def _worst_fit(ctx: CheckContext, by_h: dict[int, list], oracle: Any) -> dict[str, Any] | None:
+    """Per step h, :func:`_fit` of ``oracle(state, candidates, h)`` on phi over (up to
+    SAMPLE) candidates of each checked state; the step with the largest residual."""
+    worst = None
+    for h, visits in sorted(by_h.items()):
+        rows = []
+        for v in visits:
+            take = ctx.rng.permutation(len(v.candidates))[:SAMPLE]
+            rows.append((v.phi[take], np.asarray(oracle(v.state, v.candidates[take], h),
+                                                 dtype=float)))
+        fit = _fit(rows)
+        if fit is not None and (worst is None or fit["max_residual"] > worst["max_residual"]):
+            worst = {**fit, "h": h}
+    return worst
+
+
 def measure_misspecification(ctx: CheckContext) -> dict[str, Any]:
     """The report's ``misspecification`` entry (see the module docstring)."""
     out: dict[str, Any] = {}
@@ -56,29 +72,9 @@ def measure_misspecification(ctx: CheckContext) -> dict[str, Any]:
     for v in ctx.visits:
         by_h.setdefault(v.h, []).append(v)
     if rewards is not None:
-        worst = None
-        for h, visits in sorted(by_h.items()):
-            rows = []
-            for v in visits:
-                take = ctx.rng.permutation(len(v.candidates))[:SAMPLE]
-                rows.append((v.phi[take], np.asarray(rewards(v.state, v.candidates[take], h),
-                                                     dtype=float)))
-            fit = _fit(rows)
-            if fit is not None and (worst is None or fit["max_residual"] > worst["max_residual"]):
-                worst = {**fit, "h": h}
-        out["reward"] = worst
+        out["reward"] = _worst_fit(ctx, by_h, rewards)
     if probs is not None:
-        worst = None
-        for h, visits in sorted(by_h.items()):
-            rows = []
-            for v in visits:
-                take = ctx.rng.permutation(len(v.candidates))[:SAMPLE]
-                rows.append((v.phi[take], np.asarray(probs(v.state, v.candidates[take], h),
-                                                     dtype=float)))
-            fit = _fit(rows)
-            if fit is not None and (worst is None or fit["max_residual"] > worst["max_residual"]):
-                worst = {**fit, "h": h}
-        out["transitions"] = worst
+        out["transitions"] = _worst_fit(ctx, by_h, probs)
     elif nexts is not None:
         worst = None
         for v in ctx.visits:

@@ -780,21 +780,30 @@ class LinearMDPEnv(SafeLinearEnv):
         a = np.array(table, dtype=np.float64)
         if a.shape != shape:
             raise ValueError(f"a tabular policy must have shape {shape}, got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError("a tabular policy's actions must have finite entries")
-        if a.min() < -SIMPLEX_TOL or a.max() > 1.0 + SIMPLEX_TOL:
-            raise ValueError(
-                f"action must lie in the action space [0, 1]^{self.feature_dim} (tolerance "
-                f"{SIMPLEX_TOL}); got min {a.min():.3g}, max {a.max():.3g}")
+        self._check_in_box(a)
         a = to_simplex(a)
         if self.strict_feature_set:
             for h in range(self.horizon):
                 for s in range(self.n_states):
-                    if not self.in_feature_set(s, self._features_of(s, a[h, s][None, :]), h)[0]:
-                        raise ValueError(
-                            f"action's feature is not in the feature set F_s of state {s} "
-                            "(strict_feature_set=True)")
+                    self._check_in_feature_set(s, a[h, s], h)
         return a
+
+    def _check_in_box(self, a: np.ndarray) -> None:
+        """Every entry of ``a`` finite and in [0, 1] (tolerance SIMPLEX_TOL)."""
+        low, high = float(a.min()), float(a.max())
+        if not (low >= -SIMPLEX_TOL and high <= 1.0 + SIMPLEX_TOL):  # NaN fails here too
+            if not np.all(np.isfinite(a)):
+                shown = f", got {a}" if a.ndim == 1 else ""
+                raise ValueError(f"action must have finite entries{shown}")
+            raise ValueError(
+                f"action must lie in the action space [0, 1]^{self.feature_dim} (tolerance "
+                f"{SIMPLEX_TOL}); got min {low:.3g}, max {high:.3g}")
+
+    def _check_in_feature_set(self, s: int, a: np.ndarray, h: int) -> None:
+        """With ``strict_feature_set``: the feature of simplex point ``a`` lies in F_s."""
+        if not self.in_feature_set(s, self._features_of(s, a[None, :]), h)[0]:
+            raise ValueError(f"action's feature is not in the feature set F_s of state {s} "
+                             "(strict_feature_set=True)")
 
     # ------------------------------------------------------------------ model hooks
     def _initial_state(self) -> int:
@@ -829,25 +838,13 @@ class LinearMDPEnv(SafeLinearEnv):
             raise ValueError(f"action must be a float array of shape ({d},): {exc}") from None
         if a.shape != (d,):
             raise ValueError(f"action must have shape ({d},), got {a.shape}")
-        low, high = float(a.min()), float(a.max())
-        if not (low >= -SIMPLEX_TOL and high <= 1.0 + SIMPLEX_TOL):  # NaN fails here too
-            if not np.all(np.isfinite(a)):
-                raise ValueError(f"action must have finite entries, got {a}")
-            raise ValueError(
-                f"action must lie in the action space [0, 1]^{d} (tolerance {SIMPLEX_TOL}); "
-                f"got min {low:.3g}, max {high:.3g}"
-            )
+        self._check_in_box(a)
         # to_simplex on one row: clip at 0, then a / sum(a) (the centroid for a = 0)
         a = np.clip(a, 0.0, None)
         total = float(a.sum())
         a = a / total if total > 0 else np.full(d, 1.0 / d)
         if self.strict_feature_set:
-            s = self._check_state(state)
-            if not self.in_feature_set(s, self._features_of(s, a[None, :]), h)[0]:
-                raise ValueError(
-                    f"action's feature is not in the feature set F_s of state {s} "
-                    "(strict_feature_set=True)"
-                )
+            self._check_in_feature_set(self._check_state(state), a, h)
         return a
 
 

@@ -133,7 +133,8 @@ def benchmark_spec(split: str = "evaluation", quick: bool = False,
 
 # ------------------------------------------------------------------------------ reading
 def _rows(out: Path) -> list[dict[str, Any]]:
-    """Per (instance, algorithm): V*, the tail of the regret and the violations."""
+    """Per (instance, algorithm, setting): V*, the per-seed regret and violations, the tail
+    of the regret, and the first run's config."""
     import pyarrow.parquet as pq
 
     table = pq.read_table(out / "episodes.parquet").to_pydict()
@@ -142,16 +143,15 @@ def _rows(out: Path) -> list[dict[str, Any]]:
     for path in sorted((out / "runs").glob("*.json")):
         cfg = json.loads(path.read_text())
         configs[cfg["run_id"]] = cfg
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for cfg in configs.values():
         inst = Instance(cfg["env_kwargs"].get("geometry", "local-point"),
                         int(cfg["env_kwargs"].get("d", 6)),
                         int(cfg["env_kwargs"].get("horizon", 3)),
                         int(cfg["env_kwargs"].get("seed", 0)))
-        groups.setdefault((inst.name, cfg["algorithm"]), []).append(cfg)
+        groups.setdefault((inst.name, cfg["algorithm"], cfg["setting"]), []).append(cfg)
     rows = []
-    for (name, algorithm), cfgs in groups.items():
-        setting = cfgs[0]["setting"]
+    for (name, algorithm, setting), cfgs in groups.items():
         sel = (cols["algorithm"] == algorithm) & (cols["setting"] == setting)
         seeds = sorted(set(cols["seed"][sel].tolist()))
         regret, violations, phase = [], [], []
@@ -165,7 +165,8 @@ def _rows(out: Path) -> list[dict[str, Any]]:
         start = int(np.argmax(np.all(phase == 2, axis=0)))
         v_star = float(cfgs[0]["optimal_value"])
         trend = statistics.tail_trend(regret[:, start:])
-        rows.append({"instance": name, "algorithm": algorithm, "v_star": v_star,
+        rows.append({"instance": name, "algorithm": algorithm, "setting_label": setting,
+                     "config": cfgs[0], "v_star": v_star,
                      "seeds": len(seeds), "episodes": regret.shape[1],
                      "regret": regret, "violations": violations, "phase2_start": start,
                      "trend": trend, "tail_class": (statistics.classify_tail(trend)

@@ -97,12 +97,6 @@ def _slope_of(g: Group) -> tuple[float | None, str]:
     return statistics.phase2_slope(g.phase2_regret()), "episodes.parquet"
 
 
-def _tail_regret(g: Group) -> tuple[float, float, float] | None:
-    if "regret" not in g.columns:
-        return None
-    return statistics.tail_regret(g.columns["regret"], g.phase2_start, *g.bootstrap_params)
-
-
 def _phase2_at(g: Group, t: int) -> tuple[float, float, float, float] | None:
     """Mean [95% CI] of the phase-2 cumulative regret after ``t`` phase-2 episodes, and the
     mean per-episode regret over the last FINAL_FRACTION of those ``t`` episodes."""

@@ -127,12 +127,7 @@ def bootstrap_mean_ci(values: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES,
 
 def loglog_slope(curve: Sequence[float]) -> float:
     """Slope of log R(t) against log t, t = 1.. (non-positive R skipped; NaN if too few)."""
-    y = np.asarray(curve, dtype=np.float64)
-    t = np.arange(1, y.size + 1, dtype=np.float64)
-    keep = np.isfinite(y) & (y > 0)
-    if keep.sum() < MIN_SLOPE_POINTS:
-        return math.nan
-    return float(np.polyfit(np.log(t[keep]), np.log(y[keep]), 1)[0])
+    return loglog_slope_from(curve, 1)
 
 
 def phase2_cumulative_regret(regret: np.ndarray, phase2_start: int | None) -> np.ndarray | None:
