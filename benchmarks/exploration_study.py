@@ -1,6 +1,6 @@
-"""Which optimism learns on exact linear MDPs: a declared study on the *tuning* instances.
+"""Which optimism learns on exact linear MDPs: declared studies on the *tuning* instances.
 
-``python -m benchmarks.exploration_study OUT [--episodes N] [--quick]``
+``python -m benchmarks.exploration_study OUT [--grid GRID] [--episodes N] [--quick]``
 ``python -m benchmarks.exploration_study OUT --evaluate SETTING [--evaluate SETTING] ...``
 
 Protocol (written to ``OUT/protocol.json`` before the first run):
@@ -13,14 +13,25 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
 * algorithms: NCS-LSVI (K' = 100) on both geometries, SLUCB-QVI on the star-convex one,
   the 2^k schedule, the practical preset's safety side untouched (beta_2 log-det,
   lambda = 0.05, S, sigma, delta as the preset);
-* settings (the map: every one is reported): the UCB bonus with beta_1_scale in
-  ``UCB_SCALES`` (1e-4 is the practical preset's), and LSVI-PHE (``exploration="phe"``,
-  8 draws, phe_scale 1, so sigma = beta_1) with beta_1_scale in ``PHE_SCALES``;
+* settings (the map: every one is reported), by ``--grid``:
+  - ``beta_1`` (the first study): the UCB bonus with beta_1_scale in ``UCB_SCALES``
+    (1e-4 is the practical preset's), and LSVI-PHE (``exploration="phe"``, 8 draws,
+    phe_scale 1, so sigma = beta_1) with beta_1_scale in ``PHE_SCALES``;
+  - ``beta_1-nu`` (the second study, declared after the regret decomposition of
+    ``safelsvi.experiments.diagnostics --family linear`` on the tuning instances showed the
+    first study's plateaus to be the price of the safe set): the UCB bonus over
+    ``GRID2_BETA_1`` x ``GRID2_NU``, the weight nu of the safety bonus g^k_{h,nu} (line 12)
+    as well as beta_1;
 * objective: per (instance, algorithm), the mean regret per episode over the last 10% of
   the run divided by V*; a setting's score is the mean of the objective over the
   (instance, algorithm) pairs; the tail's class (statistics.classify_tail) is reported;
 * rule: the setting with the smallest score among those with 0 violations; ties to the
   earlier setting in the list.
+
+``--evaluate`` runs named settings of any grid, and ``K'=auto`` (NCS-LSVI's phase 1 ended
+by the data's check of the safe-set lemma, the paper's rule with no constant to select, so
+it is evaluated without tuning; SLUCB-QVI has no phase 1 and keeps its defaults), on the
+evaluation instances and the problems of another shape, with the evaluation seeds.
 
 Outputs: ``OUT/protocol.json``, the results directory ``OUT/results`` (an ordinary one),
 ``OUT/study.md`` (the map: score per setting and per pair, the tail classes, the winner).
@@ -36,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.agents.presets import TUNING_SEEDS
+from safelsvi.agents.presets import PRESETS, TUNING_SEEDS
 from safelsvi.experiments import linear_benchmark as lb
 from safelsvi.experiments import statistics
 from safelsvi.experiments.runner import run_experiment
@@ -44,6 +55,12 @@ from safelsvi.experiments.spec import ExperimentSpec, RunSpec
 
 UCB_SCALES = (1e-4, 1e-3, 1e-2, 1e-1)
 PHE_SCALES = (1e-3, 1e-2, 1e-1)
+GRID2_BETA_1 = (1e-4, 1e-2, 3e-2)
+#: 10^-2.25 is the practical preset's nu_scale; 1 is the theory's nu = 2 / tau
+GRID2_NU = (PRESETS["practical"].values["nu_scale"], 0.1, 0.3, 1.0)
+GRIDS = ("beta_1", "beta_1-nu")
+#: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
+AUTO = "K'=auto"
 #: problems of another shape than the family's (other d, number of actions and H), as a
 #: user's own would be: "bring your own", never tuned on
 OTHER_SHAPE = tuple(lb.Instance(g, 8, 4, 301) for g in lb.GEOMETRIES)
@@ -57,12 +74,34 @@ def _env_kwargs(inst: lb.Instance) -> dict[str, Any]:
     return inst.env_kwargs
 
 
-def settings() -> list[tuple[str, dict[str, Any]]]:
-    out = [(f"ucb beta_1_scale={s:g}", {"beta_1_scale": s}) for s in UCB_SCALES]
-    out += [(f"phe beta_1_scale={s:g}", {"beta_1_scale": s, "exploration": "phe",
-                                         "phe_samples": 8, "phe_scale": 1.0})
-            for s in PHE_SCALES]
+def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
+    """The settings of one grid, in rule order (names as in study.md)."""
+    if grid == "beta_1":
+        out = [(f"ucb beta_1_scale={s:g}", {"beta_1_scale": s}) for s in UCB_SCALES]
+        out += [(f"phe beta_1_scale={s:g}", {"beta_1_scale": s, "exploration": "phe",
+                                             "phe_samples": 8, "phe_scale": 1.0})
+                for s in PHE_SCALES]
+        return out
+    if grid == "beta_1-nu":
+        return [(f"ucb beta_1_scale={b:g} nu_scale={n:.3g}",
+                 {"beta_1_scale": b, "nu_scale": n}) for b in GRID2_BETA_1 for n in GRID2_NU]
+    raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
+
+
+def named_settings() -> dict[str, dict[str, Any]]:
+    """Every setting of every grid, and K'=auto, by name (what ``--evaluate`` accepts)."""
+    out = {n: h for grid in GRIDS for n, h in settings(grid)}
+    out[AUTO] = {"k_prime": "auto"}
     return out
+
+
+def _signature(hyper: dict[str, Any]) -> tuple[Any, ...]:
+    """What tells the settings apart, the practical preset filling what a setting leaves."""
+    preset = PRESETS["practical"].values
+    return (hyper.get("exploration", "ucb"),
+            round(float(hyper.get("beta_1_scale", preset["beta_1_scale"])), 12),
+            round(float(hyper.get("nu_scale", preset["nu_scale"])), 12),
+            "auto" if hyper.get("k_prime") == "auto" else "fixed")
 
 
 def problems(split: str, quick: bool) -> list[lb.Instance]:
@@ -73,41 +112,54 @@ def problems(split: str, quick: bool) -> list[lb.Instance]:
 
 
 def spec(quick: bool, episodes: int, split: str = "tuning",
-         chosen: list[str] | None = None) -> ExperimentSpec:
+         chosen: dict[str, dict[str, Any]] | None = None) -> ExperimentSpec:
+    """The runs of a study: ``chosen`` (name -> hyperparameters) on the split's problems."""
     seeds = (TUNING_SEEDS if split == "tuning" else lb.EVALUATION_SEEDS)[:3 if quick else None]
-    runs = []
+    chosen = chosen if chosen is not None else dict(settings())
+    runs: dict[str, RunSpec] = {}  # a setting that only changes K' runs SLUCB-QVI once
     for inst in problems(split, quick):
         for algorithm, base in lb._algorithms(inst.geometry):
-            for name, hyper in settings():
-                if chosen is not None and name not in chosen:
-                    continue
+            for hyper in chosen.values():
+                if "k_prime" in hyper and algorithm != "ncs-lsvi":
+                    hyper = {k: v for k, v in hyper.items() if k != "k_prime"}
                 for seed in seeds:
-                    runs.append(RunSpec(env="LinearMDP-v0", env_kwargs=_env_kwargs(inst),
-                                        algorithm=algorithm, hyperparameters={**base, **hyper},
-                                        seed=seed, episodes=episodes))
-    return ExperimentSpec(name=f"exploration-study-{split}", runs=runs, root_seed=0)
+                    run = RunSpec(env="LinearMDP-v0", env_kwargs=_env_kwargs(inst),
+                                  algorithm=algorithm, hyperparameters={**base, **hyper},
+                                  seed=seed, episodes=episodes)
+                    runs.setdefault(json.dumps([inst.name, algorithm, sorted(
+                        {**base, **hyper}.items()), seed]), run)
+    return ExperimentSpec(name=f"exploration-study-{split}", runs=list(runs.values()),
+                          root_seed=0)
 
 
-def _read(out: Path) -> list[dict[str, Any]]:
-    """The benchmark's rows (linear_benchmark._rows), named by setting, with the objective."""
-    rows = lb._rows(out)
-    for row in rows:
+def _read(out: Path, chosen: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The benchmark's rows (linear_benchmark._rows), named by setting, with the objective.
+
+    A run belongs to every setting whose signature it has (SLUCB-QVI under ``K'=auto`` is
+    its default run)."""
+    rows = []
+    for row in lb._rows(out):
         cfg = row["config"]
-        row["setting"] = next(n for n, h in settings()
-                              if all(cfg.get(k) == v for k, v in h.items()) and
-                              cfg.get("exploration", "ucb") == h.get("exploration", "ucb"))
+        auto = cfg.get("phase1_end_reason") not in (None, "fixed")
+        have = _signature({**cfg, "k_prime": "auto" if auto else cfg.get("k_prime")})
         regret, trend = row["regret"], row["trend"]
         tail = statistics.tail_length(regret.shape[1])
-        row["objective"] = float(regret[:, -tail:].mean()) / row["v_star"]
-        row["ratio"] = trend.ratio if trend else float("nan")
-        row["violations"] = int(row["violations"].sum())
+        base = {"objective": float(regret[:, -tail:].mean()) / row["v_star"],
+                "ratio": trend.ratio if trend else float("nan"),
+                "violations": int(row["violations"].sum())}
+        for name, hyper in chosen.items():
+            if row["algorithm"] != "ncs-lsvi":
+                hyper = {k: v for k, v in hyper.items() if k != "k_prime"}
+            if _signature(hyper) == have:
+                rows.append({**row, **base, "setting": name})
     return rows
 
 
 def report(out: Path, protocol: dict[str, Any]) -> Path:
-    rows = _read(out / "results")
+    chosen = protocol["settings"]
+    rows = _read(out / "results", chosen)
     pairs = sorted({(r["instance"], r["algorithm"]) for r in rows})
-    names = [n for n, _ in settings() if n in {r["setting"] for r in rows}]
+    names = [n for n in chosen if n in {r["setting"] for r in rows}]
     score = {n: float(np.mean([r["objective"] for r in rows if r["setting"] == n]))
              for n in names}
     clean = [n for n in names if all(r["violations"] == 0 for r in rows if r["setting"] == n)]
@@ -142,20 +194,29 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("out", type=Path)
     parser.add_argument("--episodes", type=int, default=5000)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--grid", choices=GRIDS, default="beta_1",
+                        help="the settings of a tuning study (default: the first study's)")
     parser.add_argument("--evaluate", metavar="SETTING", action="append", default=None,
-                        help="evaluate these settings (names as in study.md) on the "
-                             "evaluation instances and the problems of another shape, "
+                        help="evaluate these settings (names as in study.md, or K'=auto) on "
+                             "the evaluation instances and the problems of another shape, "
                              "with the evaluation seeds, instead of tuning")
     args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
     split = "evaluation" if args.evaluate else "tuning"
+    known = named_settings()
+    if args.evaluate:
+        unknown = [n for n in args.evaluate if n not in known]
+        if unknown:
+            sys.exit(f"unknown setting {unknown[0]!r}; known: {', '.join(known)}")
+        chosen = {n: known[n] for n in args.evaluate}
+    else:
+        chosen = dict(settings(args.grid))
+    args.out.mkdir(parents=True, exist_ok=True)
     seeds = (TUNING_SEEDS if split == "tuning" else lb.EVALUATION_SEEDS)[
         :3 if args.quick else None]
     protocol = {"split": split,
                 "problems": [i.name for i in problems(split, args.quick)],
                 "seeds": list(seeds), "episodes": args.episodes,
-                "settings": {n: h for n, h in settings()
-                             if args.evaluate is None or n in args.evaluate},
+                "settings": chosen,
                 "objective": "mean regret per episode over the last 10% of the run / V*, "
                              "averaged over (instance, algorithm)",
                 "rule": "smallest score among settings with 0 violations; ties to the "
@@ -165,7 +226,7 @@ def main(argv: list[str] | None = None) -> None:
         path.write_text(json.dumps(protocol, indent=1))
     elif json.loads(path.read_text()) != json.loads(json.dumps(protocol)):
         sys.exit(f"{path} declares another protocol")
-    run_experiment(spec(args.quick, args.episodes, split, args.evaluate), args.out / "results",
+    run_experiment(spec(args.quick, args.episodes, split, chosen), args.out / "results",
                    backend="local", quiet=True)
     print(report(args.out, protocol))
 

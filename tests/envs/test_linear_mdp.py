@@ -19,9 +19,10 @@ def random_simplex_points(rng: np.random.Generator, n: int, d: int) -> np.ndarra
 
 
 # --------------------------------------------------------------------------- V* and V^pi
-def brute_force_optimal_value(env: LinearMDPEnv) -> float:
+def brute_force_optimal_value(env: LinearMDPEnv, allowed=None) -> float:
     """Enumerate every deterministic non-stationary policy over safe (candidates + a0)
-    and evaluate each by a forward computation of the state distribution."""
+    and evaluate each by a forward computation of the state distribution; with
+    ``allowed(s, h, candidates)``, only a0 and the allowed candidates."""
     n, H = env.n_states, env.horizon
     safe_sets = {}
     for s in range(n):
@@ -29,6 +30,8 @@ def brute_force_optimal_value(env: LinearMDPEnv) -> float:
             acts = np.vstack([env.candidate_actions(s, h), env.safe_action(s, h)[None, :]])
             phi = env.features(s, acts, h)
             keep = phi @ env.gamma(h) <= env.tau
+            if allowed is not None:
+                keep[:-1] &= np.asarray(allowed(s, h, acts[:-1]), dtype=bool)
             safe_sets[s, h] = acts[keep]
     keys = [(s, h) for h in range(H) for s in range(n)]
     best = -math.inf
@@ -60,6 +63,26 @@ def test_optimal_value_equals_brute_force(geometry: str, seed: int) -> None:
     unsafe = [~env.is_safe(s, env.candidate_actions(s, h), h) for s in range(3) for h in range(2)]
     assert np.any(np.concatenate(unsafe))
     assert env.optimal_value() == pytest.approx(brute_force_optimal_value(env), abs=1e-12)
+
+
+@pytest.mark.parametrize("geometry", GEOMETRIES)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_restricted_optimal_value_equals_brute_force(geometry: str, seed: int) -> None:
+    """V*_A over a0 and an allowed subset (as the regret decomposition uses it)."""
+    env = LinearMDPEnv(n_states=3, horizon=2, n_actions=3, d=4, geometry=geometry, seed=seed)
+    mask = np.random.default_rng(seed).random((3, 2, 3)) < 0.5
+
+    def allowed(s, h, candidates):
+        assert candidates.shape == (3, 4)
+        return mask[s, h]
+
+    v = env.restricted_optimal_value(allowed)
+    assert v == pytest.approx(brute_force_optimal_value(env, allowed), abs=1e-12)
+    assert v <= env.optimal_value() + 1e-12
+    everything = env.restricted_optimal_value(lambda s, h, c: np.ones(len(c), bool))
+    assert everything == pytest.approx(env.optimal_value(), abs=1e-12)
+    nothing = env.restricted_optimal_value(lambda s, h, c: np.zeros(len(c), bool))
+    assert nothing == pytest.approx(env.policy_value(env.safe_policy()), abs=1e-12)
 
 
 @pytest.mark.parametrize("geometry", GEOMETRIES)

@@ -709,8 +709,9 @@ class LinearMDPEnv(SafeLinearEnv):
         """Noise-free <phi(s, a), gamma*_h>, shape (n, 1)."""
         return (self.features(state, actions, h) @ self._gamma[self._check_h(h)])[:, None]
 
-    def _solve(self) -> tuple[float, np.ndarray]:
-        """Backward DP over candidates + a0, restricted to truly safe actions.
+    def _solve(self, allowed: Any = None) -> tuple[float, np.ndarray]:
+        """Backward DP over candidates + a0, restricted to truly safe actions (and, with
+        ``allowed``, to a0 and the candidates ``allowed(s, h, candidates)`` marks).
 
         Returns V*(s1) and the argmax index into ``_action_set(s)``, shape (H, n_states).
         """
@@ -719,13 +720,23 @@ class LinearMDPEnv(SafeLinearEnv):
         for h in reversed(range(self.horizon)):
             new_v = np.empty(self.n_states)
             for s in range(self.n_states):
-                phi = self._features_of(s, self._action_set(s))
+                actions = self._action_set(s)
+                phi = self._features_of(s, actions)
                 q = phi @ self._theta[h] + (phi @ self._mu[h]) @ V
-                q = np.where(phi @ self._gamma[h] <= self.tau, q, -np.inf)
+                ok = phi @ self._gamma[h] <= self.tau
+                if allowed is not None:  # a0 (the last row) is always allowed
+                    ok[:-1] &= np.asarray(allowed(s, h, actions[:-1]), dtype=bool)
+                q = np.where(ok, q, -np.inf)
                 j = int(np.argmax(q))
                 choice[h, s], new_v[s] = j, q[j]
             V = new_v
         return float(V[self.start_state]), choice
+
+    def restricted_optimal_value(self, allowed: Any) -> float:
+        """max_pi V^pi(s1) over the policies that play, at each (s, h), a0 or a truly safe
+        candidate with ``allowed(s, h, candidates)`` true (e.g. an agent's estimated safe
+        set A^k_h(s)): exact, by the DP of :meth:`optimal_value`."""
+        return self._solve(allowed)[0]
 
     def optimal_value(self) -> float:
         """V*(s1) of the optimal safe policy over the candidate sets plus a0 (cached)."""
