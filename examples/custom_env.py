@@ -85,6 +85,16 @@ class RingRobotEnv(SafeLinearEnv):
     def safe_action_constraint_values(self, state, h):  # a0's wear c_h(s, a0), known
         return self.true_constraint_values(state, self.safe_action(state, h)[None], h)[0]
 
+    def difference_bound(self, h):
+        # optional: x = phi(s, a) - phi(s, a0) = (a - a0)(e_{n+s} - e_s) at every state, so
+        # the (e_{n+s} - e_s) / sqrt(2) span them and ||x|| <= sqrt(2) max |a - a0|; with it
+        # the K' certificate of k_prime="auto" covers every state (a finite state space is
+        # covered state by state anyway; a continuous one needs this hook)
+        basis = np.zeros((self.feature_dim, self.n))
+        for s in range(self.n):
+            basis[s, s], basis[self.n + s, s] = -1 / np.sqrt(2.0), 1 / np.sqrt(2.0)
+        return basis, np.sqrt(2.0) * max(self.SAFE_A, 1.0 - self.SAFE_A)
+
     def sample_exploration_action(self, state, h, eps, rng):
         # D^eps(s) (Section 4): ||phi(s, a) - phi(s, a0)|| = sqrt(2) |a - a0| = eps, two actions
         a = self.SAFE_A + rng.choice([-1.0, 1.0]) * eps / np.sqrt(2.0)

@@ -511,3 +511,27 @@ def test_an_unsafe_a0_of_a_relative_constraint_is_quoted_in_relative_values():
     text = str(info.value)
     assert "value of constraint 'wear' relative to a0's known value (0.15) is 0," in text
     assert "expected in [0.1, 0.4]" in text and "true value" not in text
+
+
+# ---------------------------------------------------------------------------- difference_bound
+def test_a_declared_difference_bound_is_checked():
+    from safelsvi.envs.merge import MergeEnv
+
+    assert "declared difference_bound(h) holds at the checked states" in check_env(
+        MergeEnv(grid_step=0.5)).passed
+
+    class Short(MergeEnv):  # a radius below the box's diameter
+        def difference_bound(self, h):
+            return super().difference_bound(h)[0], 0.2
+
+    class Flat(MergeEnv):  # the subspace misses u^y
+        def difference_bound(self, h):
+            basis, r = super().difference_bound(h)
+            return basis[:, :1], r
+
+    with pytest.raises(EnvCheckError, match=r"declares radius 0\.2, but a difference"):
+        check_env(Short(grid_step=0.5))
+    with pytest.raises(EnvCheckError, match=r"outside the declared subspace"):
+        check_env(Flat(grid_step=0.5))
+    assert "declared difference_bound(h) holds at the checked states" in check_env(
+        RingRobotEnv()).passed

@@ -31,6 +31,7 @@ __all__ = [
     "beta_lsvi_ucb",
     "iota_default",
     "k_prime_lower_bound",
+    "log_det_ratio_bound",
     "nu_paper",
     "regret_bound_local_point",
     "regret_bound_star_convex",
@@ -71,6 +72,25 @@ def beta_2_logdet(sigma: float, log_det_ratio: float, lam: float, delta: float,
     check_probability("delta", delta)
     inner = 0.5 * log_det_ratio + math.log(1.0 / delta)
     return sigma * math.sqrt(2.0 * inner) + math.sqrt(lam) * gamma_norm_bound
+
+
+def log_det_ratio_bound(trace: float, remaining: int, row_norm: float, lam: float,
+                        d: int) -> float:
+    """An upper bound on log(det(Lambda_K) / det(lambda I)) after ``remaining`` more rows.
+
+    Determinant-trace inequality (Abbasi-Yadkori et al. 2011, Lemma 10):
+    det(Lambda) <= (tr(Lambda) / d)^d, and each later row x adds ||x||^2 <= ``row_norm``^2
+    to the trace, so with tr(Lambda_k) = ``trace`` now,
+    log det(Lambda_K) - d log lambda <= d log((trace + remaining row_norm^2) / (d lambda)).
+    The log-determinant beta_2 is increasing in it, so :func:`beta_2_logdet` of this bound
+    is the radius's largest value up to episode K: what a certificate issued now needs to
+    hold at every later episode (the lemma's Lambda only grows, so ||x||_{Lambda^-1} only
+    shrinks).
+    """
+    if remaining < 0:
+        raise ValueError(f"remaining must be an integer >= 0, got {remaining}")
+    total = float(trace) + remaining * float(row_norm) ** 2
+    return max(0.0, d * math.log(total / (d * lam)))
 
 
 def beta_1_paper(d: int, horizon: int, episodes: int, tau: float, delta: float,
@@ -146,8 +166,12 @@ def safe_set_certificate(beta_2: float, gram_inverse: np.ndarray, moment: np.nda
         ||x||_{Lambda^-1} <= r sqrt(lambda_max(U^T Lambda^-1 U)) + rho / sqrt(lam).
 
     The value returned is beta_2 times the right-hand side: an eigenvalue bound on the
-    subspace, never below the exact maximum over X (up to floating-point rounding), and
-    valid as well for every x of that subspace with ||x|| <= r, at states not in X.  On the
+    subspace, never below the exact maximum over X (up to floating-point rounding).  It
+    binds only the differences X stands for: the agents give it every state's
+    (:mod:`safelsvi.agents.certificate`: a declared subspace and radius, or every state
+    of a finite problem), and ``beta_2`` at its largest value up to episode K
+    (:func:`log_det_ratio_bound`), so that it holds at every state and every later
+    episode.  On the
     full space lambda_min(Lambda) stays lam in the directions no difference moves, so the
     full-space bound r / sqrt(lambda_min) would never certify.
 

@@ -97,18 +97,41 @@ class _Disc(safelsvi.envs.base.SafeLinearEnv):
         return total
 
 
-def _brute_force_certificate(agent, states):
-    """beta_2 max ||x||_{(Lambda^gamma_h)^-1} over the candidates at ``states`` (slow twin)."""
+def _beta_2_at_cap(agent, h, row_norm):
+    """The log-det beta_2 with det(Lambda_K) bounded by hand: tr(Lambda_k) plus (K - k) later
+    rows of norm ``row_norm``, det <= (tr / d)^d (slow twin of _beta_2_cap)."""
+    g = agent.steps[h].g_reg
+    d, lam = agent.d, agent._lam
+    trace = float(np.sum(np.diag(g.gram))) + (agent.episodes - agent.k) * row_norm**2
+    log_det_ratio = d * math.log(trace / (d * lam))
+    cfg = agent.config
+    return cfg.beta_2_scale * (agent.sigma * math.sqrt(2 * (0.5 * log_det_ratio + math.log(
+        1 / cfg.delta))) + math.sqrt(lam) * agent.S)
+
+
+def _brute_force_certificate(agent, differences):
+    """beta_2 at the cap times max ||x||_{(Lambda^gamma_h)^-1} over ``differences[h]``, with
+    the row-norm bound max(max ||x||, eps) (slow twin)."""
     out = []
-    for h, visited in enumerate(states):
+    for h, x in enumerate(differences):
         inv = np.linalg.inv(agent.steps[h].g_reg.gram)
-        best = 0.0
-        for s in visited:
-            c = agent._candidates(s, h)
-            x = c.phi[1:] - c.phi[0]
-            best = max(best, float(np.max(np.sqrt(np.einsum("ij,jk,ik->i", x, inv, x)))))
-        out.append(agent._beta_2(h) * best)
+        best = float(np.max(np.sqrt(np.einsum("ij,jk,ik->i", x, inv, x))))
+        row = max(float(np.max(np.linalg.norm(x, axis=1))), agent.epsilon)
+        out.append(_beta_2_at_cap(agent, h, row) * best)
     return np.array(out)
+
+
+def _every_difference(env, agent):
+    """Every candidate difference of every (s, h): the states of a finite problem, or, on
+    Merge-v0, 3600 points on the circle of the declared radius in the action plane."""
+    p = env.unwrapped
+    if hasattr(p, "difference_bound"):
+        basis, r = p.difference_bound(0)
+        t = np.linspace(0.0, 2 * math.pi, 3600, endpoint=False)
+        disc = r * np.column_stack([np.cos(t), np.sin(t)]) @ basis.T
+        return [disc] * agent.H
+    return [np.vstack([agent._candidates(s, h).phi[1:] - agent._candidates(s, h).phi[0]
+                       for s in range(p.observation_space.n)]) for h in range(agent.H)]
 
 
 # ----------------------------------------------------------------------- closed forms
@@ -122,10 +145,13 @@ def test_certificate_equals_the_hand_computed_value_on_a_closed_form_gram_matrix
     # after k episodes each step explored axis 2 ceil(k/2) times and axis 1 floor(k/2) times;
     # S = sqrt(d) = sqrt(3), the default norm bound
     r = math.hypot(0.3, 0.3)  # the farthest candidate from a0
+    assert agent.resolved_config()["certificate_scope"] == "every state"
     for k, row in enumerate(rows, start=1):
         n1, n2 = k // 2, k - k // 2
-        # Lambda^gamma_h = diag(lam, lam + n1 eps^2, lam + n2 eps^2): x has no state part
-        log_det_ratio = math.log(1 + n1 * eps**2 / lam) + math.log(1 + n2 * eps**2 / lam)
+        # Lambda^gamma_h = diag(lam, lam + n1 eps^2, lam + n2 eps^2): x has no state part.
+        # beta_2 at the cap K = 60: the determinant-trace bound with the 60 - k later rows
+        # of norm at most r (every candidate difference; eps < r), tr = 3 lam + k eps^2
+        log_det_ratio = 3 * math.log((3 * lam + k * eps**2 + (60 - k) * r**2) / (3 * lam))
         beta_2 = sigma * math.sqrt(2 * (0.5 * log_det_ratio + math.log(1 / delta))) + (
             math.sqrt(lam) * math.sqrt(3))
         # lambda_max of Lambda^-1 on the action plane: 1 / (lam + min(n1, n2) eps^2)
@@ -159,7 +185,8 @@ def test_theory_certificate_closed_form_and_full_space_fallback():
         (lambda: _Disc(axis="uniform"), 8),
     ],
 )
-def test_certificate_bounds_the_exact_maximum_over_the_visited_candidates(make_env, k_prime):
+def test_certificate_bounds_the_exact_maximum_over_every_state(make_env, k_prime):
+    """At every state, visited or not, and under the radius at the cap (not the current one)."""
     env = make_env()
     env.reset(seed=3)
     agent = NCSLSVI(env, k_prime=k_prime, episodes=20, rng=np.random.default_rng(1), **FAST)
@@ -167,9 +194,13 @@ def test_certificate_bounds_the_exact_maximum_over_the_visited_candidates(make_e
     ratios = []
     for _ in range(k_prime):  # the certificate is computed in phase 1
         row = _play_logging(agent, env, visited)
-        exact = _brute_force_certificate(agent, visited)
+        assert agent.resolved_config()["certificate_scope"] in ("declared", "every state")
+        exact = _brute_force_certificate(agent, _every_difference(env, agent))
         assert np.all(row["certificate"] >= exact * (1 - 1e-9))
         ratios.append(row["certificate"] / exact)
+        # the radius at the cap is never below the radius now
+        assert all(_beta_2_at_cap(agent, h, 0.0) >= agent._beta_2(h) - 1e-12
+                   for h in range(agent.H))
     # close to the exact maximum (measured <= 1.12), far below the full-space bound
     assert np.max(ratios) <= 1.5
 
@@ -338,3 +369,86 @@ def test_sweep_with_phase2_episodes_gives_auto_its_cap_plus_phase_2(tmp_path):
                     'k_prime = [2, "auto"]\nk_prime_cap = [3]\n')
     spec = load_sweep(path)
     assert sorted(run.episodes for run in spec.runs) == [6, 7]
+
+
+# ----------------------------------------------------------------------- every state, every k
+class _Unvisited(_Disc):
+    """_Disc with a third state that no episode reaches, whose candidates are twice as far
+    from a0 (the grid scaled by 2): a bound over the visited states misses them."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        from gymnasium import spaces
+
+        self.observation_space = spaces.Discrete(3)
+
+    C = (0.2, 0.4, 0.6)
+
+    def candidate_actions(self, s, h):
+        return self.GRID * (2.0 if int(s) == 2 else 1.0)
+
+
+def test_an_unvisited_state_breaks_the_visited_bound_and_not_the_certificate():
+    env = _Unvisited(axis="uniform")
+    env.reset(seed=0)
+    agent = NCSLSVI(env, k_prime=20, episodes=40, rng=np.random.default_rng(0), **FAST)
+    visited_only = safelsvi.agents.certificate.SafeSetCertificate(agent.H, agent.d)
+    for _ in range(20):
+        row = agent.run_episode(env)
+        for h, s in enumerate((0, 1)):  # the states the episode visited (it alternates 0, 1)
+            visited_only.observe(h, agent._candidates(s, h).phi)
+    assert agent.resolved_config()["certificate_scope"] == "every state"
+    for h in range(agent.H):
+        inv = agent.steps[h].g_reg.inverse
+        far = agent._candidates(2, h)
+        x = far.phi[1:] - far.phi[0]
+        exact_far = agent._beta_2(h) * float(np.max(np.sqrt(np.einsum("ij,jk,ik->i", x, inv, x))))
+        # the visited-states bound (the radius of now) is below a difference at state 2 ...
+        assert visited_only.value(h, agent._beta_2(h), inv, agent._lam) < exact_far
+        # ... the certificate (every state, the radius at the cap) is not
+        assert row["certificate"][h] >= exact_far
+
+
+def test_once_certified_the_bound_holds_at_every_later_episode_up_to_k():
+    """The log-det radius grows with the data; the certificate uses its value at the cap, so
+    beta_2(k) max_x ||x||_{Lambda_k^-1} over every state stays below it for every k <= K."""
+    env = _Disc(axis="uniform")
+    env.reset(seed=3)
+    K = 400
+    agent = NCSLSVI(env, k_prime="auto", iota=0.25, episodes=K,
+                    gamma_norm_bound=math.sqrt(1.25), rng=np.random.default_rng(3), **FAST)
+    while agent.phase1_end is None:
+        cert = agent.run_episode(env)["certificate"]
+    assert agent.phase1_end_reason == "certified" and np.all(cert <= 0.25 / 4)
+    # the same bound under the radius of episode K' (what the certificate used to be)
+    at_k_prime = [agent.certificate.value(h, agent._beta_2(h), agent.steps[h].g_reg.inverse,
+                                          agent._lam) for h in range(agent.H)]
+    x = np.vstack([agent._candidates(s, 0).phi[1:] - agent._candidates(s, 0).phi[0]
+                   for s in (0, 1)])
+    worst_at_k_prime = 0.0
+    while agent.k < K:
+        agent.run_episode(env)
+        for h in range(agent.H):
+            inv = agent.steps[h].g_reg.inverse
+            now = agent._beta_2(h) * float(np.max(np.sqrt(np.einsum("ij,jk,ik->i", x, inv, x))))
+            assert now <= cert[h] * (1 + 1e-9)
+            worst_at_k_prime = max(worst_at_k_prime, now / at_k_prime[h])
+    # with the radius of episode K' the bound breaks later (measured 1.007): the cap is needed
+    assert worst_at_k_prime > 1.0
+
+
+def test_log_det_ratio_bound_closed_form_and_upper_bound():
+    # Lambda = c I: the determinant-trace inequality is an equality
+    d, lam = 3, 0.5
+    assert theory.log_det_ratio_bound(d * 2.0, 0, 1.0, lam, d) == pytest.approx(
+        d * math.log(2.0 / lam), rel=1e-12)
+    # after more rows of norm <= 0.4 the true log-det ratio stays below the bound
+    rng = np.random.default_rng(0)
+    rows = rng.normal(size=(50, d))
+    rows *= (0.4 * rng.random(50) / np.linalg.norm(rows, axis=1))[:, None]
+    gram = lam * np.eye(d) + rows[:10].T @ rows[:10]
+    bound = theory.log_det_ratio_bound(np.trace(gram), 40, 0.4, lam, d)
+    final = lam * np.eye(d) + rows.T @ rows
+    assert np.linalg.slogdet(final)[1] - d * math.log(lam) <= bound
+    with pytest.raises(ValueError, match="remaining must be an integer >= 0"):
+        theory.log_det_ratio_bound(1.0, -1, 0.4, lam, d)

@@ -181,22 +181,89 @@ class NCSLSVI(OptimisticLSVI):
     # after each episode: the safe-set lemma's hypothesis on the data (k_prime="auto")
     def _update_certificate(self, visited: list[Candidates], phase: int) -> np.ndarray:
         """Per step h, beta_2 max_x ||x||_{(Lambda^gamma_h)^-1} bounded over the differences
-        at every state visited so far (:func:`safelsvi.theory.safe_set_certificate`), under
-        the data the next episode's safe set uses; ends an auto phase 1 once <= iota/4 at
-        every h (the safe-set lemma's hypothesis, Appendix C).
+        the certificate covers (:mod:`~.certificate`: every state where the problem allows,
+        else the states visited so far) by :func:`safelsvi.theory.safe_set_certificate`,
+        under the data the next episode's safe set uses and the radius's largest value up
+        to episode K (:meth:`_beta_2_cap`); ends an auto phase 1 once <= iota/4 at every h
+        (the safe-set lemma's hypothesis, Appendix C).
 
         Phase 1 only, where it decides (auto K') or diagnoses (fixed K') the end of the
         exploration: nothing stops on it in phase 2, whose rows hold NaN."""
         if phase == 2:
             return np.full(self.H, np.nan)
-        for h, cands in enumerate(visited):
-            self.certificate.observe(h, cands.phi)
-        values = np.array([self.certificate.value(h, self._beta_2(h), self.steps[h].g_reg.inverse,
-                                                  self._lam) for h in range(self.H)])
+        if not self.certificate.covers_every_state:
+            for h, cands in enumerate(visited):
+                self.certificate.observe(h, cands.phi)
+        values = np.array([self.certificate.value(h, self._beta_2_cap(h),
+                                                  self.steps[h].g_reg.inverse, self._lam)
+                           for h in range(self.H)])
         if (phase == 1 and self.config.k_prime == "auto" and self.phase1_end is None
                 and np.all(values <= self.iota / 4.0)):
             self.phase1_end, self.phase1_end_reason = self.k, "certified"
         return values
+
+    def _beta_2_cap(self, h: int) -> float:
+        """The largest beta_2 at step h up to episode K (the planned episodes).
+
+        The paper's form and a set beta_2 do not change with the data.  The log-determinant
+        form grows with it, so a certificate issued at K' would not bind later episodes;
+        bounded by :func:`safelsvi.theory.log_det_ratio_bound` (one row of Lambda^gamma_h
+        per later episode, of norm at most :meth:`_row_norm_bound`), it does."""
+        cfg = self.config
+        if cfg.beta_2 is not None or cfg.beta_2_form != "logdet":
+            return self._beta_2(h)
+        g = self.steps[h].g_reg
+        bound = theory.log_det_ratio_bound(float(np.trace(g.gram)), max(self.episodes - self.k, 0),
+                                           self._row_norm_bound(), self._lam, self.d)
+        return theory.beta_2_logdet(self.sigma, bound, self._lam, cfg.delta,
+                                    self.S) * cfg.beta_2_scale
+
+    def _row_norm_bound(self) -> float:
+        """A bound on ||x|| of every later row of Lambda^gamma_h: a played candidate (within
+        the certificate's radius, where it covers every state), a0 (0) or a phase-1 draw
+        (radius eps); else ||phi(s,a)|| + ||phi(s,a0)|| <= 2 L."""
+        if self.certificate.covers_every_state:
+            eps = self.epsilon if math.isfinite(self.epsilon) else 0.0
+            return max(float(np.max(self.certificate.radius)), eps)
+        return 2.0 * float(self.problem.feature_bound)
+
+    def _setup_certificate(self) -> None:
+        """What the certificate covers (:mod:`~.certificate`), once, before phase 1: the
+        problem's ``difference_bound(h)``, or every state of a finite state space."""
+        bound = getattr(self.problem, "difference_bound", None)
+        if callable(bound):
+            for h in range(self.H):
+                self.certificate.declare(h, *self._checked_difference_bound(bound, h))
+        elif self._n_states is not None:
+            for h in range(self.H):
+                for s in range(self._n_states):
+                    self.certificate.observe(h, self._candidates(s, h).phi)
+            self.certificate.scope = "every state"
+        elif self.config.k_prime == "auto":
+            warnings.warn(
+                f"{self.name}: k_prime='auto' certifies the safe set at the visited states "
+                f"only (the state space is not finite and the environment declares no "
+                f"difference_bound(h)): an unvisited state's differences are not bounded",
+                GuaranteeWarning, stacklevel=4)
+
+    def _checked_difference_bound(self, bound: Any, h: int) -> tuple[np.ndarray, float]:
+        """``difference_bound(h)`` validated: a (d, k) orthonormal basis and a norm >= 0."""
+        where = f"{type(self.problem).__name__}.difference_bound({h})"
+        try:
+            basis, radius = bound(h)
+            basis, radius = np.asarray(basis, dtype=float), float(radius)
+        except (TypeError, ValueError):
+            raise ProblemError(f"{where} must return (basis, radius): a (d, k) array and a "
+                               f"number") from None
+        if basis.ndim != 2 or basis.shape[0] != self.d or not np.all(np.isfinite(basis)):
+            raise ProblemError(f"{where} must return a finite basis of shape ({self.d}, k), "
+                               f"got shape {basis.shape}")
+        if not np.allclose(basis.T @ basis, np.eye(basis.shape[1]), atol=1e-9):
+            raise ProblemError(f"{where}: the basis must have orthonormal columns")
+        if not (math.isfinite(radius) and radius >= 0):
+            raise ProblemError(f"{where}: the radius must be a finite number >= 0, got "
+                               f"{radius!r}")
+        return basis, radius
 
     # ---------------------------------------------------------------- the theory's defaults
     def _resolve(self, s1: Any) -> None:
@@ -239,6 +306,8 @@ class NCSLSVI(OptimisticLSVI):
         self._check_guarantee()
         self._resolved = True
         self._beta_2_start = self._beta_2(0)  # before any data (log-det form: smallest)
+        if self.k_prime > 0 or self.config.k_prime == "auto":
+            self._setup_certificate()
 
     def _resolve_iota(self) -> float:
         """iota of the safe-set lemma: the config's, else tau / 10; in (0, tau)."""
@@ -292,6 +361,7 @@ class NCSLSVI(OptimisticLSVI):
                 # the safety lemma's union bound over H steps and m constraints
                 safety_probability=max(0.0, 1.0 - self.H * self.m * float(self.config.delta)),
                 iota=self.iota, certificate_threshold=self.iota / 4.0,
+                certificate_scope=self.certificate.scope,
             )
         out.update(phase1_end=self.phase1_end, phase1_end_reason=self.phase1_end_reason)
         out.update(feature_dim=self.d, horizon=self.H,

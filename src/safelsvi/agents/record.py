@@ -40,7 +40,9 @@ STEP_COLUMNS = {
                      "(a0 not counted unless it is a candidate; all candidates for LSVI-UCB)",
     "step_rewards": "(K, H) noise-free rewards",
     "certificate": "(K, H) after the episode's data: beta_2 max_x ||x||_{(Lambda^gamma_h)^-1} "
-                   "bounded over the candidate differences at the states visited so far "
+                   "bounded over the candidate differences the certificate covers "
+                   "(record.config['certificate_scope']: declared, every state, or the "
+                   "visited states) with beta_2 at its largest value up to episode K "
                    "(theory.safe_set_certificate); the safe-set lemma holds once <= iota/4 "
                    "(record.config['certificate_threshold']); phase 1 only (NaN in phase 2, where "
                    "nothing stops on it, and for LSVI-UCB)",

@@ -45,6 +45,12 @@ Optional environment hooks that enable more checks
     checked to be linear in phi by least squares.  With ``gamma(h)``, a constraint's
     declared ``gamma_norm`` is checked against the norm of gamma*_h on the span of the
     feature differences x = phi(s, a) - phi(s, a0) (what the safety regression sees).
+``difference_bound(h)``
+    ``(basis, radius)``: an orthonormal ``(d, k)`` basis of a subspace that holds every
+    difference x = phi(s, a) - phi(s, a0(s)) at step h, at every state, and a bound on
+    their norms.  check_env verifies it at the checked states; the K' certificate
+    (``k_prime="auto"``) then covers every state of a continuous problem (on a finite one
+    it checks every state itself).
 ``in_feature_set(state, x, h)`` and ``feature_set_samples(state, h, n, rng)``
     membership of points ``x`` of shape ``(n, d)`` in F_s (a boolean array of shape ``(n,)``)
     and ``n`` points of F_s; they enable the geometric checks of Assumptions 3.1 and 3.2.
@@ -149,6 +155,7 @@ def check_env(
     protocol.check_sampler(radius)
     assumptions.check_assumptions(radius)
     assumptions.check_gamma_norm()
+    assumptions.check_difference_bound()
     measured = measure_misspecification(ctx)
     ctx.report.misspecification = {**measured, "lines": describe(measured)}
     return ctx.report

@@ -118,6 +118,45 @@ class AssumptionChecks:
                              f"{ctx.d} dimensions)")
         ctx.passed(name)
 
+    def check_difference_bound(self) -> None:
+        """A declared ``difference_bound(h)`` (basis U, radius r) holds at the checked
+        states: every candidate difference x = phi(s, a) - phi(s, a0) lies in span(U) and
+        has ||x|| <= r.  The K' certificate (``k_prime="auto"``) rests on it at every state
+        (:mod:`safelsvi.agents.certificate`)."""
+        ctx = self.ctx
+        name = "declared difference_bound(h) holds at the checked states"
+        bound = ctx.hook("difference_bound")
+        if bound is None:
+            ctx.skipped(name, "no difference_bound(h) hook")
+            return
+        for v in ctx.visits:
+            try:
+                basis, radius = bound(v.h)
+                basis, radius = np.asarray(basis, dtype=float), float(radius)
+            except (TypeError, ValueError) as exc:
+                ctx.fail(f"difference_bound({v.h}) must return (basis, radius): {exc}")
+                return
+            if basis.ndim != 2 or basis.shape[0] != ctx.d:
+                ctx.fail(f"difference_bound({v.h}): the basis must have shape ({ctx.d}, k), "
+                         f"got {basis.shape}")
+                return
+            if not np.allclose(basis.T @ basis, np.eye(basis.shape[1]), atol=1e-9):
+                ctx.fail(f"difference_bound({v.h}): the basis must have orthonormal columns")
+                return
+            x = v.phi - v.phi0[None, :]
+            outside = float(np.max(np.linalg.norm(x - (x @ basis) @ basis.T, axis=1),
+                                   initial=0.0))
+            longest = float(np.max(np.linalg.norm(x, axis=1), initial=0.0))
+            if outside > 1e-9 * max(1.0, longest):  # rounding of the projection aside
+                ctx.fail(f"difference_bound({v.h}): a difference at a checked state lies "
+                         f"{outside:.3g} outside the declared subspace")
+                return
+            if exceeds(longest, radius, ctx.tol):
+                ctx.fail(f"difference_bound({v.h}) declares radius {radius:.6g}, but a "
+                         f"difference at a checked state has norm {longest:.6g}")
+                return
+        ctx.passed(name)
+
     def check_linear(self) -> None:
         ctx = self.ctx
         name = ASSUMPTION_NAMES["2.1"]

@@ -331,6 +331,15 @@ class MergeEnv(SafeLinearEnv):
     def safe_action(self, state: Any, h: int) -> np.ndarray:
         return self._safe_action_batch(np.asarray(state, dtype=float))
 
+    def difference_bound(self, h: int) -> tuple[np.ndarray, float]:
+        """Every difference phi(s, a) - phi(s, a0(s)) at every state, structurally: only the
+        action part (coordinates 5 and 6) moves, and both actions lie in the action box, so
+        ||x|| <= scale * 2 sqrt(2) action_limit (the box's diameter).  What the K'
+        certificate covers (:mod:`safelsvi.agents.certificate`)."""
+        basis = np.zeros((6, 2))
+        basis[4, 0] = basis[5, 1] = 1.0
+        return basis, self.feature_scale * 2.0 * math.sqrt(2.0) * self.action_limit
+
     def safe_action_constraint_values(self, state: Any, h: int) -> np.ndarray:
         state = np.asarray(state, dtype=float)
         return np.array([self._constraint_batch(state, self._safe_action_batch(state))])
