@@ -22,13 +22,17 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     first study's plateaus to be the price of the safe set): the UCB bonus over
     ``GRID2_BETA_1`` x ``GRID2_NU``, the weight nu of the safety bonus g^k_{h,nu} (line 12)
     as well as beta_1;
+  - ``expansion`` (the third, declared after the second): ``safe_set_expansion=True``
+    (line 13 steered toward the best plausibly safe candidate, ``planner.choose``) at
+    beta_1_scale 1e-4 and nu_scale in ``EXPANSION_NU``;
 * objective: per (instance, algorithm), the mean regret per episode over the last 10% of
   the run divided by V*; a setting's score is the mean of the objective over the
   (instance, algorithm) pairs; the tail's class (statistics.classify_tail) is reported;
 * rule: the setting with the smallest score among those with 0 violations; ties to the
   earlier setting in the list.
 
-``--evaluate`` runs named settings of any grid, and ``K'=auto`` (NCS-LSVI's phase 1 ended
+``--evaluate`` runs named settings of any grid, ``K'=auto`` or ``K'=auto + NAME``
+(NCS-LSVI's phase 1 ended
 by the data's check of the safe-set lemma, the paper's rule with no constant to select, so
 it is evaluated without tuning; SLUCB-QVI has no phase 1 and keeps its defaults), on the
 evaluation instances and the problems of another shape, with the evaluation seeds.
@@ -58,7 +62,9 @@ PHE_SCALES = (1e-3, 1e-2, 1e-1)
 GRID2_BETA_1 = (1e-4, 1e-2, 3e-2)
 #: 10^-2.25 is the practical preset's nu_scale; 1 is the theory's nu = 2 / tau
 GRID2_NU = (PRESETS["practical"].values["nu_scale"], 0.1, 0.3, 1.0)
-GRIDS = ("beta_1", "beta_1-nu")
+#: the third study: safe_set_expansion at the preset's nu and at the second study's pick
+EXPANSION_NU = (PRESETS["practical"].values["nu_scale"], 0.1)
+GRIDS = ("beta_1", "beta_1-nu", "expansion")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
 AUTO = "K'=auto"
 #: problems of another shape than the family's (other d, number of actions and H), as a
@@ -85,6 +91,10 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
     if grid == "beta_1-nu":
         return [(f"ucb beta_1_scale={b:g} nu_scale={n:.3g}",
                  {"beta_1_scale": b, "nu_scale": n}) for b in GRID2_BETA_1 for n in GRID2_NU]
+    if grid == "expansion":
+        return [(f"ucb beta_1_scale={1e-4:g} nu_scale={n:.3g} expansion",
+                 {"beta_1_scale": 1e-4, "nu_scale": n, "safe_set_expansion": True})
+                for n in EXPANSION_NU]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 
@@ -101,7 +111,8 @@ def _signature(hyper: dict[str, Any]) -> tuple[Any, ...]:
     return (hyper.get("exploration", "ucb"),
             round(float(hyper.get("beta_1_scale", preset["beta_1_scale"])), 12),
             round(float(hyper.get("nu_scale", preset["nu_scale"])), 12),
-            "auto" if hyper.get("k_prime") == "auto" else "fixed")
+            "auto" if hyper.get("k_prime") == "auto" else "fixed",
+            bool(hyper.get("safe_set_expansion", False)))
 
 
 def problems(split: str, quick: bool) -> list[lb.Instance]:
@@ -204,10 +215,13 @@ def main(argv: list[str] | None = None) -> None:
     split = "evaluation" if args.evaluate else "tuning"
     known = named_settings()
     if args.evaluate:
-        unknown = [n for n in args.evaluate if n not in known]
-        if unknown:
-            sys.exit(f"unknown setting {unknown[0]!r}; known: {', '.join(known)}")
-        chosen = {n: known[n] for n in args.evaluate}
+        chosen = {}
+        for name in args.evaluate:  # "K'=auto + NAME": NAME with K' = "auto"
+            parts = [part.strip() for part in name.split(" + ")]
+            unknown = [part for part in parts if part not in known]
+            if unknown:
+                sys.exit(f"unknown setting {unknown[0]!r}; known: {', '.join(known)}")
+            chosen[name] = {k: v for part in parts for k, v in known[part].items()}
     else:
         chosen = dict(settings(args.grid))
     args.out.mkdir(parents=True, exist_ok=True)

@@ -291,6 +291,11 @@ class NCSLSVIConfig(Hyperparameters):
     phe_samples: int = _help("M, the perturbed fits of exploration='phe' (>= 1)", default=8)
     phe_scale: float = _help(
         "the draws' standard deviation in units of beta_1 for exploration='phe'", default=1.0)
+    safe_set_expansion: bool = _help(
+        "line 13 in phase 2: where a plausibly safe candidate outside A^k_h(s) (its lower "
+        "confidence bound within the bounds) has a larger Q than every admitted action, play "
+        "the admitted action that most shrinks its width (planner.choose) instead of the "
+        "argmax. The action stays in A^k_h(s) ∪ {a0}: safety is untouched", default=False)
 
     def validate(self) -> None:
         if self.k_prime != "auto":
@@ -314,6 +319,9 @@ class NCSLSVIConfig(Hyperparameters):
         _choice("exploration", self.exploration, EXPLORATIONS)
         _integer("phe_samples", self.phe_samples, 1)
         _positive("phe_scale", self.phe_scale, allow_zero=True)
+        if not isinstance(self.safe_set_expansion, bool):
+            raise HyperparameterError(f"safe_set_expansion must be true or false, got "
+                                      f"{self.safe_set_expansion!r}")
         if self.beta_2_form is not None:
             _choice("beta_2_form", self.beta_2_form, BETA_2_FORMS)
 

@@ -32,6 +32,7 @@ from safelsvi.agents.common import (
 from safelsvi.agents.planner import (
     Planner,
     SafeSet,
+    choose,
     evaluate,
     q_base,
     q_bonus,
@@ -195,6 +196,11 @@ class OptimisticLSVI:
         return getattr(self.config, "exploration", "ucb") == "phe"
 
     @property
+    def _expansion(self) -> bool:
+        """Line 13 steers toward the best plausibly safe candidate (:func:`~.planner.choose`)."""
+        return bool(getattr(self.config, "safe_set_expansion", False)) and self.safe
+
+    @property
     def _bonus_beta(self) -> float:
         """beta_1 of the Q bonus b^k_h = beta_1 ||phi||: 0 under LSVI-PHE."""
         return 0.0 if self._phe else self.beta_1
@@ -245,7 +251,8 @@ class OptimisticLSVI:
         hit = self._greedy_memo.get(key)
         if hit is None:
             q, adm = self._greedy_arrays(cands, h)
-            i = int(np.argmax(np.where(adm, q, -np.inf)))
+            i = int(choose(q, adm, cands.phi, np.ones(len(q), dtype=bool), cands.upper,
+                           cands.lower, self.planner.params(h), self._expansion))
             hit = self._greedy_memo[key] = (i, adm, cands.actions[i])
         return hit[0], hit[1]
 
@@ -265,7 +272,9 @@ class OptimisticLSVI:
         q, adm = evaluate(stack.phi, stack.valid, stack.upper, stack.lower, params,
                           self._bonus_beta, self.planner.nu_at(stack.upper, stack.lower), self.H,
                           self.safe, base=base)
-        row = self._greedy_rows[h] = (np.argmax(np.where(adm, q, -np.inf), axis=1), adm)
+        best = choose(q, adm, stack.phi, stack.valid, stack.upper, stack.lower, params,
+                      self._expansion)
+        row = self._greedy_rows[h] = (best, adm)
         return row
 
     def _stacked_candidates(self, h: int) -> _Stacked:

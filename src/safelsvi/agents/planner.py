@@ -25,7 +25,7 @@ import numpy as np
 from safelsvi import kernels
 from safelsvi.agents.storage import StepData, quad
 
-__all__ = ["Params", "Planner", "SafeSet", "evaluate", "q_base", "q_bonus", "safety_bonus",
+__all__ = ["Params", "Planner", "SafeSet", "choose", "evaluate", "q_base", "q_bonus", "safety_bonus",
            "safety_width"]
 
 
@@ -96,6 +96,42 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
     admissible = valid & np.all(ok, axis=-1)
     admissible[..., 0] = True  # a0 is always admissible
     return q, admissible
+
+
+def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.ndarray,
+           upper: np.ndarray, lower: np.ndarray, p: Params, expansion: bool) -> np.ndarray:
+    """Line 13: the index of argmax over A^k_h(s) ∪ {a0} of Q^k_h(s, .), shape (...).
+
+    With ``expansion`` (``safe_set_expansion=True``), where the best *plausibly safe*
+    candidate outside A^k_h(s) (its lower confidence bound within the bounds,
+    <x, gamma> - beta_2 ||x|| <= tau - tau0, but not admitted) has a larger Q than every
+    admitted one, the index is instead the admitted action whose difference x_a most
+    shrinks that target's width: argmax over A^k_h(s) of the Sherman-Morrison reduction
+    (x_a^T Lambda^-1 x_t)^2 / (1 + x_a^T Lambda^-1 x_a) of ||x_t||^2_{(Lambda^gamma_h)^-1}.
+    The played action is still in A^k_h(s) ∪ {a0}, so the safety argument is untouched;
+    the values V^k_{h+1} of the backward induction are the paper's.  Expansion stops at
+    a state once its best plausible candidate is admitted, shown unsafe (its lower bound
+    above tau - tau0) or no better than the admitted ones.
+    """
+    best = np.argmax(np.where(admissible, q, -np.inf), axis=-1)
+    if not expansion:
+        return best
+    x = phi - phi[..., :1, :]
+    w = safety_width(x, p)[..., None]
+    pred = x @ p.gamma
+    plausible = (valid & ~admissible & np.all((pred - w <= upper[..., None, :])
+                                              & (pred + w >= lower[..., None, :]), axis=-1))
+    q_target = np.where(plausible, q, -np.inf)
+    target = np.argmax(q_target, axis=-1)
+    gain = (np.take_along_axis(q_target, target[..., None], axis=-1)[..., 0]
+            > np.max(np.where(admissible, q, -np.inf), axis=-1))
+    x_t = np.take_along_axis(x, target[..., None, None], axis=-2)  # (..., 1, d)
+    xg = x @ p.g_inverse
+    info = np.sum(xg * x_t, axis=-1) ** 2 / (1.0 + np.sum(xg * x, axis=-1))
+    info = np.where(admissible, info, -np.inf)
+    expander = np.argmax(info, axis=-1)
+    useful = np.take_along_axis(info, expander[..., None], axis=-1)[..., 0] > 0.0
+    return np.where(gain & useful, expander, best)
 
 
 @dataclass

@@ -1,0 +1,90 @@
+"""safe_set_expansion: line 13 steered toward the best plausibly safe candidate, inside the
+same estimated safe set (planner.choose against a per-state loop)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from safelsvi.agents import NCSLSVI, HyperparameterError, train
+from safelsvi.agents.planner import Params, choose, evaluate
+from safelsvi.envs.linear_mdp import LinearMDPEnv
+from safelsvi.envs.merge import MergeEnv
+
+FAST = {"beta_2_form": "logdet", "lam": 0.05}
+
+
+def _slow_choice(q, adm, phi, valid, upper, lower, p):
+    """The rule of planner.choose written out for one state, candidate by candidate."""
+    n = len(q)
+    best = max((i for i in range(n) if adm[i]), key=lambda i: q[i])
+    x = [phi[i] - phi[0] for i in range(n)]
+    g = p.g_inverse
+    target, q_target = None, -np.inf
+    for i in range(n):
+        w = p.beta_2 * np.sqrt(x[i] @ g @ x[i])
+        pred = x[i] @ p.gamma
+        plausible = all(pred[j] - w <= upper[j] and pred[j] + w >= lower[j]
+                        for j in range(len(upper)))
+        if valid[i] and not adm[i] and plausible and q[i] > q_target:
+            target, q_target = i, q[i]
+    if target is None or q_target <= q[best]:
+        return best
+    info = {i: float(x[i] @ g @ x[target]) ** 2 / (1.0 + float(x[i] @ g @ x[i]))
+            for i in range(n) if adm[i]}
+    expander = max(info, key=lambda i: (info[i], -i))
+    return expander if info[expander] > 0.0 else best
+
+
+def test_choose_matches_the_per_state_loop_and_stays_in_the_safe_set():
+    rng = np.random.default_rng(0)
+    d, n, m, states = 4, 9, 1, 200
+    expanded = 0
+    for _ in range(5):
+        a = rng.normal(size=(d, d))
+        p = Params(w=rng.normal(size=d), q_inverse=np.eye(d) * 0.5,
+                   gamma=rng.normal(size=(d, m)) * 0.3, g_inverse=a @ a.T * 0.2,
+                   beta_2=0.4)
+        phi = rng.normal(size=(states, n, d))
+        valid = rng.random((states, n)) < 0.9
+        valid[:, 0] = True
+        upper = np.full((states, m), 0.5) + rng.random((states, m))
+        lower = np.full((states, m), -np.inf)
+        q, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True)
+        fast = choose(q, adm, phi, valid, upper, lower, p, True)
+        plain = choose(q, adm, phi, valid, upper, lower, p, False)
+        assert np.array_equal(plain, np.argmax(np.where(adm, q, -np.inf), axis=1))
+        for s in range(states):
+            assert fast[s] == _slow_choice(q[s], adm[s], phi[s], valid[s], upper[s],
+                                           lower[s], p)
+            assert adm[s, fast[s]]  # never outside A^k_h(s) ∪ {a0}
+        expanded += int(np.sum(fast != plain))
+    assert expanded > 50  # the rule does fire on these batches
+
+
+@pytest.mark.parametrize("geometry", ["local-point", "star"])
+def test_runs_with_expansion_have_no_violation_under_the_debug_event(geometry, monkeypatch):
+    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
+    kw = {"geometry": geometry, "n_states": 5, "seed": 2}
+    on = train(LinearMDPEnv(**kw), "ncs-lsvi", 300, seed=1, k_prime=30,
+               safe_set_expansion=True, update_schedule="doubling", **FAST)
+    off = train(LinearMDPEnv(**kw), "ncs-lsvi", 300, seed=1, k_prime=30,
+                update_schedule="doubling", **FAST)
+    assert on.total_violations == 0 and off.total_violations == 0
+    assert np.array_equal(on["regret"][:30], off["regret"][:30])  # phase 1 is untouched
+    assert not np.array_equal(on["regret"], off["regret"])  # line 13 changed in phase 2
+    assert os.environ["SAFELSVI_DEBUG_SAFETY"] == "1"
+
+
+def test_continuous_states_take_the_same_rule():
+    rec = train(MergeEnv(grid_step=0.5), "ncs-lsvi", 8, seed=0, k_prime=3,
+                safe_set_expansion=True, **FAST)
+    assert rec.total_violations == 0 and rec.config["safe_set_expansion"] is True
+
+
+def test_bad_value_is_one_line():
+    with pytest.raises(HyperparameterError, match="safe_set_expansion must be true or false, "
+                                                  "got 'yes'"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion="yes")
