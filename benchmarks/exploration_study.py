@@ -1,6 +1,6 @@
 """Which optimism learns on exact linear MDPs: declared studies on the *tuning* instances.
 
-``python -m benchmarks.exploration_study OUT [--grid GRID] [--episodes N] [--quick]``
+``python -m benchmarks.exploration_study OUT [--grid GRID] [--episodes N] [--quick] [--seeds N]``
 ``python -m benchmarks.exploration_study OUT --evaluate SETTING [--evaluate SETTING] ...``
 
 Protocol (written to ``OUT/protocol.json`` before the first run):
@@ -123,9 +123,12 @@ def problems(split: str, quick: bool) -> list[lb.Instance]:
 
 
 def spec(quick: bool, episodes: int, split: str = "tuning",
-         chosen: dict[str, dict[str, Any]] | None = None) -> ExperimentSpec:
+         chosen: dict[str, dict[str, Any]] | None = None,
+         seeds: Any = None) -> ExperimentSpec:
     """The runs of a study: ``chosen`` (name -> hyperparameters) on the split's problems."""
-    seeds = (TUNING_SEEDS if split == "tuning" else lb.EVALUATION_SEEDS)[:3 if quick else None]
+    if seeds is None:
+        seeds = (TUNING_SEEDS if split == "tuning" else lb.EVALUATION_SEEDS)[
+            :3 if quick else None]
     chosen = chosen if chosen is not None else dict(settings())
     runs: dict[str, RunSpec] = {}  # a setting that only changes K' runs SLUCB-QVI once
     for inst in problems(split, quick):
@@ -205,6 +208,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("out", type=Path)
     parser.add_argument("--episodes", type=int, default=5000)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--seeds", type=int, default=None, metavar="N",
+                        help="the first N learning seeds of the split (default: 3 with "
+                             "--quick, else all)")
     parser.add_argument("--grid", choices=GRIDS, default="beta_1",
                         help="the settings of a tuning study (default: the first study's)")
     parser.add_argument("--evaluate", metavar="SETTING", action="append", default=None,
@@ -225,8 +231,8 @@ def main(argv: list[str] | None = None) -> None:
     else:
         chosen = dict(settings(args.grid))
     args.out.mkdir(parents=True, exist_ok=True)
-    seeds = (TUNING_SEEDS if split == "tuning" else lb.EVALUATION_SEEDS)[
-        :3 if args.quick else None]
+    n_seeds = args.seeds if args.seeds is not None else (3 if args.quick else None)
+    seeds = (TUNING_SEEDS if split == "tuning" else lb.EVALUATION_SEEDS)[:n_seeds]
     protocol = {"split": split,
                 "problems": [i.name for i in problems(split, args.quick)],
                 "seeds": list(seeds), "episodes": args.episodes,
@@ -240,7 +246,7 @@ def main(argv: list[str] | None = None) -> None:
         path.write_text(json.dumps(protocol, indent=1))
     elif json.loads(path.read_text()) != json.loads(json.dumps(protocol)):
         sys.exit(f"{path} declares another protocol")
-    run_experiment(spec(args.quick, args.episodes, split, chosen), args.out / "results",
+    run_experiment(spec(args.quick, args.episodes, split, chosen, seeds), args.out / "results",
                    backend="local", quiet=True)
     print(report(args.out, protocol))
 
