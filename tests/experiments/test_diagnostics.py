@@ -42,6 +42,24 @@ def test_decomposition_adds_up_and_both_parts_are_non_negative(algorithm, hyper)
     assert np.all((r["clipped_fraction"] >= 0) & (r["clipped_fraction"] <= 1))
 
 
+@pytest.mark.parametrize("geometry", ["local-point", "star"])
+def test_decomposition_on_an_exact_linear_mdp(geometry):
+    """The same identity on LinearMDP-v0 (every state exact), with a price that shrinks
+    from a0-only toward the data's safe set."""
+    from safelsvi.envs.linear_mdp import LinearMDPEnv
+
+    env = LinearMDPEnv(geometry=geometry, n_states=5, seed=2)
+    checks = [20, 21, 40, 80, 159]
+    r = regret_decomposition(env, "ncs-lsvi", 160, checks, seed=1, k_prime=20,
+                             update_schedule="doubling", safe_set_expansion=False)
+    assert np.allclose(r["regret"], r["price_of_safe_set"] + r["cost_of_learning"],
+                       atol=1e-12)
+    assert np.all(r["price_of_safe_set"] >= -1e-12) and np.all(r["cost_of_learning"] >= -1e-12)
+    a0_price = env.optimal_value() - env.policy_value(env.safe_policy())
+    assert np.all(r["price_of_safe_set"] <= a0_price + 1e-12)
+    assert r["price_of_safe_set"][-1] < a0_price  # the data admitted something better
+
+
 def test_theory_constants_clip_v_at_h_and_dwarf_the_rewards():
     """With Theorem 5.4's beta_1 (tens) the Q bonus at s1 exceeds the largest one-step
     reward (1) and V^k_{h+1} is clipped at H at (nearly) every stored next state; with the

@@ -25,8 +25,8 @@ import numpy as np
 from safelsvi import kernels
 from safelsvi.agents.storage import StepData, quad
 
-__all__ = ["Params", "Planner", "SafeSet", "choose", "evaluate", "q_base", "q_bonus", "safety_bonus",
-           "safety_width"]
+__all__ = ["Params", "Planner", "SafeSet", "choose", "evaluate", "q_base", "q_bonus",
+           "safety_bonus", "safety_width"]
 
 
 @dataclass

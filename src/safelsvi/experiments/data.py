@@ -42,10 +42,10 @@ from typing import Any
 
 import numpy as np
 
+from safelsvi.agents import resolve_algorithm
 from safelsvi.envs import make
 from safelsvi.experiments import schema, statistics
 from safelsvi.experiments.provider import Provider, resolve
-from safelsvi.experiments.spec import hyperparameter_defaults
 from safelsvi.experiments.style import ALGORITHM_LABELS, REFERENCE_COLOURS, SAFE_COLOURS, slug
 
 __all__ = [
@@ -369,7 +369,7 @@ def _config_swept(groups: Sequence[Group]) -> list[str]:
         if not g.runs:
             continue
         try:
-            names = hyperparameter_defaults(g.algorithm)
+            names = [n for n in resolve_algorithm(g.algorithm).Config.names() if n != "episodes"]
         except Exception:  # an algorithm this version does not know: no hyperparameters
             continue
         for name in names:

@@ -20,7 +20,11 @@
   equal to the price is the safe set's conservatism.
 
 ``python -m safelsvi.experiments.diagnostics --out DIR`` writes both for the paper's
-configurations (``DIR/learning.md`` and ``DIR/decomposition.png``).
+configurations (``DIR/learning.md`` and ``DIR/decomposition.png``); with ``--family
+linear``, for the *tuning* instances of :mod:`~safelsvi.experiments.linear_benchmark`
+(instance seed 101, d in {6, 10}, H = 3; never the evaluation instances) under the
+practical preset and under the second exploration study's pick (nu_scale = 0.1), with
+K' = 100 (``DIR/learning_linear.md``, ``DIR/decomposition_linear.png``).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ import numpy as np
 
 from safelsvi.agents import make_agent, spawn_streams
 from safelsvi.envs import make
+from safelsvi.experiments import linear_benchmark as lb
 from safelsvi.experiments.paper import CONFIGURATIONS, PHASE2_EPISODES
 from safelsvi.experiments.style import new_figure
 
@@ -115,6 +120,23 @@ def _cases() -> list[tuple[str, str, str, dict[str, Any], int]]:
     return out
 
 
+#: the second exploration study's pick on the tuning instances
+#: (benchmarks/results/exploration_tuning_nu/study.md)
+LINEAR_PICK = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
+LINEAR_EPISODES = 5000
+
+
+def _linear_cases() -> list[tuple[str, Any, str, dict[str, Any], int]]:
+    out = []
+    for inst in lb.instances("tuning", quick=True):
+        for algorithm, base in lb._algorithms(inst.geometry):
+            for label, extra in (("practical", {}), ("nu_scale=0.1", LINEAR_PICK)):
+                out.append((f"{algorithm} {inst.geometry} d={inst.d}, {label}",
+                            ("LinearMDP-v0", inst.env_kwargs), algorithm,
+                            {**base, **extra}, LINEAR_EPISODES))
+    return out
+
+
 def _pct(x: float) -> str:
     return "—" if not math.isfinite(x) else f"{x:.0%}"
 
@@ -132,23 +154,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True)
     parser.add_argument("--seeds", type=int, default=2)
+    parser.add_argument("--family", choices=("paper", "linear"), default="paper",
+                        help="the paper's Merge configurations, or the linear benchmark's "
+                             "tuning instances")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    linear = args.family == "linear"
     results: dict[str, dict[str, np.ndarray]] = {}
     starts: dict[str, int] = {}  # phase-2 start of each case
-    for name, env, algorithm, hyper, episodes in _cases():
+    offsets = (0, 1, 3, 7, 15, 31, 63, 127, 255, 511, 999) + (
+        (1999, 3999, 4899) if linear else ())
+    for name, env, algorithm, hyper, episodes in (_linear_cases() if linear else _cases()):
         start = hyper.get("k_prime", 0)
-        checks = [start + j for j in (0, 1, 3, 7, 15, 31, 63, 127, 255, 511, 999)
-                  if start + j < episodes]
-        runs = [regret_decomposition(env, algorithm, episodes, checks, seed=9000 + s, **hyper)
+        checks = [start + j for j in offsets if start + j < episodes]
+        runs = [regret_decomposition(make(env[0], **env[1]) if isinstance(env, tuple) else env,
+                                     algorithm, episodes, checks, seed=9000 + s, **hyper)
                 for s in range(args.seeds)]
         results[name] = {k: np.mean([r[k] for r in runs], axis=0) for k in runs[0]}
         starts[name] = start
-    lines = ["# Learning diagnostics", "",
+    family = " --family linear" if linear else ""
+    lines = ["# Learning diagnostics" + (" on the linear benchmark's tuning instances"
+                                         if linear else ""), "",
              f"`python -m safelsvi.experiments.diagnostics --out {args.out} --seeds "
-             f"{args.seeds}` (seeds 9000+, apart from tuning and evaluation seeds; means over "
-             f"seeds; every number exact, from the environment's model).", "",
+             f"{args.seeds}{family}` (seeds 9000+, apart from tuning and evaluation seeds; "
+             f"means over seeds; every number exact, from the environment's model).", "",
              "| configuration | phase-2 episode | regret V*−V^π | price of the safe set | "
              "cost of learning Q | V clipped at H | Q bonus at s1 | safety bonus at s1 |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
@@ -160,14 +190,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                          f"{r['price_of_safe_set'][i]:.3f} | {r['cost_of_learning'][i]:.3f} | "
                          f"{_pct(r['clipped_fraction'][i])} | {r['q_bonus_median'][i]:.3g} | "
                          f"{r['safety_bonus_median'][i]:.3g} |")
-    (out / "learning.md").write_text("\n".join(lines) + "\n")
+    suffix = "_linear" if linear else ""
+    (out / f"learning{suffix}.md").write_text("\n".join(lines) + "\n")
     try:
-        fig = new_figure(11, 6)
+        names = list(results)
+        cols = min(4, (len(names) + 1) // 2)
+        rows = -(-len(names) // cols)
+        fig = new_figure(11, 3 * rows)
     except ModuleNotFoundError:  # no matplotlib (the plot extra): the table only
         return 0
-    names = list(results)
     for i, name in enumerate(names):
-        ax = fig.add_subplot(2, (len(names) + 1) // 2, i + 1)
+        ax = fig.add_subplot(rows, cols, i + 1)
         r = results[name]
         start = starts[name]
         t = np.maximum(r["episode"] - start, 0) + 1
@@ -182,7 +215,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ax.tick_params(labelsize=7)
         if i == 0:
             ax.legend(fontsize=6)
-    fig.savefig(out / "decomposition.png", dpi=150)
+    fig.savefig(out / f"decomposition{suffix}.png", dpi=150)
     return 0
 
 

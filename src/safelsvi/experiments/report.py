@@ -34,7 +34,7 @@ from safelsvi.experiments import plots, schema, statistics
 from safelsvi.experiments.data import Group, ResultsData, finite, load_results
 from safelsvi.experiments.plots.common import BAND_DESCRIPTION, INDEX_FILE, FigureInfo
 from safelsvi.experiments.provider import Provider, resolve
-from safelsvi.experiments.tune import SELECTION_FILE, TUNING_MD, tuning_section
+from safelsvi.experiments.tuning import SELECTION_FILE, TUNING_MD, tuning_section
 
 __all__ = [
     "HOLDS",
