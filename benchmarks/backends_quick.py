@@ -44,8 +44,8 @@ def measure_one(backend: str, n_runs: int, episodes: int) -> dict[str, object]:
     """Wall time and each run's episode time of one experiment on ``backend``, here."""
     import pyarrow.parquet as pq
 
-    from safelsvi.experiments import run_experiment
-    from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+    from safelsvi.running import run_experiment
+    from safelsvi.running.spec import ExperimentSpec, RunSpec
 
     runs = [RunSpec("Merge-v0", {}, "ncs-lsvi", {"k_prime": 100, "update_schedule": "doubling"},
                     seed, episodes) for seed in range(n_runs)]

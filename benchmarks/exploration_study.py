@@ -5,7 +5,7 @@
 
 Protocol (written to ``OUT/protocol.json`` before the first run):
 
-* problems: the tuning instances of ``safelsvi.experiments.linear_benchmark`` (instance
+* problems: the tuning instances of ``safelsvi.studies.linear_benchmark`` (instance
   seeds 101, 102; with ``--quick`` seed 101, d in {6, 10}, H = 3), never the evaluation
   instances;
 * learning seeds: the library's tuning seeds (``presets.TUNING_SEEDS``, 1000-1004; the
@@ -18,7 +18,7 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     (1e-4 is the practical preset's), and LSVI-PHE (``exploration="phe"``, 8 draws,
     phe_scale 1, so sigma = beta_1) with beta_1_scale in ``PHE_SCALES``;
   - ``beta_1-nu`` (the second study, declared after the regret decomposition of
-    ``safelsvi.experiments.diagnostics --family linear`` on the tuning instances showed the
+    ``safelsvi.studies.diagnostics --family linear`` on the tuning instances showed the
     first study's plateaus to be the price of the safe set): the UCB bonus over
     ``GRID2_BETA_1`` x ``GRID2_NU``, the weight nu of the safety bonus g^k_{h,nu} (line 12)
     as well as beta_1;
@@ -52,10 +52,10 @@ from typing import Any
 import numpy as np
 
 from safelsvi.agents.presets import PRESETS, TUNING_SEEDS
-from safelsvi.experiments import linear_benchmark as lb
-from safelsvi.experiments import statistics
-from safelsvi.experiments.runner import run_experiment
-from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+from safelsvi.analysis import statistics
+from safelsvi.running.runner import run_experiment
+from safelsvi.running.spec import ExperimentSpec, RunSpec
+from safelsvi.studies import linear_benchmark as lb
 
 UCB_SCALES = (1e-4, 1e-3, 1e-2, 1e-1)
 PHE_SCALES = (1e-3, 1e-2, 1e-1)

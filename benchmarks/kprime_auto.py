@@ -36,7 +36,7 @@ import numpy as np
 ENVS = (("Merge-v0", {}), ("MergeStarConvex-v0", {}),
         ("LinearMDP-v0", {"geometry": "local-point"}))
 SETTINGS = ("auto", 1, 300, 2000)
-#: the ``guaranteed`` radii of safelsvi.experiments.paper (beta_2 never scaled)
+#: the ``guaranteed`` radii of safelsvi.studies.paper (beta_2 never scaled)
 RADII = {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.01, "beta_2_scale": 1.0,
          "update_schedule": "doubling"}
 

@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--backend", default="local")
     args = parser.parse_args(argv)
-    from safelsvi.experiments.paper import reproduce_spec, tuning_study
+    from safelsvi.studies.paper import reproduce_spec, tuning_study
 
     study, spec = tuning_study(), reproduce_spec(quick=args.quick)
     results = args.out / "results"

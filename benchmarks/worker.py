@@ -126,8 +126,8 @@ def task_memory(task: dict[str, Any]) -> dict[str, Any]:
 def task_throughput(task: dict[str, Any]) -> dict[str, Any]:
     """Wall time of run_experiment(spec) on one backend (each backend in its own process)."""
     import safelsvi.agents  # noqa: F401  (serial runs in this process: import outside timing)
-    from safelsvi.experiments.runner import run_experiment
-    from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+    from safelsvi.running.runner import run_experiment
+    from safelsvi.running.spec import ExperimentSpec, RunSpec
 
     runs = [RunSpec(task["env"], {}, task["algorithm"], dict(task["hyperparameters"]), seed,
                     int(task["episodes"])) for seed in range(int(task["runs"]))]
@@ -138,7 +138,7 @@ def task_throughput(task: dict[str, Any]) -> dict[str, Any]:
         if task["backend"] == "ray":  # start Ray here to time its start-up on its own
             import ray
 
-            from safelsvi.experiments.backends import THREAD_ENV
+            from safelsvi.running.backends import THREAD_ENV
 
             ray.init(num_cpus=task.get("workers") or 2, include_dashboard=False,
                      runtime_env={"env_vars": dict(THREAD_ENV)}, log_to_driver=False,

@@ -15,8 +15,8 @@ is a submodule, else of ``safelsvi.x`` (the package's ``__init__``).  Three rule
     third-party packages, matplotlib, pyarrow, ray, tqdm, numba, are not affected);
 (c) imports run only downward in the layer order, bottom to top:
     problem, estimators, kernels, theory, validation, version -> envs, checks -> agents
-    -> experiments -> cli -> the package's ``__init__`` and ``__main__`` (which re-export
-    or start the layers and are imported by none of them).
+    -> analysis (reading) -> running -> studies -> cli -> the package's ``__init__`` and
+    ``__main__`` (which re-export or start the layers and are imported by none of them).
 """
 
 from __future__ import annotations
@@ -39,17 +39,19 @@ LAYERS = {
     "safelsvi.envs": 1,
     "safelsvi.checks": 1,
     "safelsvi.agents": 2,
-    "safelsvi.experiments": 3,
-    "safelsvi.cli": 4,
-    "safelsvi": 5,  # the package's __init__ (re-exports) and __main__
+    "safelsvi.analysis": 3,  # reading results directories: imports nothing of running
+    "safelsvi.running": 4,
+    "safelsvi.studies": 5,
+    "safelsvi.cli": 6,
+    "safelsvi": 7,  # the package's __init__ (re-exports) and __main__
 }
 
 #: The one deliberate import at call time: the command line looks the figures and the report
 #: up when it writes them, so that a missing plotting extra (or a module replaced in
 #: sys.modules) is skipped with a message instead of failing the run; cli is the top layer,
 #: so this dodges no circle (the edges still count in the search for cycles).
-AT_CALL_TIME = {("safelsvi.cli", "safelsvi.experiments.plots"),
-                ("safelsvi.cli", "safelsvi.experiments.report")}
+AT_CALL_TIME = {("safelsvi.cli", "safelsvi.analysis.plots"),
+                ("safelsvi.cli", "safelsvi.analysis.report")}
 
 
 def _module_name(path: Path) -> str:
@@ -148,11 +150,11 @@ def _violations() -> dict[str, list[tuple[str, str, int]]]:
 
 
 def test_every_module_is_parsed_and_has_a_layer():
-    assert "safelsvi.experiments.worker" in MODULES and "safelsvi.checks.protocol" in MODULES
+    assert "safelsvi.running.worker" in MODULES and "safelsvi.checks.protocol" in MODULES
     for name in MODULES:
         _layer(name)
     # the collector sees the imports the package is made of
-    assert ("safelsvi.experiments.runner", "safelsvi.experiments.backends", False) in {
+    assert ("safelsvi.running.runner", "safelsvi.running.backends", False) in {
         (a, b, inside) for a, b, inside, _ in IMPORTS}
 
 

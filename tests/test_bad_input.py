@@ -19,9 +19,9 @@ import safelsvi
 from safelsvi.agents import HyperparameterError
 from safelsvi.checks import EnvCheckError
 from safelsvi.envs.merge import MergeEnv
-from safelsvi.experiments.runner import ResultsDirError, run_experiment
-from safelsvi.experiments.spec import ExperimentSpec, RunSpec, SpecError, load_sweep
 from safelsvi.problem import ProblemError
+from safelsvi.running.runner import ResultsDirError, run_experiment
+from safelsvi.running.spec import ExperimentSpec, RunSpec, SpecError, load_sweep
 
 
 class NaNFeatures(MergeEnv):

@@ -17,7 +17,7 @@ from safelsvi import theory
 from safelsvi.envs.covering import covering_value, greedy_cover, lemma_5_3_family
 from safelsvi.envs.linear_mdp import LinearMDPEnv
 from safelsvi.estimators import RidgeRegression
-from safelsvi.experiments.results import swept_column_types
+from safelsvi.running.results import swept_column_types
 from safelsvi.validation import (
     check_int,
     check_positive,

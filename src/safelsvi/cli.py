@@ -3,7 +3,7 @@
 Commands:
     demo       roll out the safe policy on Merge-v0 and print the optimal safe value V*(s1)
     run        train one algorithm on one environment over seeds into a results directory
-    sweep      run a sweep file (TOML, see safelsvi.experiments.spec) into a directory
+    sweep      run a sweep file (TOML, see safelsvi.running.spec) into a directory
     tune       a study of the optimism constants (safe: they never touch the safe set)
     reproduce  run the paper's experiment (--quick: a small version), then plot and report
     plot       make the figures and the report of a results directory
@@ -29,14 +29,14 @@ import numpy as np
 
 from safelsvi.agents import ALGORITHMS
 from safelsvi.agents.presets import PRESETS, TUNING_SEEDS
+from safelsvi.analysis.compare import compare_results
+from safelsvi.analysis.provider import resolve as resolve_provider
+from safelsvi.analysis.provider import set_default as set_default_provider
+from safelsvi.analysis.schema import CONFIG_FILE, TABLE_FILE, TUNE_DIR
 from safelsvi.envs import ENVIRONMENTS, make
-from safelsvi.experiments import paper  # paper.f looked up at call time (tests patch it)
-from safelsvi.experiments.compare import compare_results
-from safelsvi.experiments.lock import DirectoryLock, LockHeldError, describe_holder
-from safelsvi.experiments.provider import resolve as resolve_provider
-from safelsvi.experiments.runner import run_experiment
-from safelsvi.experiments.schema import CONFIG_FILE, TABLE_FILE, TUNE_DIR
-from safelsvi.experiments.spec import (
+from safelsvi.running.lock import DirectoryLock, LockHeldError, describe_holder
+from safelsvi.running.runner import run_experiment
+from safelsvi.running.spec import (
     ExperimentSpec,
     RunSpec,
     config_class,
@@ -45,8 +45,12 @@ from safelsvi.experiments.spec import (
     load_sweep,
     parse_seeds,
 )
-from safelsvi.experiments.tune import TuningConfiguration, TuningStudy, parse_grid, run_study
-from safelsvi.experiments.worker import RunFailedError
+from safelsvi.running.worker import RunFailedError
+from safelsvi.studies import (
+    paper,  # paper.f looked up at call time (tests patch it)
+    paper_report,
+)
+from safelsvi.studies.tune import TuningConfiguration, TuningStudy, parse_grid, run_study
 
 
 class _UsageError(Exception):
@@ -253,8 +257,8 @@ def _post_process(out_dir: Any, args: argparse.Namespace) -> None:
 
 
 def _write_figures_and_report(out_dir: Any, args: argparse.Namespace) -> None:
-    for module_name, function in (("safelsvi.experiments.plots", "make_figures"),
-                                  ("safelsvi.experiments.report", "write_report")):
+    for module_name, function in (("safelsvi.analysis.plots", "make_figures"),
+                                  ("safelsvi.analysis.report", "write_report")):
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
@@ -430,7 +434,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune = sub.add_parser(
         "tune", help="a study of the optimism constants (beta_1_scale, nu_scale)",
         description="Grid study of the optimism multipliers, which never touch the safe set "
-                    "(see safelsvi.experiments.tune): every trial is as safe as the "
+                    "(see safelsvi.studies.tune): every trial is as safe as the "
                     "algorithm. The safety side (beta_2, its scale and form, S, sigma, "
                     "delta) is refused in the grid.")
     tune.add_argument("env", help="environment id: Merge-v0, or a user's module:Env-v0")
@@ -479,8 +483,8 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--provider", default=None, metavar="NAME",
                       help="what the figures and report read the directory against: "
                            "'none' (its files only), or a 'module:NAME' entry point of a "
-                           "safelsvi.experiments.provider.Provider (default: the paper's "
-                           "claims, safelsvi.experiments.paper_report:PROVIDER)")
+                           "safelsvi.analysis.provider.Provider (default: the paper's "
+                           "claims, safelsvi.studies.paper_report:PROVIDER)")
     plot.add_argument("--quiet", action="store_true", help="no messages")
     plot.set_defaults(func=_plot)
 
@@ -505,6 +509,9 @@ def _error(text: Any) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # the composition root: results directories are read against the paper's claims
+    # unless --provider says otherwise (safelsvi.analysis.provider)
+    set_default_provider(paper_report.PROVIDER)
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

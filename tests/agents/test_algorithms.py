@@ -516,3 +516,30 @@ def test_near_singular_gram_matrices_give_no_nan_and_no_loss_of_safety():
     assert np.all(np.isfinite(q))
     assert np.all(np.isfinite(agent._w[0]))
     assert not np.any(adm[1:] & ~env.is_safe(obs, cands.actions[1:], 0))
+
+
+def test_linear_preset_keeps_the_safety_side_and_matches_its_study():
+    """The linear preset differs from the practical one in the optimism multipliers only, and
+    its provenance names the winner its committed study page reports."""
+    import re
+    from pathlib import Path
+
+    from safelsvi.agents.presets import LINEAR_PROVENANCE, PRESETS
+
+    linear, practical = PRESETS["linear"].values, PRESETS["practical"].values
+    for key in ("beta_2_form", "lam"):
+        assert linear[key] == practical[key]
+    assert linear["nu_scale"] != practical["nu_scale"]
+    assert LINEAR_PROVENANCE["selected"] == {k: linear[k] for k in ("beta_1_scale", "nu_scale")}
+    page = (Path(__file__).resolve().parents[2] / "benchmarks/results/exploration_tuning_nu/"
+            "study.md").read_text()
+    found = re.search(r"\*\*Selected: ucb beta_1_scale=([\d.e-]+) nu_scale=([\d.e-]+)\*\* "
+                      r"\(score ([\d.]+)\)", page)
+    assert found is not None
+    assert float(found.group(1)) == linear["beta_1_scale"]
+    assert float(found.group(2)) == linear["nu_scale"]
+    assert float(found.group(3)) == pytest.approx(LINEAR_PROVENANCE["selected_score"], abs=5e-4)
+    rec = train(LinearMDPEnv(n_states=4, seed=0), "ncs-lsvi", episodes=3, seed=0, k_prime=1,
+                preset="linear")
+    assert rec.config["preset"] == "linear" and not rec.config["guarantee_void"]
+    assert rec.config["nu_scale"] == 0.1 and rec.config["beta_2_scale"] == 1.0

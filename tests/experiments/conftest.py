@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from safelsvi.experiments import run_experiment, spec_from_dict
+from safelsvi.running import run_experiment, spec_from_dict
 
 #: Small but covering: two environments, three algorithms, a swept int (k_prime) and a
 #: swept float (lam, null for the safe baseline), snapshots, two seeds.

@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 
 from safelsvi.agents import ALGORITHMS
+from safelsvi.analysis.schema import CONFIG_FILE, SUMMARY_FILE, TABLE_FILE
 from safelsvi.cli import main
 from safelsvi.envs import ENVIRONMENTS
-from safelsvi.experiments.results import read_table
-from safelsvi.experiments.schema import CONFIG_FILE, SUMMARY_FILE, TABLE_FILE
+from safelsvi.running.results import read_table
 
 TINY_RUN = ["run", "LinearMDP-v0", "ncs-lsvi", "--episodes", "12", "--k-prime", "3",
             "--backend", "serial", "--quiet"]
@@ -106,13 +106,13 @@ def _fake_module(monkeypatch, name: str, function: str, calls: list) -> None:
 def test_plot_and_reproduce_call_figures_then_report(capsys, monkeypatch, tmp_path,
                                                      reference_copy, tiny_spec):
     calls: list = []
-    _fake_module(monkeypatch, "safelsvi.experiments.plots", "make_figures", calls)
-    _fake_module(monkeypatch, "safelsvi.experiments.report", "write_report", calls)
+    _fake_module(monkeypatch, "safelsvi.analysis.plots", "make_figures", calls)
+    _fake_module(monkeypatch, "safelsvi.analysis.report", "write_report", calls)
     code, _, err = run_cli(capsys, "plot", str(reference_copy))
     assert code == 0, err
     assert calls == [("make_figures", reference_copy), ("write_report", reference_copy)]
 
-    import safelsvi.experiments.paper as paper
+    import safelsvi.studies.paper as paper
 
     asked = []
     monkeypatch.setattr(paper, "reproduce_spec",
@@ -128,7 +128,7 @@ def test_plot_and_reproduce_call_figures_then_report(capsys, monkeypatch, tmp_pa
     assert calls == [("make_figures", out), ("write_report", out)]
 
     # absent modules are skipped with a message
-    monkeypatch.setitem(sys.modules, "safelsvi.experiments.report", None)
+    monkeypatch.setitem(sys.modules, "safelsvi.analysis.report", None)
     calls.clear()
     code, _, err = run_cli(capsys, "plot", str(reference_copy))
     assert code == 0 and calls == [("make_figures", reference_copy)]
@@ -251,12 +251,12 @@ def test_missing_ray_is_a_clear_error(capsys, monkeypatch, tmp_path, snapshot_tr
 
 
 def test_failing_figures_exit_1_with_one_line(capsys, monkeypatch, reference_copy):
-    module = types.ModuleType("safelsvi.experiments.plots")
+    module = types.ModuleType("safelsvi.analysis.plots")
 
     def make_figures(out_dir):
         raise RuntimeError("no fonts\nat all")
 
     module.make_figures = make_figures
-    monkeypatch.setitem(sys.modules, "safelsvi.experiments.plots", module)
+    monkeypatch.setitem(sys.modules, "safelsvi.analysis.plots", module)
     code, _, err = run_cli(capsys, "plot", str(reference_copy))
     assert code == 1 and err.count("\n") == 1 and "make_figures failed" in err, err

@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from safelsvi.experiments.compare import compare_results
+from safelsvi.analysis.compare import compare_results
 
 
 def _run_table(root: Path) -> Path:
@@ -18,7 +18,7 @@ def _run_table(root: Path) -> Path:
 
 
 def test_a_copy_and_a_rerun_are_identical(reference_dir, reference_copy, tiny_spec, tmp_path):
-    from safelsvi.experiments import run_experiment
+    from safelsvi.running import run_experiment
 
     assert compare_results(reference_dir, reference_copy) == []
     rerun = tmp_path / "rerun"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from safelsvi.envs.merge import MergeEnv
-from safelsvi.experiments.diagnostics import optimism_profile, regret_decomposition
+from safelsvi.studies.diagnostics import optimism_profile, regret_decomposition
 
 
 def test_restricted_optimum_spans_safe_baseline_to_v_star():

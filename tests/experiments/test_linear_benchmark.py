@@ -6,9 +6,9 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from safelsvi.agents.presets import TUNING_SEEDS
-from safelsvi.experiments import linear_benchmark as lb
-from safelsvi.experiments import statistics
-from safelsvi.experiments.runner import run_experiment
+from safelsvi.analysis import statistics
+from safelsvi.running.runner import run_experiment
+from safelsvi.studies import linear_benchmark as lb
 
 
 def test_the_split_keeps_evaluation_problems_and_seeds_apart():

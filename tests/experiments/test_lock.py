@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 import safelsvi
-from safelsvi.experiments.lock import LOCK_FILE, DirectoryLock, LockHeldError, live_holder
+from safelsvi.running.lock import LOCK_FILE, DirectoryLock, LockHeldError, live_holder
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX flock and signals")
 
@@ -26,7 +26,7 @@ TINY = ["run", "LinearMDP-v0", "ncs-lsvi", "--episodes", "6", "--k-prime", "2",
 #: holds a directory's lock until its stdin closes (or it is killed)
 HOLDER = """
 import sys
-from safelsvi.experiments.lock import DirectoryLock
+from safelsvi.running.lock import DirectoryLock
 lock = DirectoryLock(sys.argv[1])
 lock.acquire()
 print("locked", flush=True)
@@ -158,8 +158,8 @@ def test_liveness_of_a_recorded_holder(tmp_path):
 
 
 def test_the_api_raises_a_typed_error_and_writes_nothing(tmp_path):
-    from safelsvi.experiments import ResultsDirBusyError, RunSpec, run_experiment
-    from safelsvi.experiments.spec import ExperimentSpec
+    from safelsvi.running import ResultsDirBusyError, RunSpec, run_experiment
+    from safelsvi.running.spec import ExperimentSpec
 
     out = tmp_path / "held"
     out.mkdir()

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from safelsvi.experiments import backends
+from safelsvi.running import backends
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 

@@ -15,8 +15,8 @@ import pyarrow.parquet as pq
 import pytest
 
 import safelsvi
-from safelsvi.experiments import plots, report, schema, statistics, style
-from safelsvi.experiments.data import Group, RunInfo, load_results, match_group
+from safelsvi.analysis import plots, report, schema, statistics, style
+from safelsvi.analysis.data import Group, RunInfo, load_results, match_group
 
 FAST = {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.02}
 EPISODES = 40
@@ -369,7 +369,7 @@ def test_skips_gracefully_without_snapshots(results_dir: Path, tmp_path: Path,
     shutil.rmtree(out / schema.FIGURES_DIR)
     for npz in (out / schema.RUNS_DIR).glob("*.npz"):
         npz.unlink()
-    with caplog.at_level(logging.INFO, logger="safelsvi.experiments.plots"):
+    with caplog.at_level(logging.INFO, logger="safelsvi.analysis.plots"):
         paths = plots.make_figures(out)
     names = {p.stem for p in paths}
     assert names == set(EXPECTED_FIGURES) - {"safe_set_Merge-v0"}
@@ -427,7 +427,7 @@ def _summary_tail(falling: bool) -> dict:
 def test_radii_families_are_split_and_named(tmp_path: Path) -> None:
     """Settings that differ in more than K' are separate families, named after paper.py's
     radii when they match, each with its own claim verdicts (summary-only directory)."""
-    from safelsvi.experiments.paper import CONFIGURATIONS
+    from safelsvi.studies.paper import CONFIGURATIONS
 
     out = tmp_path / "families"
     (out / schema.RUNS_DIR).mkdir(parents=True)

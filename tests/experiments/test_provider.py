@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from safelsvi.analysis import provider, report, schema, statistics
+from safelsvi.analysis.data import load_results
 from safelsvi.envs import make
-from safelsvi.experiments import provider, report, schema, statistics
-from safelsvi.experiments.data import load_results
-from safelsvi.experiments.paper_report import PROVIDER
+from safelsvi.studies.paper_report import PROVIDER
 
 ENTRY = {"env": "Merge-v0", "algorithm": "lsvi-ucb", "setting": "default", "n_seeds": 3,
          "episodes": 10, "k_prime": None, "final_cumulative_regret_mean": 4.0,
@@ -26,17 +28,29 @@ def _summary_only(out: Path) -> Path:
     return out
 
 
+def test_no_import_sets_the_default_provider_and_the_command_line_does() -> None:
+    code = ("import safelsvi, safelsvi.analysis.report, safelsvi.analysis.plots, "
+            "safelsvi.studies.paper_report, safelsvi.running, safelsvi.cli\n"
+            "from safelsvi.analysis import provider\n"
+            "before = provider.default().name\n"
+            "safelsvi.cli.main(['envs'])\n"
+            "print(before, provider.default().name)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out[-2:] == ["none", PROVIDER.name]
+
+
 def test_default_provider_is_the_papers_and_none_reads_only_the_files(tmp_path: Path) -> None:
     assert provider.resolve() is PROVIDER
-    assert provider.default() is PROVIDER  # set by safelsvi.experiments, the composition root
-    assert provider.resolve("safelsvi.experiments.paper_report:PROVIDER") is PROVIDER
+    assert provider.default() is PROVIDER  # set by the command line (and the suite's conftest)
+    assert provider.resolve("safelsvi.studies.paper_report:PROVIDER") is PROVIDER
     out = _summary_only(tmp_path / "s")
     assert [c.id for c in report.evaluate_claims(out)] == list("abcde")
     assert report.evaluate_claims(out, provider="none") == []
     text = report.write_report(out, make_plots=False, provider="none").read_text()
     assert "## Key numbers" in text and "claims hold" not in text and "K′ = 2000" not in text
     with pytest.raises(ValueError, match="cannot be loaded"):
-        provider.resolve("safelsvi.experiments.paper_report:NOPE")
+        provider.resolve("safelsvi.studies.paper_report:NOPE")
     with pytest.raises(ValueError, match="entry point"):
         provider.resolve("no-colon")
 

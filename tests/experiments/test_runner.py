@@ -17,7 +17,16 @@ import pyarrow.parquet as pq
 import pytest
 
 from safelsvi.agents import train
-from safelsvi.experiments import (
+from safelsvi.analysis.schema import (
+    BASE_COLUMNS,
+    CONFIG_FILE,
+    NONDETERMINISTIC_COLUMNS,
+    RUNS_DIR,
+    SUMMARY_FILE,
+    SUMMARY_KEYS,
+    TABLE_FILE,
+)
+from safelsvi.running import (
     ExperimentSpec,
     ResultsDirError,
     RunSpec,
@@ -27,16 +36,7 @@ from safelsvi.experiments import (
     run_experiment,
     spec_from_dict,
 )
-from safelsvi.experiments.results import read_table, tables_equal
-from safelsvi.experiments.schema import (
-    BASE_COLUMNS,
-    CONFIG_FILE,
-    NONDETERMINISTIC_COLUMNS,
-    RUNS_DIR,
-    SUMMARY_FILE,
-    SUMMARY_KEYS,
-    TABLE_FILE,
-)
+from safelsvi.running.results import read_table, tables_equal
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "sweeps"
 STEP_COLUMNS = ([f"safe_set_size_h{h}" for h in range(3)]
@@ -101,7 +101,7 @@ def test_example_sweeps():
     }
     assert {r.seed for r in paper.runs} == set(range(5))
     # the example is the "guaranteed" configuration of `safelsvi reproduce`
-    from safelsvi.experiments.paper import CONFIGURATIONS
+    from safelsvi.studies.paper import CONFIGURATIONS
 
     guaranteed = {k: v for k, v in CONFIGURATIONS["guaranteed"].items() if k != "beta_2_scale"}
     for r in paper.runs:

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from safelsvi.experiments.statistics import bootstrap_ci, bootstrap_mean_ci, loglog_slope
+from safelsvi.analysis.statistics import bootstrap_ci, bootstrap_mean_ci, loglog_slope
 
 DATASETS = [
     [0.0, 1.0, 3.0, 7.0, 20.0],

@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from safelsvi.experiments.statistics import (
+from safelsvi.analysis.statistics import (
     bootstrap_ci,
     bootstrap_mean_ci,
     loglog_slope,

@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from safelsvi.experiments import results, statistics
-from safelsvi.experiments.statistics import classify_tail, loglog_slope, tail_trend
+from safelsvi.analysis import statistics
+from safelsvi.analysis.statistics import classify_tail, loglog_slope, tail_trend
+from safelsvi.running import results
 
 
 def _per_episode(cumulative, T: int) -> np.ndarray:

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from safelsvi.agents.presets import PRESETS
-from safelsvi.experiments import paper
-from safelsvi.experiments.tune import (
+from safelsvi.studies import paper
+from safelsvi.studies.tune import (
     SAFETY_SIDE,
     StudyError,
     TuningConfiguration,
@@ -242,8 +242,9 @@ def test_a_users_module_env_id_runs(tmp_path):
 
 def test_the_report_carries_a_tuning_study_beside_the_experiment(tmp_path):
     """``reproduce --tune`` writes the study into OUT/tune; report.md embeds its section."""
-    from safelsvi.experiments import report, run_experiment
-    from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+    from safelsvi.analysis import report
+    from safelsvi.running import run_experiment
+    from safelsvi.running.spec import ExperimentSpec, RunSpec
 
     out = tmp_path / "exp"
     spec = ExperimentSpec("e", [RunSpec("LinearMDP-v0", TINY_ENV, "ncs-lsvi", {"k_prime": 2},
@@ -261,7 +262,7 @@ def test_reproduce_tune_runs_the_study_then_the_experiment_in_a_fresh_directory(
     """The study goes into OUT/tune first; the experiment then takes OUT (tune/ is not
     foreign content) and the report embeds the study with the verdict on the preset."""
     from safelsvi.cli import main
-    from safelsvi.experiments.spec import ExperimentSpec, RunSpec
+    from safelsvi.running.spec import ExperimentSpec, RunSpec
 
     spec = ExperimentSpec("e", [RunSpec("LinearMDP-v0", TINY_ENV, "ncs-lsvi", {"k_prime": 2},
                                         0, 6)])

@@ -10,7 +10,7 @@ import pytest
 from safelsvi.agents import LSVIUCBConfig, NCSLSVIConfig
 from safelsvi.cli import main
 from safelsvi.envs.linear_mdp import LinearMDPEnv
-from safelsvi.experiments import ExperimentSpec, RunSpec, SpecError, run_experiment
+from safelsvi.running import ExperimentSpec, RunSpec, SpecError, run_experiment
 
 
 @pytest.fixture

@@ -148,7 +148,7 @@ TARGETS: dict[str, dict] = {
     },
     # the statistics the summaries, the figures' bands and the report's verdicts read
     "statistics": {
-        "module": "src/safelsvi/experiments/statistics.py",
+        "module": "src/safelsvi/analysis/statistics.py",
         "functions": ["_resamples", "_percentile_ci", "bootstrap_ci", "bootstrap_mean_ci",
                       "loglog_slope", "phase2_cumulative_regret", "phase2_slope", "slope_ci",
                       "tail_length", "tail_regret"],

@@ -224,8 +224,9 @@ class NCSLSVIConfig(Hyperparameters):
     )
     preset: str = _help(
         "where the constants left unset (None) come from: 'practical' (default; the optimism "
-        "multipliers selected by the tuning protocol, beta_2 at its guarantee level) or "
-        "'theory' (the paper's constants); see safelsvi.agents.presets",
+        "multipliers selected by the tuning protocol on the paper's problems, beta_2 at its "
+        "guarantee level), 'linear' (the same safety side, the multipliers selected on exact "
+        "linear MDPs) or 'theory' (the paper's constants); see safelsvi.agents.presets",
         default=DEFAULT_PRESET)
     lam: float | None = _help(
         "lambda, ridge regulariser of both regressions (Theorem 5.4: 1); None: the preset's "
@@ -346,8 +347,8 @@ class LSVIUCBConfig(Hyperparameters):
 
     episodes: int | None = _help("K, the planned number of episodes (in beta); set by train()",
                                  default=None)
-    preset: str = _help("where unset constants come from: 'practical' or 'theory' (see "
-                        "NCS-LSVI)", default=DEFAULT_PRESET)
+    preset: str = _help("where unset constants come from: 'practical', 'linear' or 'theory' "
+                        "(see NCS-LSVI)", default=DEFAULT_PRESET)
     lam: float | None = _help("lambda, ridge regulariser (Jin et al. 2020: 1); None: the "
                               "preset's", default=None)
     delta: float = _help("delta, confidence level", default=0.05)

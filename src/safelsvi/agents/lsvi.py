@@ -12,6 +12,7 @@ when it plans.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -220,6 +221,15 @@ class OptimisticLSVI:
             return sigma * z @ np.linalg.cholesky(0.5 * (inverse + inverse.T)).T
 
         return offsets
+
+    def _begin_episode(self, env: Any) -> tuple[float, Any]:
+        """The opening every episode shares: the exploration radius's per-episode count,
+        the clock and ``env.reset()``.  (The caller resolves the defaults at s1 itself, so
+        that a warning they raise names the caller of ``run_episode``.)"""
+        self._shrinks().new_episode()
+        start = time.perf_counter()
+        obs, _ = env.reset()
+        return start, obs
 
     def _should_plan(self) -> bool:
         """The update schedule (item 5): every episode, every 2^k, or determinant doubling."""

@@ -39,9 +39,7 @@ class LSVIUCB(OptimisticLSVI):
 
     def run_episode(self, env: Any) -> dict[str, Any]:
         """Plan on the update schedule, play the greedy policy, learn from it, record it."""
-        self._shrinks().new_episode()
-        start = time.perf_counter()
-        obs, _ = env.reset()
+        start, obs = self._begin_episode(env)
         if not self._resolved:
             self._resolve(obs)
         if self._should_plan():

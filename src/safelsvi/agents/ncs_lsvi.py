@@ -122,9 +122,7 @@ class NCSLSVI(OptimisticLSVI):
     # ---------------------------------------------------------------- Algorithm 1
     def run_episode(self, env: Any) -> dict[str, Any]:
         """Play episode k (Algorithm 1, lines 2-6 or 8-17), learn from it, and record it."""
-        self._shrinks().new_episode()
-        start = time.perf_counter()
-        obs, _ = env.reset()
+        start, obs = self._begin_episode(env)
         if not self._resolved:
             self._resolve(obs)
         phase = 1 if self._in_phase_one() else 2  # line 2: k <= K'; line 8: k > K'

@@ -1,16 +1,21 @@
 """Presets: where the constants a user leaves unset come from.
 
-Two presets, both with the safety radius beta_2 at its guarantee level (the constants that
+Three presets, all with the safety radius beta_2 at its guarantee level (the constants that
 enter the estimated safe set, beta_2's form and its inputs S, sigma, delta, are never
 tuned; lambda is fixed per preset, not tuned):
 
 ``theory``     the paper's constants: lambda = 1, beta_2 of Section 4, beta_1 of Theorem
                5.4 (c_beta = 1) and nu = 2/tau (Theorems 5.1 and 5.4).
+``linear``     the practical preset's safety side with nu_scale = 0.1: the multipliers a
+               declared study selected on exact linear MDPs (``LINEAR_PROVENANCE``); on
+               held-out linear MDPs it ends at 1.9% of V* per episode against the practical
+               preset's 5.4% (5000 episodes); on the paper's Merge problems the nu_scale
+               grid points around it (10^-1.5, 10^-0.75) were worse than the practical one.
 ``practical``  the log-determinant beta_2 of Abbasi-Yadkori et al. (2011, Thm 2) with
                lambda = 0.05 (the same guarantee, tighter while data are few), and the
                optimism multipliers ``beta_1_scale`` (on Theorem 5.4's beta_1) and
                ``nu_scale`` (on 2/tau) that the tuning protocol of
-               :mod:`safelsvi.experiments.tune` selected on the paper's environments.
+               :mod:`safelsvi.studies.tune` selected on the paper's environments.
 
 The multipliers are relative to the formulas, so they carry to problems with other d, H,
 K and tau: beta_1 = beta_1_scale * c_beta d H sqrt(log(dK/(tau delta))) and
@@ -27,6 +32,7 @@ from typing import Any
 
 __all__ = [
     "DEFAULT_PRESET",
+    "LINEAR_PROVENANCE",
     "PRACTICAL_PROVENANCE",
     "PRESETS",
     "PRESET_FIELDS",
@@ -48,13 +54,13 @@ class Preset:
 
 
 #: The tuning seeds: the default of every study (``safelsvi tune``,
-#: :class:`~safelsvi.experiments.tune.TuningStudy`) and the seeds the practical preset was
+#: :class:`~safelsvi.studies.tune.TuningStudy`) and the seeds the practical preset was
 #: selected on.  Evaluation seeds are 0, 1, ...: far below, so never the same.
 TUNING_SEEDS = (1000, 1001, 1002, 1003, 1004)
 
 #: How the practical multipliers were selected (written by the study that froze them).
 PRACTICAL_PROVENANCE: dict[str, Any] = {
-    "study": "safelsvi.experiments.paper.tuning_study()",
+    "study": "safelsvi.studies.paper.tuning_study()",
     "command": "safelsvi reproduce --tune --out results/paper",
     "grid": {"beta_1_scale": [1e-4, 1e-3, 1e-2, 1e-1, 1.0],
              "nu_scale": [1e-3, 10 ** -2.25, 10 ** -1.5, 10 ** -0.75, 1.0]},
@@ -81,6 +87,38 @@ PRACTICAL_PROVENANCE: dict[str, Any] = {
               "per episode against 0.06 at its own best, nu_scale = 0.18)",
 }
 
+#: How the linear preset's multipliers were selected: on exact linear MDPs, apart from the
+#: problems they were evaluated on (benchmarks/results/exploration_tuning_nu/ and
+#: exploration_evaluation_nu/; the study's protocol is benchmarks/exploration_study.py).
+LINEAR_PROVENANCE: dict[str, Any] = {
+    "study": "benchmarks/exploration_study.py --grid beta_1-nu",
+    "command": "python -m benchmarks.exploration_study benchmarks/results/"
+               "exploration_tuning_nu --quick --grid beta_1-nu",
+    "problems": "the tuning instances of safelsvi.studies.linear_benchmark (instance seed "
+                "101, d in {6, 10}, H = 3, both geometries), never its evaluation instances",
+    "grid": {"beta_1_scale": [1e-4, 1e-2, 3e-2],
+             "nu_scale": [float(10 ** -2.25), 0.1, 0.3, 1.0]},
+    "tuning_seeds": list(TUNING_SEEDS[:3]),
+    "episodes": 5000,
+    "objective": "mean regret per episode over the last 10% of the run, divided by V*(s1), "
+                 "averaged over the (instance, algorithm) pairs: NCS-LSVI K' = 100 on both "
+                 "geometries, SLUCB-QVI on the star-convex one",
+    "rule": "the smallest score among settings with 0 violations; ties to the earlier one",
+    "fixed": {"beta_2_form": "logdet", "lam": 0.05, "update_schedule": "doubling"},
+    "selected": {"beta_1_scale": 1e-4, "nu_scale": 0.1},
+    "selected_score": 0.028,
+    "practical_score": 0.078,
+    # measured afterwards on problems no selection saw (evaluation instance seed 201,
+    # d in {6, 10}, H = 3, and d = 8 / 30 candidates / H = 4; evaluation seeds 0-9)
+    "evaluation": {"linear": 0.0194, "practical": 0.0542,
+                   "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                              "exploration_evaluation_nu --quick --seeds 10 --evaluate ..."},
+    "why_not_the_default": "on the paper's Merge configurations the larger nu costs regret: "
+                           "the 625-trial study behind the practical preset measured a pooled "
+                           "objective of 0.202 at nu_scale 10^-2.25 against 0.276 at 10^-1.5 "
+                           "and 0.320 at 10^-0.75 (beta_1_scale 1e-4)",
+}
+
 PRESETS: dict[str, Preset] = {
     "theory": Preset("theory", {"beta_2_form": "paper", "lam": 1.0, "beta_1_scale": 1.0,
                                 "nu_scale": 1.0},
@@ -88,6 +126,9 @@ PRESETS: dict[str, Preset] = {
     "practical": Preset("practical", {"beta_2_form": "logdet", "lam": 0.05,
                                       "beta_1_scale": 1e-4, "nu_scale": float(10 ** -2.25)},
                         PRACTICAL_PROVENANCE),
+    "linear": Preset("linear", {"beta_2_form": "logdet", "lam": 0.05,
+                                "beta_1_scale": 1e-4, "nu_scale": 0.1},
+                     LINEAR_PROVENANCE),
 }
 
 #: The default: the practical preset learns within 10^3 episodes on the paper's problems

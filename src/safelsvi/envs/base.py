@@ -54,7 +54,7 @@ class SafeLinearEnv(gym.Env):
     """
 
     #: Gymnasium's ``metadata``, plus the words the figures use for this environment
-    #: (:mod:`safelsvi.experiments.plots`): ``action_axes``, the names of a 2-D action's
+    #: (:mod:`safelsvi.analysis.plots`): ``action_axes``, the names of a 2-D action's
     #: two coordinates (axis labels, then the caption's symbols); ``mask``, the legend
     #: name and the caption's description of the actions masked before the safe set is
     #: estimated; ``constraint``, what a constraint value that breaks a bound breaks.

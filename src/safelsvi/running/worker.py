@@ -2,10 +2,10 @@
 
 What a worker process (the ``local`` pool, a Ray worker) or the ``serial`` backend calls,
 apart from the driver: :func:`execute_run` runs one task of
-:func:`safelsvi.experiments.runner.make_tasks` and writes the run's files
+:func:`safelsvi.running.runner.make_tasks` and writes the run's files
 (:func:`write_payload`, atomically, the parquet last); :func:`run_status` tells whether a
-run's files are complete.  The driver (:mod:`safelsvi.experiments.runner`) and the backends
-(:mod:`safelsvi.experiments.backends`) both import this module, and it imports neither, so
+run's files are complete.  The driver (:mod:`safelsvi.running.runner`) and the backends
+(:mod:`safelsvi.running.backends`) both import this module, and it imports neither, so
 the runner and its backends do not import each other.
 """
 
@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 
 from safelsvi.agents import train
-from safelsvi.experiments import results
-from safelsvi.experiments.schema import BASE_COLUMNS
-from safelsvi.experiments.spec import RunSpec
+from safelsvi.analysis.schema import BASE_COLUMNS
+from safelsvi.running import results
+from safelsvi.running.spec import RunSpec
 
 __all__ = ["RunFailedError", "execute_run", "run_status", "write_payload"]
 
@@ -34,7 +34,7 @@ class RunFailedError(RuntimeError):
 
 def execute_run(task: Mapping[str, Any], callback: Callable[[int, Any], None] | None = None
                 ) -> dict[str, Any]:
-    """Execute one run (a task of :func:`~safelsvi.experiments.runner.make_tasks`), write its files.
+    """Execute one run (a task of :func:`~safelsvi.running.runner.make_tasks`), write its files.
 
     Module-level so that process pools and Ray workers can import it.  With
     ``task["write"]`` false the files are not written; with ``task["return_payload"]``

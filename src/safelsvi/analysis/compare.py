@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.experiments.schema import NONDETERMINISTIC_COLUMNS
+from safelsvi.analysis.schema import NONDETERMINISTIC_COLUMNS
 
 __all__ = ["VOLATILE_KEYS", "compare_results"]
 

@@ -1,7 +1,7 @@
 """Execution backends: ``serial``, ``local`` (a process pool) and ``ray``.
 
 Each backend is a function ``backend(tasks, *, workers, ray_address, progress)`` that
-executes every task with :func:`safelsvi.experiments.worker.execute_run` (which writes the
+executes every task with :func:`safelsvi.running.worker.execute_run` (which writes the
 run's files) and reports each finished run to ``progress``.  Results are bit-identical
 across backends (apart from wall-clock times): a run's randomness comes from its own
 SeedSequence, and every worker runs BLAS single-threaded.
@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from safelsvi import kernels
-from safelsvi.experiments.worker import RunFailedError, execute_run, run_status, write_payload
+from safelsvi.running.worker import RunFailedError, execute_run, run_status, write_payload
 from safelsvi.validation import suggest
 
 __all__ = ["BACKENDS", "THREAD_ENV", "BackendError", "get_backend", "run_local", "run_ray",

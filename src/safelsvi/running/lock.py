@@ -1,6 +1,6 @@
 """One writer per results directory: an exclusive lock file, ``DIR/.safelsvi.lock``.
 
-The process that writes into a results directory (:func:`safelsvi.experiments.
+The process that writes into a results directory (:func:`safelsvi.running.
 run_experiment`, the figures and the report) holds the lock for as long as it writes; a
 second process that would write there refuses at once (:class:`LockHeldError`) without
 touching any file of the first.

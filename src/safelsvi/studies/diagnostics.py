@@ -19,9 +19,9 @@
   remove.  A regret plateau with a price near 0 is a policy Q cannot leave; a plateau
   equal to the price is the safe set's conservatism.
 
-``python -m safelsvi.experiments.diagnostics --out DIR`` writes both for the paper's
+``python -m safelsvi.studies.diagnostics --out DIR`` writes both for the paper's
 configurations (``DIR/learning.md`` and ``DIR/decomposition.png``); with ``--family
-linear``, for the *tuning* instances of :mod:`~safelsvi.experiments.linear_benchmark`
+linear``, for the *tuning* instances of :mod:`~safelsvi.studies.linear_benchmark`
 (instance seed 101, d in {6, 10}, H = 3; never the evaluation instances) under the
 practical preset and under the second exploration study's pick (nu_scale = 0.1), with
 K' = 100 (``DIR/learning_linear.md``, ``DIR/decomposition_linear.png``).
@@ -39,10 +39,10 @@ from typing import Any
 import numpy as np
 
 from safelsvi.agents import make_agent, spawn_streams
+from safelsvi.analysis.style import new_figure
 from safelsvi.envs import make
-from safelsvi.experiments import linear_benchmark as lb
-from safelsvi.experiments.paper import CONFIGURATIONS, PHASE2_EPISODES
-from safelsvi.experiments.style import new_figure
+from safelsvi.studies import linear_benchmark as lb
+from safelsvi.studies.paper import CONFIGURATIONS, PHASE2_EPISODES
 
 __all__ = ["optimism_profile", "regret_decomposition"]
 
@@ -176,7 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     family = " --family linear" if linear else ""
     lines = ["# Learning diagnostics" + (" on the linear benchmark's tuning instances"
                                          if linear else ""), "",
-             f"`python -m safelsvi.experiments.diagnostics --out {args.out} --seeds "
+             f"`python -m safelsvi.studies.diagnostics --out {args.out} --seeds "
              f"{args.seeds}{family}` (seeds 9000+, apart from tuning and evaluation seeds; "
              f"means over seeds; every number exact, from the environment's model).", "",
              "| configuration | phase-2 episode | regret V*−V^π | price of the safe set | "

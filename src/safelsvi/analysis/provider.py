@@ -9,10 +9,11 @@ study: :func:`resolve` takes a :class:`Provider`, or an entry-point string
 environments' entry points), or None for :data:`DEFAULT_PROVIDER`.
 
 The default: the readers never name a study.  :func:`set_default` chooses what a
-directory is read against when no provider is given; :mod:`safelsvi.experiments` (the
-package's ``__init__``, the composition root of this layer) sets the paper's
-(:data:`safelsvi.experiments.paper_report.PROVIDER`), because safelsvi is the library of
-one paper and its directories record no provider of their own.  :data:`NO_PROVIDER` (or
+directory is read against when no provider is given: :data:`NO_PROVIDER` until a caller
+sets another.  The command line (:func:`safelsvi.cli.main`, the composition root) sets the
+paper's (:data:`safelsvi.studies.paper_report.PROVIDER`), because safelsvi is the library
+of one paper and its directories record no provider of their own; importing a module
+never does.  :data:`NO_PROVIDER` (or
 ``"none"``, ``safelsvi plot --provider none``) reads a directory with nothing but its files;
 another study passes its own, or an entry point ``"module:NAME"``.  Adding an environment or
 a study needs no edit to the loader, the figures or the report.
@@ -38,7 +39,7 @@ class Provider:
             (a group whose run config has all of them is "<name> radii").
         figures: ``(after, function)``: the figure function ``function(data, fig_dir)``
             drawn right after the generic figure function named ``after`` ("" first).
-        claims: ``claims(data)`` -> the report's claims (``safelsvi.experiments.report.
+        claims: ``claims(data)`` -> the report's claims (``safelsvi.analysis.report.
             Claim``), in order.
         sections: ``sections(data, claims)`` -> Markdown lines placed after the key numbers.
     """

@@ -2,21 +2,21 @@
 
 :func:`run_experiment` checks the spec and the output directory before anything is
 written, writes ``config.json``, runs every run whose files are not complete yet (on the
-``serial``, ``local`` or ``ray`` backend, :mod:`safelsvi.experiments.backends`; each run
-by :func:`safelsvi.experiments.worker.execute_run`), then
+``serial``, ``local`` or ``ray`` backend, :mod:`safelsvi.running.backends`; each run
+by :func:`safelsvi.running.worker.execute_run`), then
 merges the run tables into ``episodes.parquet`` and writes ``summary.json``
-(layout: :mod:`safelsvi.experiments.schema`; files: :mod:`safelsvi.experiments.results`).
+(layout: :mod:`safelsvi.analysis.schema`; files: :mod:`safelsvi.running.results`).
 
 Resuming: running the same spec into the same directory again skips the runs whose
 parquet is readable (with the right run id, rows and columns) and whose JSON (and
 snapshot file, if requested) is readable; a truncated or corrupt run is deleted and run
 again, with a message.  One process writes a directory at a time: the writer holds
-``DIR/.safelsvi.lock`` (:mod:`safelsvi.experiments.lock`) and a second one refuses at once
+``DIR/.safelsvi.lock`` (:mod:`safelsvi.running.lock`) and a second one refuses at once
 with "another process is writing DIR" (:class:`ResultsDirBusyError`), touching nothing;
 a lock left by a killed writer is taken over.  Every run draws its randomness from
 ``SeedSequence(root_seed, spawn_key=(seed,))`` only, so the merged table of an
 interrupted and resumed experiment equals that of an uninterrupted one in every column
-but :data:`~safelsvi.experiments.schema.NONDETERMINISTIC_COLUMNS`.
+but :data:`~safelsvi.analysis.schema.NONDETERMINISTIC_COLUMNS`.
 """
 
 from __future__ import annotations
@@ -29,19 +29,19 @@ from pathlib import Path
 from typing import Any
 
 from safelsvi import version
-from safelsvi.experiments import results
-from safelsvi.experiments.backends import BackendError, get_backend
-from safelsvi.experiments.lock import (
+from safelsvi.analysis.schema import CONFIG_FILE, RUNS_DIR, TABLE_FILE, TUNE_DIR
+from safelsvi.running import results
+from safelsvi.running.backends import BackendError, get_backend
+from safelsvi.running.lock import (
     LOCK_FILE,
     DirectoryLock,
     LockHeldError,
     describe_holder,
     live_holder,
 )
-from safelsvi.experiments.progress import make_progress
-from safelsvi.experiments.schema import CONFIG_FILE, RUNS_DIR, TABLE_FILE, TUNE_DIR
-from safelsvi.experiments.spec import ExperimentSpec, SpecError
-from safelsvi.experiments.worker import run_status
+from safelsvi.running.progress import make_progress
+from safelsvi.running.spec import ExperimentSpec, SpecError
+from safelsvi.running.worker import run_status
 from safelsvi.validation import check_int
 
 __all__ = [
@@ -83,7 +83,7 @@ def check_out_dir(out_dir: str | Path, spec: ExperimentSpec) -> bool:
     Returns True if the directory already holds this experiment (a resume).  Raises
     :class:`ResultsDirError` if it holds another experiment (another fingerprint), is
     not empty without a config.json, is not a directory, or is not writable.  The writer
-    lock's file (:data:`~safelsvi.experiments.lock.LOCK_FILE`) does not count as content, nor
+    lock's file (:data:`~safelsvi.running.lock.LOCK_FILE`) does not count as content, nor
     does a tuning study's folder ``tune/`` (``reproduce --tune`` runs it first).
     """
     out = Path(out_dir)
@@ -141,7 +141,7 @@ def config_document(spec: ExperimentSpec) -> dict[str, Any]:
 
 def make_tasks(spec: ExperimentSpec, runs_dir: str | Path) -> list[dict[str, Any]]:
     """One picklable task per run, in run order (the input of
-    :func:`~safelsvi.experiments.worker.execute_run`)."""
+    :func:`~safelsvi.running.worker.execute_run`)."""
     swept = spec.swept_hyperparameters
     values = [spec.swept_values(i) for i in range(len(spec.runs))]
     kinds = {name: results.swept_column_types(v[name] for v in values) for name in swept}
@@ -176,7 +176,7 @@ def run_experiment(spec: ExperimentSpec, out_dir: str | Path, backend: str = "lo
     Raises:
         SpecError: an invalid spec; ResultsDirError: an unusable directory (both before
         anything is written); ResultsDirBusyError (a ResultsDirError): another process is
-        writing ``out_dir`` (it holds the directory's lock, :mod:`safelsvi.experiments.lock`;
+        writing ``out_dir`` (it holds the directory's lock, :mod:`safelsvi.running.lock`;
         a lock left by a killed process is taken over); BackendError: an unknown or
         unavailable backend; RunFailedError: a run raised.
     """

@@ -1,17 +1,18 @@
 """What every figure function shares: the drawn-or-skipped record, the legend labels, the
-seed phrase and the phase-2 marker (the look itself is :mod:`safelsvi.experiments.style`)."""
+seed phrase and the phase-2 marker (the look itself is :mod:`safelsvi.analysis.style`)."""
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safelsvi.experiments.data import Group, ResultsData
+from safelsvi.analysis.data import Group, ResultsData
+from safelsvi.analysis.style import slug
 
 __all__ = [
     "BAND_DESCRIPTION",
@@ -63,6 +64,18 @@ def band_points(n_episodes: int, points: int = BAND_POINTS) -> np.ndarray:
     if n_episodes <= points:
         return np.arange(n_episodes)
     return np.unique(np.linspace(0, n_episodes - 1, points).round().astype(int))
+
+
+def figure_sets(data: ResultsData, prefix: str, title: str
+                ) -> Iterator[tuple[str, str, str, str, list[Group]]]:
+    """The per-family figures of a kind: ``(env, where, name, title, groups)`` for each
+    figure set of each environment (:meth:`ResultsData.figure_sets`), ``where`` the
+    environment and the set ("Merge-v0, practical radii"), ``name`` the file stem
+    ``prefix_<env>_<set>`` and ``title`` "``title`` on ``where``"."""
+    for env in data.envs():
+        for suffix, title_suffix, members in data.figure_sets(env):
+            where = f"{env}{title_suffix}"
+            yield env, where, f"{prefix}_{slug(env)}{suffix}", f"{title} on {where}", members
 
 
 def skip(name: str, title: str, reason: str) -> FigureInfo:

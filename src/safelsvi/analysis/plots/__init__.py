@@ -1,24 +1,24 @@
-"""Figures of an experiment's results directory (see :mod:`safelsvi.experiments.schema`).
+"""Figures of an experiment's results directory (see :mod:`safelsvi.analysis.schema`).
 
-:func:`make_figures` reads the directory (:func:`safelsvi.experiments.data.load_results`)
+:func:`make_figures` reads the directory (:func:`safelsvi.analysis.data.load_results`)
 and writes into ``OUT/figures/`` (PNG at 200 dpi and SVG each):
 
 1. ``regret_<env>``          cumulative regret against episode, one curve per (algorithm,
                              setting): the mean over seeds with a 95% percentile-bootstrap
                              band over seeds; a dotted vertical line where phase 2 starts
-                             (:mod:`~safelsvi.experiments.plots.regret`).
+                             (:mod:`~safelsvi.analysis.plots.regret`).
 2. ``violations_<env>``      total constraint violations per (algorithm, setting), annotated
                              with the number of seeds that had a violation
-                             (:mod:`~safelsvi.experiments.plots.safety`).
-3. the provider's figures (:mod:`safelsvi.experiments.provider`; the paper's lane trace,
-   ``lane_trace_<env>``, :mod:`safelsvi.experiments.paper_report`).
+                             (:mod:`~safelsvi.analysis.plots.safety`).
+3. the provider's figures (:mod:`safelsvi.analysis.provider`; the paper's lane trace,
+   ``lane_trace_<env>``, :mod:`safelsvi.studies.paper_report`).
 4. ``safe_set_<env>``        the estimated safe set at s1 over the action grid at each
                              snapshot episode (one panel each, one row per setting): masked /
                              truly unsafe / truly safe but not yet estimated safe / estimated
-                             safe, and a0 (:mod:`~safelsvi.experiments.plots.safety`).
+                             safe, and a0 (:mod:`~safelsvi.analysis.plots.safety`).
 5. ``regret_vs_bound_<env>`` measured cumulative regret beside Theorem 5.4's bound
                              (Theorem 5.1's for K' = 0) on log-log axes, with reference
-                             slopes k^{1/2} and k (:mod:`~safelsvi.experiments.plots.regret`).
+                             slopes k^{1/2} and k (:mod:`~safelsvi.analysis.plots.regret`).
 
 When an environment's safe algorithms ran under several *radii families* (settings that
 differ in more than K'), the per-group figures are drawn once per family
@@ -27,10 +27,10 @@ as references, so that each axis holds one curve per K' as in the paper's Figure
 
 Each figure function skips with a logged reason (never an exception) when its data are
 absent; the reasons are kept in ``figures/index.json`` with the captions, which
-:func:`safelsvi.experiments.report.write_report` reads.
+:func:`safelsvi.analysis.report.write_report` reads.
 
 The band: at each episode, the mean over seeds and the 95% percentile-bootstrap interval
-of :func:`safelsvi.experiments.statistics.bootstrap_mean_ci`, drawn exactly as
+of :func:`safelsvi.analysis.statistics.bootstrap_mean_ci`, drawn exactly as
 ``summary.json``'s ``final_cumulative_regret_ci95`` is, so the band's last point is the
 summary's interval.  It is evaluated at up to :data:`BAND_POINTS` episodes spread over the
 run (first and last included).
@@ -45,19 +45,19 @@ import json
 import logging
 from pathlib import Path
 
-from safelsvi.experiments import schema
-from safelsvi.experiments.data import ResultsData, load_results
-from safelsvi.experiments.plots.common import (
+from safelsvi.analysis import schema
+from safelsvi.analysis.data import ResultsData, load_results
+from safelsvi.analysis.plots.common import (
     BAND_DESCRIPTION,
     INDEX_FILE,
     FigureFunction,
     FigureInfo,
     band_points,
 )
-from safelsvi.experiments.plots.regret import plot_cumulative_regret, plot_regret_vs_bound
-from safelsvi.experiments.plots.safety import plot_safe_sets, plot_violations
-from safelsvi.experiments.provider import Provider, resolve
-from safelsvi.experiments.style import rc_params
+from safelsvi.analysis.plots.regret import plot_cumulative_regret, plot_regret_vs_bound
+from safelsvi.analysis.plots.safety import plot_safe_sets, plot_violations
+from safelsvi.analysis.provider import Provider, resolve
+from safelsvi.analysis.style import rc_params
 
 __all__ = [
     "BAND_DESCRIPTION",
@@ -99,7 +99,7 @@ def render_figures(out_dir: str | Path, data: ResultsData | None = None,
     """Draw every figure; one :class:`FigureInfo` per figure, drawn or skipped.
 
     ``provider``: what the directory is read against (default: ``data``'s, else the
-    default of :func:`safelsvi.experiments.provider.resolve`).  Also writes
+    default of :func:`safelsvi.analysis.provider.resolve`).  Also writes
     ``figures/index.json`` (file names, captions, skip reasons).
     """
     from matplotlib import rc_context

@@ -1,4 +1,4 @@
-"""One model of a results directory (:mod:`safelsvi.experiments.schema`) for the figures and
+"""One model of a results directory (:mod:`safelsvi.analysis.schema`) for the figures and
 the report: :func:`load_results` -> :class:`ResultsData` of :class:`Group` s (one per
 (env, algorithm, setting)) and their :class:`RunInfo` s.
 
@@ -7,8 +7,8 @@ What is read, and from where (nothing else is looked at):
 * ``episodes.parquet``: each group's per-episode numeric columns as (n_seeds, K) arrays,
   and its value of every swept hyperparameter from the table's typed swept columns
   (``int64`` / ``float64`` / ``string``, null where the algorithm has none;
-  :func:`safelsvi.experiments.results.swept_column_types`) -> :attr:`Group.params`;
-* ``summary.json`` (a JSON list, :data:`~safelsvi.experiments.schema.SUMMARY_KEYS`);
+  :func:`safelsvi.running.results.swept_column_types`) -> :attr:`Group.params`;
+* ``summary.json`` (a JSON list, :data:`~safelsvi.analysis.schema.SUMMARY_KEYS`);
 * ``runs/<run_id>.json``: the run's resolved config, with its ``setting`` and ``run_seed``
   (the runner writes both), and ``runs/<run_id>.npz``, its safe-set snapshots;
 * ``config.json``.
@@ -25,7 +25,7 @@ a run config that has no ``setting`` (kept for directories written by hand).
 
 Radii families: the safe groups of an environment whose swept values differ in more than
 ``k_prime`` are separate families; a family whose run config has every value of one of the
-provider's named families (:class:`safelsvi.experiments.provider.Provider`) is shown as
+provider's named families (:class:`safelsvi.analysis.provider.Provider`) is shown as
 "<name> radii".
 """
 
@@ -43,10 +43,10 @@ from typing import Any
 import numpy as np
 
 from safelsvi.agents import resolve_algorithm
+from safelsvi.analysis import schema, statistics
+from safelsvi.analysis.provider import Provider, resolve
+from safelsvi.analysis.style import ALGORITHM_LABELS, REFERENCE_COLOURS, SAFE_COLOURS, slug
 from safelsvi.envs import make
-from safelsvi.experiments import schema, statistics
-from safelsvi.experiments.provider import Provider, resolve
-from safelsvi.experiments.style import ALGORITHM_LABELS, REFERENCE_COLOURS, SAFE_COLOURS, slug
 
 __all__ = [
     "SAFE_ALGORITHMS",
@@ -473,7 +473,7 @@ def _table_groups(out: Path, notes: list[str]) -> tuple[dict[tuple[str, str, str
 def load_results(out_dir: str | Path, provider: Provider | str | None = None) -> ResultsData:
     """Read a results directory (missing parts are noted in ``notes``, never raised).
 
-    ``provider`` (:func:`safelsvi.experiments.provider.resolve`; default the paper's) names
+    ``provider`` (:func:`safelsvi.analysis.provider.resolve`; default the paper's) names
     the radii families.
     """
     reader = resolve(provider)

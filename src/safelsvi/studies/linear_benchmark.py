@@ -1,7 +1,7 @@
 """A benchmark where the theorems apply: a family of exact linear MDPs, split into tuning
 and evaluation instances before any number was seen.
 
-``python -m safelsvi.experiments.linear_benchmark --out DIR [--quick] [--split evaluation]``
+``python -m safelsvi.studies.linear_benchmark --out DIR [--quick] [--split evaluation]``
 
 Every instance is a ``LinearMDP-v0`` (:class:`safelsvi.envs.linear_mdp.LinearMDPEnv`): a
 linear MDP for its features exactly (Assumption 2.1), with a hard linear constraint and a
@@ -26,7 +26,7 @@ evaluation seeds of the library, disjoint from the tuning seeds.
 
 The output is an ordinary results directory (``safelsvi plot DIR`` redraws it), plus
 ``benchmark.md`` (per instance and algorithm: V*, the tail regret per episode as a
-fraction of V*, the tail's verdict of :func:`safelsvi.experiments.statistics.classify_tail`
+fraction of V*, the tail's verdict of :func:`safelsvi.analysis.statistics.classify_tail`
 and the violations) and ``figures/benchmark_regret.png`` (per-episode and cumulative
 regret on log-log axes beside the theorems' sqrt(K) rate, and the cumulative violations).
 """
@@ -43,10 +43,10 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.experiments import statistics
-from safelsvi.experiments.runner import run_experiment
-from safelsvi.experiments.spec import ExperimentSpec, RunSpec
-from safelsvi.experiments.style import FULL_WIDTH_IN, new_figure, save
+from safelsvi.analysis import statistics
+from safelsvi.analysis.style import FULL_WIDTH_IN, new_figure, save
+from safelsvi.running.runner import run_experiment
+from safelsvi.running.spec import ExperimentSpec, RunSpec
 
 __all__ = [
     "DIMENSIONS",
@@ -256,7 +256,7 @@ def write_benchmark(out: str | Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m safelsvi.experiments.linear_benchmark",
+    parser = argparse.ArgumentParser(prog="python -m safelsvi.studies.linear_benchmark",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--split", default="evaluation", choices=("tuning", "evaluation"))

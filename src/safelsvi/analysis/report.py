@@ -1,15 +1,15 @@
 """The Markdown report of a results directory: ``OUT/report.md``.
 
 :func:`write_report` writes, from ``summary.json``, ``episodes.parquet`` and the run configs
-(:mod:`safelsvi.experiments.schema`, read by :func:`safelsvi.experiments.data.load_results`):
+(:mod:`safelsvi.analysis.schema`, read by :func:`safelsvi.analysis.data.load_results`):
 
 * a key-numbers table, one row per (env, algorithm, setting), from summary.json (the
-  statistics of :mod:`safelsvi.experiments.statistics` where it has none);
-* the provider's sections (:mod:`safelsvi.experiments.provider`; the default, the paper's
-  :mod:`safelsvi.experiments.paper_report`: which of its claims hold, each *holds*, *does
+  statistics of :mod:`safelsvi.analysis.statistics` where it has none);
+* the provider's sections (:mod:`safelsvi.analysis.provider`; the default, the paper's
+  :mod:`safelsvi.studies.paper_report`: which of its claims hold, each *holds*, *does
   not hold*, *inconclusive* or *not measured* with the numbers that decide it, and its
   reading of K);
-* the figures of :mod:`safelsvi.experiments.plots` (relative links) with their captions;
+* the figures of :mod:`safelsvi.analysis.plots` (relative links) with their captions;
 * a tuning study's section, when the directory holds one (``OUT/tune``);
 * the run configuration: the confidence radii of each setting and whether (and why) the
   safety guarantee is void;
@@ -30,11 +30,11 @@ from typing import Any
 import numpy as np
 
 from safelsvi import version
-from safelsvi.experiments import plots, schema, statistics
-from safelsvi.experiments.data import Group, ResultsData, finite, load_results
-from safelsvi.experiments.plots.common import BAND_DESCRIPTION, INDEX_FILE, FigureInfo
-from safelsvi.experiments.provider import Provider, resolve
-from safelsvi.experiments.tuning import SELECTION_FILE, TUNING_MD, tuning_section
+from safelsvi.analysis import plots, schema, statistics
+from safelsvi.analysis.data import Group, ResultsData, finite, load_results
+from safelsvi.analysis.plots.common import BAND_DESCRIPTION, INDEX_FILE, FigureInfo
+from safelsvi.analysis.provider import Provider, resolve
+from safelsvi.analysis.tuning import SELECTION_FILE, TUNING_MD, tuning_section
 
 __all__ = [
     "HOLDS",
@@ -141,7 +141,7 @@ def key_numbers(g: Group) -> dict[str, Any]:
 def table_slope_if_different(g: Group) -> float | None:
     """The table's phase-2 log-log slope when it differs from summary.json's, else None.
 
-    Both are :func:`safelsvi.experiments.statistics.phase2_slope` of the same regret, so
+    Both are :func:`safelsvi.analysis.statistics.phase2_slope` of the same regret, so
     they differ only when one file does not come from the other.  Not compared when the
     seeds' phase 2 starts at different episodes (``k_prime="auto"``: the table's common
     phase 2 is not summary.json's per-seed one).
@@ -166,7 +166,7 @@ def _guarantee_text(row: dict[str, Any]) -> str:
 
 def evaluate_claims(source: str | Path | ResultsData,
                     provider: Provider | str | None = None) -> list[Claim]:
-    """The provider's claims (default: the paper's, :mod:`safelsvi.experiments.paper_report`),
+    """The provider's claims (default: the paper's, :mod:`safelsvi.studies.paper_report`),
     each evaluated from the numbers."""
     data = source if isinstance(source, ResultsData) else load_results(source, provider)
     reader = data.provider if provider is None else resolve(provider)
@@ -375,9 +375,9 @@ def write_report(out_dir: str | Path, *, make_plots: bool | None = None,
             when ``figures/index.json`` is newer than episodes.parquet and summary.json
             (e.g. just after ``make_figures``), else draw them.
         provider: what the directory is read against (its claims and sections, its
-            figures and radii families): a :class:`~safelsvi.experiments.provider.Provider`,
+            figures and radii families): a :class:`~safelsvi.analysis.provider.Provider`,
             an entry point ``"module:NAME"``, ``"none"``, or None for the default (the
-            paper's, :mod:`safelsvi.experiments.paper_report`).
+            paper's, :mod:`safelsvi.studies.paper_report`).
     """
     out = Path(out_dir)
     data = load_results(out, provider)

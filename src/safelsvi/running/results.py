@@ -1,6 +1,6 @@
 """Result files: per-run tables, atomic writes, the merged table and summary.json.
 
-The layout and the columns are those of :mod:`safelsvi.experiments.schema`.  Details
+The layout and the columns are those of :mod:`safelsvi.analysis.schema`.  Details
 fixed here:
 
 * **dtypes** are stable: ``int64``, ``float64`` and ``string`` only (a swept
@@ -28,7 +28,7 @@ fixed here:
 summary.json
 ------------
 A JSON list, one object per (env, algorithm, setting) in order of first appearance in the
-run list, with the keys :data:`~safelsvi.experiments.schema.SUMMARY_KEYS`:
+run list, with the keys :data:`~safelsvi.analysis.schema.SUMMARY_KEYS`:
 
 * ``final_cumulative_regret_mean``: mean over seeds of each seed's last
   ``cumulative_regret``; ``final_cumulative_regret_ci95``: ``[low, high]``, the 2.5 and
@@ -44,7 +44,7 @@ run list, with the keys :data:`~safelsvi.experiments.schema.SUMMARY_KEYS`:
   ``R(t) <= 0`` are skipped; NaN with fewer than two points (e.g. no phase 2).  A slope
   near 0.5 is the sqrt(K) regret of the theory.  A fit over the whole of phase 2 mixes
   the transient with the rate: the tail decides it.
-* the tail of phase 2 (:func:`~safelsvi.experiments.statistics.tail_trend`, the seeds'
+* the tail of phase 2 (:func:`~safelsvi.analysis.statistics.tail_trend`, the seeds'
   phase-2 regrets cut to the shortest): ``tail_rate`` (the local log-log slope of the
   seed-mean cumulative regret over the last decade of phase 2), ``tail_ratio`` (mean
   per-episode regret over its last 10% divided by that over the 10% ending at mid-run),
@@ -52,7 +52,7 @@ run list, with the keys :data:`~safelsvi.experiments.schema.SUMMARY_KEYS`:
   same bootstrap, ``tail_episodes`` and ``tail_class`` (``converged``, ``sublinear``,
   ``plateau``, ``not sublinear``, ``inconclusive``: statistics.classify_tail); NaN and
   null with fewer than 20 phase-2 episodes.
-* All statistics are :mod:`safelsvi.experiments.statistics`'s.
+* All statistics are :mod:`safelsvi.analysis.statistics`'s.
 * ``k_prime``, ``optimal_value``: from the runs' configs (``k_prime`` null for algorithms
   without one); ``guarantee_void``: true if any run's config says so;
   ``guarantee_notes``: the distinct notes of the runs, in order.
@@ -73,7 +73,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.experiments.schema import (
+from safelsvi.analysis.schema import (
     BASE_COLUMNS,
     NONDETERMINISTIC_COLUMNS,
     RUNS_DIR,
@@ -82,7 +82,7 @@ from safelsvi.experiments.schema import (
     SUMMARY_KEYS,
     TABLE_FILE,
 )
-from safelsvi.experiments.statistics import (
+from safelsvi.analysis.statistics import (
     BOOTSTRAP_RESAMPLES,
     BOOTSTRAP_SEED,
     bootstrap_ci,

@@ -47,17 +47,17 @@ import numpy as np
 
 from safelsvi.agents import train
 from safelsvi.agents.presets import TUNING_SEEDS
-from safelsvi.experiments import results
-from safelsvi.experiments.runner import run_experiment
-from safelsvi.experiments.spec import (
+from safelsvi.analysis.tune_plots import plot_sensitivity
+from safelsvi.analysis.tuning import SELECTION_FILE, TUNING_MD, tuning_section
+from safelsvi.running import results
+from safelsvi.running.runner import run_experiment
+from safelsvi.running.spec import (
     ExperimentSpec,
     RunSpec,
     SpecError,
     canonical_json,
     parse_seeds,
 )
-from safelsvi.experiments.tune_plots import plot_sensitivity
-from safelsvi.experiments.tuning import SELECTION_FILE, TUNING_MD, tuning_section
 from safelsvi.validation import is_int, is_real
 
 __all__ = [

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.experiments.style import new_figure, rc_params, save, slug
+from safelsvi.analysis.style import new_figure, rc_params, save, slug
 
 __all__ = ["plot_sensitivity"]
 

@@ -1,12 +1,12 @@
 """The paper's reading of a results directory: its claims (a)-(e), its reading of K, its
-radii families and its lane-trace figure, as the :class:`~safelsvi.experiments.provider.
+radii families and its lane-trace figure, as the :class:`~safelsvi.analysis.provider.
 Provider` :data:`PROVIDER` (the default provider of the loader, the figures and the report;
-why a default, :mod:`safelsvi.experiments.provider`).
+why a default, :mod:`safelsvi.analysis.provider`).
 
 Claims (per environment and radii family; see :func:`claims`):
 
 (a) NCS-LSVI with the largest K' has sublinear regret, decided from the tail of phase 2
-    (:func:`safelsvi.experiments.statistics.tail_trend` and ``classify_tail``, from the
+    (:func:`safelsvi.analysis.statistics.tail_trend` and ``classify_tail``, from the
     table, else summary.json's ``tail_*`` keys): the local log-log slope over the last
     decade below :data:`SUBLINEAR_SLOPE` = 0.9 and the per-episode regret still falling; a
     plateau does not hold.  The whole-run slope is reported, not deciding.
@@ -19,12 +19,12 @@ Claims (per environment and radii family; see :func:`claims`):
 
 (a)-(c) and (e) are evaluated on the environments that do not declare star-convexity
 (Assumption 3.1), (d) on those that do.  The numbers come from
-:mod:`safelsvi.experiments.statistics` (through :func:`safelsvi.experiments.report.
+:mod:`safelsvi.analysis.statistics` (through :func:`safelsvi.analysis.report.
 key_numbers` for summary.json's).
 
-The reading of K: the paper sets K = :data:`~safelsvi.experiments.paper.PHASE2_EPISODES`
+The reading of K: the paper sets K = :data:`~safelsvi.studies.paper.PHASE2_EPISODES`
 and K' up to 2000 > K; this reproduction reads K as the phase-2 episodes after the K'
-exploration episodes (:mod:`safelsvi.experiments.paper`).
+exploration episodes (:mod:`safelsvi.studies.paper`).
 
 The lane trace (``lane_trace_<env>``): on an environment whose constraint value is the
 lateral position (its ``metadata["lane"]``, :class:`safelsvi.envs.merge.MergeEnv`), y after
@@ -35,22 +35,23 @@ extremes over seeds and the lane bounds (the constraint's).
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from safelsvi.experiments import statistics
-from safelsvi.experiments.data import Group, ResultsData, finite
-from safelsvi.experiments.paper import CONFIGURATIONS, K_PRIMES, PHASE2_EPISODES
-from safelsvi.experiments.plots.common import (
+from safelsvi.analysis import statistics
+from safelsvi.analysis.data import Group, ResultsData, finite
+from safelsvi.analysis.plots.common import (
     FigureInfo,
+    figure_sets,
     legend_labels,
     phase2_line,
     seed_phrase,
     skip,
 )
-from safelsvi.experiments.provider import Provider
-from safelsvi.experiments.report import (
+from safelsvi.analysis.provider import Provider
+from safelsvi.analysis.report import (
     HOLDS,
     INCONCLUSIVE,
     NOT_HOLD,
@@ -60,14 +61,14 @@ from safelsvi.experiments.report import (
     claims_section,
     key_numbers,
 )
-from safelsvi.experiments.style import (
+from safelsvi.analysis.style import (
     COLUMN_WIDTH_IN,
     REFERENCE_COLOURS,
     legend_below,
     new_figure,
     save,
-    slug,
 )
+from safelsvi.studies.paper import CONFIGURATIONS, K_PRIMES, PHASE2_EPISODES
 
 __all__ = ["CLAIM_STATEMENTS", "PROVIDER", "SUBLINEAR_SLOPE", "claims", "plot_lane_trace",
            "sections"]
@@ -196,78 +197,81 @@ def _claim_a(data: ResultsData) -> Claim:
     return claim
 
 
-def _claim_b(data: ResultsData) -> Claim:
-    claim = Claim("b", CLAIM_STATEMENTS["b"])
+def _ncs_claim(key: str, data: ResultsData,
+               judge: Callable[[str, list[Group]], Verdict | None]) -> Claim:
+    """Claims (b) and (c): ``judge(scope, ncs_groups)`` gives the verdict (or None) on each
+    environment that is not star-convex and has NCS-LSVI runs."""
+    claim = Claim(key, CLAIM_STATEMENTS[key])
     for _env, scope, groups in _scopes(data, star=False):
-        ncs = sorted((g for g in groups if g.algorithm == "ncs-lsvi" and g.k_prime is not None),
-                     key=lambda g: g.k_prime)
-        if len({g.k_prime for g in ncs}) < 2:
-            if ncs:
-                claim.verdicts.append(Verdict(scope, NOT_MEASURED,
-                                              f"only one K′ ({ncs[0].k_prime})"))
-            continue
-        if not all(g.phase2_regret() is not None for g in ncs):
-            claim.verdicts.append(Verdict(scope, NOT_MEASURED, "needs episodes.parquet "
-                                                               "(phase-2 regret)"))
-            continue
-        t = min(g.phase2_length for g in ncs)
-        largest = ncs[-1]
-        ref = _phase2_at(largest, t)
-        if ref is None:
-            claim.verdicts.append(Verdict(scope, NOT_MEASURED, "no phase-2 episodes"))
-            continue
-        parts, ok = [], True
-        for g in ncs:
-            m, lo, hi, per = _phase2_at(g, t)  # type: ignore[misc]
-            parts.append(f"K′ = {g.k_prime}: {m:.2f} [{lo:.2f}, {hi:.2f}], per-episode regret "
-                         f"over the last {FINAL_FRACTION:.0%} {per:.3f}")
-            if g is not largest and not m > ref[0]:
-                ok = False
-        smaller = [g for g in ncs if g.k_prime < largest.k_prime]
-        overlap = [g.k_prime for g in smaller  # intervals [lo, hi] that meet ref's
-                   if _phase2_at(g, t)[1] <= ref[2] and ref[1] <= _phase2_at(g, t)[2]]  # type: ignore[index]
-        evidence = (f"phase-2 cumulative regret after T = {t} phase-2 episodes, mean [95% "
-                    f"bootstrap CI] over seeds: " + "; ".join(parts) + ". "
-                    + (f"Every smaller K′ has more phase-2 regret than K′ = {largest.k_prime}."
-                       if ok else f"Not every smaller K′ has more phase-2 regret than "
-                                  f"K′ = {largest.k_prime}."))
-        apart = [g.k_prime for g in smaller if g.k_prime not in overlap]
-        if overlap:
-            evidence += (" The intervals of K′ = " + ", ".join(map(str, overlap))
-                         + f" overlap that of K′ = {largest.k_prime}.")
-        if apart:
-            evidence += (" The intervals of K′ = " + ", ".join(map(str, apart))
-                         + f" do not overlap that of K′ = {largest.k_prime}.")
-        claim.verdicts.append(Verdict(scope, HOLDS if ok else NOT_HOLD, evidence))
+        ncs = [g for g in groups if g.algorithm == "ncs-lsvi"]
+        verdict = judge(scope, ncs) if ncs else None
+        if verdict is not None:
+            claim.verdicts.append(verdict)
     if not claim.verdicts:
         claim.verdicts.append(Verdict("—", NOT_MEASURED, "no NCS-LSVI runs on an environment "
                                                          "that is not star-convex"))
     return claim
+
+
+def _claim_b(data: ResultsData) -> Claim:
+    return _ncs_claim("b", data, _judge_b)
+
+
+def _judge_b(scope: str, groups: list[Group]) -> Verdict | None:
+    """(b): the largest K' has the least phase-2 regret after the same phase-2 episodes."""
+    ncs = sorted((g for g in groups if g.k_prime is not None), key=lambda g: g.k_prime)
+    if len({g.k_prime for g in ncs}) < 2:
+        return Verdict(scope, NOT_MEASURED, f"only one K′ ({ncs[0].k_prime})") if ncs else None
+    if not all(g.phase2_regret() is not None for g in ncs):
+        return Verdict(scope, NOT_MEASURED, "needs episodes.parquet (phase-2 regret)")
+    t = min(g.phase2_length for g in ncs)
+    largest = ncs[-1]
+    ref = _phase2_at(largest, t)
+    if ref is None:
+        return Verdict(scope, NOT_MEASURED, "no phase-2 episodes")
+    parts, ok = [], True
+    for g in ncs:
+        m, lo, hi, per = _phase2_at(g, t)  # type: ignore[misc]
+        parts.append(f"K′ = {g.k_prime}: {m:.2f} [{lo:.2f}, {hi:.2f}], per-episode regret "
+                     f"over the last {FINAL_FRACTION:.0%} {per:.3f}")
+        if g is not largest and not m > ref[0]:
+            ok = False
+    smaller = [g for g in ncs if g.k_prime < largest.k_prime]
+    overlap = [g.k_prime for g in smaller  # intervals [lo, hi] that meet ref's
+               if _phase2_at(g, t)[1] <= ref[2] and ref[1] <= _phase2_at(g, t)[2]]  # type: ignore[index]
+    evidence = (f"phase-2 cumulative regret after T = {t} phase-2 episodes, mean [95% "
+                f"bootstrap CI] over seeds: " + "; ".join(parts) + ". "
+                + (f"Every smaller K′ has more phase-2 regret than K′ = {largest.k_prime}."
+                   if ok else f"Not every smaller K′ has more phase-2 regret than "
+                              f"K′ = {largest.k_prime}."))
+    apart = [g.k_prime for g in smaller if g.k_prime not in overlap]
+    if overlap:
+        evidence += (" The intervals of K′ = " + ", ".join(map(str, overlap))
+                     + f" overlap that of K′ = {largest.k_prime}.")
+    if apart:
+        evidence += (" The intervals of K′ = " + ", ".join(map(str, apart))
+                     + f" do not overlap that of K′ = {largest.k_prime}.")
+    return Verdict(scope, HOLDS if ok else NOT_HOLD, evidence)
 
 
 def _claim_c(data: ResultsData) -> Claim:
-    claim = Claim("c", CLAIM_STATEMENTS["c"])
-    for _env, scope, groups in _scopes(data, star=False):
-        ncs = [g for g in groups if g.algorithm == "ncs-lsvi"]
-        if not ncs:
-            continue
-        rows = [(g, key_numbers(g)) for g in ncs]
-        if any(r["total_violations"] is None for _, r in rows):
-            claim.verdicts.append(Verdict(scope, NOT_MEASURED, "no violation counts"))
-            continue
-        parts = [f"K′ = {g.k_prime}: {r['total_violations']} violations "
-                 f"({r['seeds_with_violation']}/{r['n_seeds']} seeds)" for g, r in rows]
-        ok = all(r["total_violations"] == 0 for _, r in rows)
-        evidence = "; ".join(parts) + "."
-        void = [g.k_prime for g, r in rows if r["guarantee_void"]]
-        if void:
-            evidence += (" The safety guarantee is void for K′ = " + ", ".join(map(str, void))
-                         + " (see Run configuration).")
-        claim.verdicts.append(Verdict(scope, HOLDS if ok else NOT_HOLD, evidence))
-    if not claim.verdicts:
-        claim.verdicts.append(Verdict("—", NOT_MEASURED, "no NCS-LSVI runs on an environment "
-                                                         "that is not star-convex"))
-    return claim
+    return _ncs_claim("c", data, _judge_c)
+
+
+def _judge_c(scope: str, ncs: list[Group]) -> Verdict:
+    """(c): no NCS-LSVI run violates the constraint."""
+    rows = [(g, key_numbers(g)) for g in ncs]
+    if any(r["total_violations"] is None for _, r in rows):
+        return Verdict(scope, NOT_MEASURED, "no violation counts")
+    parts = [f"K′ = {g.k_prime}: {r['total_violations']} violations "
+             f"({r['seeds_with_violation']}/{r['n_seeds']} seeds)" for g, r in rows]
+    ok = all(r["total_violations"] == 0 for _, r in rows)
+    evidence = "; ".join(parts) + "."
+    void = [g.k_prime for g, r in rows if r["guarantee_void"]]
+    if void:
+        evidence += (" The safety guarantee is void for K′ = " + ", ".join(map(str, void))
+                     + " (see Run configuration).")
+    return Verdict(scope, HOLDS if ok else NOT_HOLD, evidence)
 
 
 def _claim_d(data: ResultsData) -> Claim:
@@ -414,78 +418,76 @@ def plot_lane_trace(data: ResultsData, fig_dir: Path) -> list[FigureInfo]:
     out = []
     if not data.groups:
         return [skip("lane_trace", "Lane trace", "no results")]
-    for env in data.envs():
-        for suffix, title_suffix, members in data.figure_sets(env):
-            name = f"lane_trace_{slug(env)}{suffix}"
-            title = f"Lateral position over learning on {env}{title_suffix}"
-            lane = _lane_bounds(data.problem(env, members[0].env_kwargs if members else {}))
-            if lane is None:
-                out.append(skip(name, title, f"{env} is not a Merge environment (its "
-                                              f"constraint values are not lateral positions)"))
-                continue
-            groups = []
-            for g in members:
-                cols = sorted((c for c in g.columns
-                               if re.fullmatch(r"constraint_value_h\d+", c)),
-                              key=lambda c: int(c[len("constraint_value_h"):]))
-                if cols:
-                    groups.append((g, np.stack([g.columns[c] for c in cols], axis=-1)))
-            if not groups:
-                out.append(skip(name, title, "no constraint_value_h{h} columns in the table"))
-                continue
-            y_min, y_max = lane
-            labels = legend_labels([g for g, _ in groups])
-            n = len(groups)
-            fig = new_figure(COLUMN_WIDTH_IN, 1.25 + 0.9 * n)
-            axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
-            any_phase = False
-            for ax, (g, vals) in zip(axes, groups, strict=True):
-                x = np.arange(1, vals.shape[1] + 1)
-                with np.errstate(all="ignore"):
-                    ep_max, ep_min = np.nanmax(vals, axis=2), np.nanmin(vals, axis=2)
-                finite = vals[np.isfinite(vals)]
-                lo = min(y_min, float(finite.min()) if finite.size else y_min)
-                hi = max(y_max, float(finite.max()) if finite.size else y_max)
-                pad = 0.1 * (hi - lo)
-                ax.axhspan(hi + pad, y_max, color="0.9", lw=0, zorder=0)
-                ax.axhspan(y_min, lo - pad, color="0.9", lw=0, zorder=0)
-                ax.axhline(y_max, color="k", ls="--", lw=0.8, zorder=1)
-                ax.axhline(y_min, color="k", ls="--", lw=0.8, zorder=1)
-                ax.fill_between(x, np.median(ep_min, axis=0), np.median(ep_max, axis=0),
-                                color=g.color, alpha=0.45, lw=0, zorder=2, step="mid")
-                ax.plot(x, ep_max.max(axis=0), color=g.color, lw=0.6, zorder=3,
-                        drawstyle="steps-mid")
-                ax.plot(x, ep_min.min(axis=0), color=g.color, lw=0.6, zorder=3,
-                        drawstyle="steps-mid")
-                any_phase |= phase2_line(ax, g, "0.3")
-                n_out = int(np.count_nonzero((vals < y_min) | (vals > y_max)))
-                ax.set_title(labels[g.key], loc="left", pad=2)
-                ax.set_title(f"out of lane: {n_out}", loc="right", pad=2,
-                             color=REFERENCE_COLOURS["lsvi-ucb"] if n_out else "black")
-                ax.set_ylim(lo - pad, hi + pad)
-                ax.set_xlim(0.5, max(v.shape[1] for _, v in groups) + 0.5)
-            axes[-1].set_xlabel("episode k")
-            fig.supylabel("lateral position y after a step (position units)")
-            handles = [
-                Patch(color="0.5", alpha=0.6, lw=0, label="min–max over steps, seed median"),
-                Line2D([], [], color="0.35", lw=0.6, label="extremes over seeds"),
-                Line2D([], [], color="k", ls="--", lw=0.8,
-                       label=f"lane bounds y = {y_min:g}, {y_max:.3g}"),
-                Patch(color="0.9", lw=0, label="outside the lane"),
-            ]
-            if any_phase:
-                handles.append(Line2D([], [], color="0.3", ls=":", lw=1.1,
-                                      label="phase 2 starts"))
-            legend_below(fig, handles, max_chars_two_columns=0)
-            png, svg = save(fig, fig_dir, name)
-            caption = (f"Lane trace on {env}{title_suffix}: the lateral position y after each "
-                       f"step (the constraint value of the action played). Band: the "
-                       f"per-episode minimum and maximum over the H steps, each the median over "
-                       f"{seed_phrase(g for g, _ in groups)}; thin lines: the smallest minimum "
-                       f"and the largest maximum over seeds. Dashed: lane bounds "
-                       f"{y_min:g} ≤ y ≤ {y_max:.4g}; grey: outside the lane. Top right of each "
-                       f"panel: steps outside the lane, all episodes and seeds.")
-            out.append(FigureInfo(name, title, caption, png, svg))
+    for env, where, name, title, members in figure_sets(data, "lane_trace",
+                                                        "Lateral position over learning"):
+        lane = _lane_bounds(data.problem(env, members[0].env_kwargs if members else {}))
+        if lane is None:
+            out.append(skip(name, title, f"{env} is not a Merge environment (its "
+                                          f"constraint values are not lateral positions)"))
+            continue
+        groups = []
+        for g in members:
+            cols = sorted((c for c in g.columns
+                           if re.fullmatch(r"constraint_value_h\d+", c)),
+                          key=lambda c: int(c[len("constraint_value_h"):]))
+            if cols:
+                groups.append((g, np.stack([g.columns[c] for c in cols], axis=-1)))
+        if not groups:
+            out.append(skip(name, title, "no constraint_value_h{h} columns in the table"))
+            continue
+        y_min, y_max = lane
+        labels = legend_labels([g for g, _ in groups])
+        n = len(groups)
+        fig = new_figure(COLUMN_WIDTH_IN, 1.25 + 0.9 * n)
+        axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+        any_phase = False
+        for ax, (g, vals) in zip(axes, groups, strict=True):
+            x = np.arange(1, vals.shape[1] + 1)
+            with np.errstate(all="ignore"):
+                ep_max, ep_min = np.nanmax(vals, axis=2), np.nanmin(vals, axis=2)
+            finite = vals[np.isfinite(vals)]
+            lo = min(y_min, float(finite.min()) if finite.size else y_min)
+            hi = max(y_max, float(finite.max()) if finite.size else y_max)
+            pad = 0.1 * (hi - lo)
+            ax.axhspan(hi + pad, y_max, color="0.9", lw=0, zorder=0)
+            ax.axhspan(y_min, lo - pad, color="0.9", lw=0, zorder=0)
+            ax.axhline(y_max, color="k", ls="--", lw=0.8, zorder=1)
+            ax.axhline(y_min, color="k", ls="--", lw=0.8, zorder=1)
+            ax.fill_between(x, np.median(ep_min, axis=0), np.median(ep_max, axis=0),
+                            color=g.color, alpha=0.45, lw=0, zorder=2, step="mid")
+            ax.plot(x, ep_max.max(axis=0), color=g.color, lw=0.6, zorder=3,
+                    drawstyle="steps-mid")
+            ax.plot(x, ep_min.min(axis=0), color=g.color, lw=0.6, zorder=3,
+                    drawstyle="steps-mid")
+            any_phase |= phase2_line(ax, g, "0.3")
+            n_out = int(np.count_nonzero((vals < y_min) | (vals > y_max)))
+            ax.set_title(labels[g.key], loc="left", pad=2)
+            ax.set_title(f"out of lane: {n_out}", loc="right", pad=2,
+                         color=REFERENCE_COLOURS["lsvi-ucb"] if n_out else "black")
+            ax.set_ylim(lo - pad, hi + pad)
+            ax.set_xlim(0.5, max(v.shape[1] for _, v in groups) + 0.5)
+        axes[-1].set_xlabel("episode k")
+        fig.supylabel("lateral position y after a step (position units)")
+        handles = [
+            Patch(color="0.5", alpha=0.6, lw=0, label="min–max over steps, seed median"),
+            Line2D([], [], color="0.35", lw=0.6, label="extremes over seeds"),
+            Line2D([], [], color="k", ls="--", lw=0.8,
+                   label=f"lane bounds y = {y_min:g}, {y_max:.3g}"),
+            Patch(color="0.9", lw=0, label="outside the lane"),
+        ]
+        if any_phase:
+            handles.append(Line2D([], [], color="0.3", ls=":", lw=1.1,
+                                  label="phase 2 starts"))
+        legend_below(fig, handles, max_chars_two_columns=0)
+        png, svg = save(fig, fig_dir, name)
+        caption = (f"Lane trace on {where}: the lateral position y after each "
+                   f"step (the constraint value of the action played). Band: the "
+                   f"per-episode minimum and maximum over the H steps, each the median over "
+                   f"{seed_phrase(g for g, _ in groups)}; thin lines: the smallest minimum "
+                   f"and the largest maximum over seeds. Dashed: lane bounds "
+                   f"{y_min:g} ≤ y ≤ {y_max:.4g}; grey: outside the lane. Top right of each "
+                   f"panel: steps outside the lane, all episodes and seeds.")
+        out.append(FigureInfo(name, title, caption, png, svg))
     return out
 
 

@@ -38,8 +38,8 @@ import math
 from typing import Any
 
 from safelsvi.agents.presets import PRACTICAL_PROVENANCE, PRESETS
-from safelsvi.experiments.spec import ExperimentSpec, RunSpec
-from safelsvi.experiments.tune import TuningConfiguration, TuningStudy
+from safelsvi.running.spec import ExperimentSpec, RunSpec
+from safelsvi.studies.tune import TuningConfiguration, TuningStudy
 
 __all__ = [
     "CONFIGURATIONS",
