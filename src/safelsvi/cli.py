@@ -27,7 +27,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from safelsvi.agents import ALGORITHMS
+from safelsvi.agents import ALGORITHMS, planned_phase2_start
 from safelsvi.agents.presets import PRESETS, TUNING_SEEDS
 from safelsvi.analysis.compare import compare_results
 from safelsvi.analysis.provider import resolve as resolve_provider
@@ -330,16 +330,20 @@ def _tune(args: argparse.Namespace) -> int:
     if (args.episodes is None) == (args.phase2_episodes is None):
         raise _UsageError("give exactly one of --episodes (K, both phases) and "
                           "--phase2-episodes (K = K' + this)")
-    k_primes: list[int | None] = [None]
+    k_primes: list[int | str | None] = [None]
     if args.k_prime is not None:
-        k_primes = list(parse_seeds(args.k_prime, "--k-prime"))
+        listed = [part.strip() for part in str(args.k_prime).split(",")]
+        fixed = ",".join(part for part in listed if part != "auto")
+        k_primes = ([*parse_seeds(fixed, "--k-prime")] if fixed else []) + (
+            ["auto"] if "auto" in listed else [])
     configurations = []
     for k in k_primes:
         h = dict(hyper)
         if k is not None:
             h["k_prime"] = k
+        # K = K' + phase-2 episodes, the one rule (K' = "auto": its cap)
         episodes = args.episodes if args.episodes is not None else (
-            (k or 0) + args.phase2_episodes)
+            planned_phase2_start(args.algorithm, h) + args.phase2_episodes)
         name = f"{args.algorithm} {args.env}" + (f" K'={k}" if k is not None else "")
         configurations.append(TuningConfiguration(name, args.env, args.algorithm, h, episodes,
                                                   env_kwargs))
@@ -444,7 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--phase2-episodes", type=int, default=None, metavar="N",
                       help="K = K' + N per configuration (instead of --episodes)")
     tune.add_argument("--k-prime", default=None, metavar="LIST",
-                      help="K' of each configuration: 300 or 1,300,2000 (one study)")
+                      help="K' of each configuration: 300, 1,300,2000 or auto (one study)")
     tune.add_argument("--grid", action="append", metavar="NAME=LOW:HIGH:N|V1,V2",
                       help="a searched multiplier (beta_1_scale, nu_scale) on a log grid "
                            "or a list; repeatable; default: the paper study's 5 x 5 grid")

@@ -276,3 +276,32 @@ def test_reproduce_tune_runs_the_study_then_the_experiment_in_a_fresh_directory(
     assert "## Tuning study `tiny`" in text
     # the tiny grid does not hold the frozen point, so the verdict says so
     assert "NOT the point frozen in the practical preset" in text
+
+
+def test_one_rule_for_k_prime_in_specs_the_tuner_and_the_cli(tmp_path):
+    """K = K' + phase-2 episodes, with K' = "auto" at its cap, wherever it is computed."""
+    from safelsvi.agents import planned_phase2_start
+    from safelsvi.running.spec import spec_from_dict
+
+    assert planned_phase2_start("ncs-lsvi", {"k_prime": 30}) == 30
+    assert planned_phase2_start("ncs-lsvi", {"k_prime": "auto"}) == 2000  # the default cap
+    assert planned_phase2_start("ncs-lsvi", {"k_prime": "auto", "k_prime_cap": 7}) == 7
+    assert planned_phase2_start("slucb-qvi", {}) == 0
+    assert planned_phase2_start("lsvi-ucb", {}) == 0
+    spec = spec_from_dict({"name": "k", "phase2_episodes": 5, "seeds": [0], "grid": [
+        {"env": "LinearMDP-v0", "algorithm": "ncs-lsvi",
+         "hyperparameters": {"k_prime": ["auto"], "k_prime_cap": 3}}]})
+    assert [r.episodes for r in spec.runs] == [3 + 5]
+    config = TuningConfiguration("c", "LinearMDP-v0", "ncs-lsvi",
+                                 {"k_prime": "auto", "k_prime_cap": 3}, 8)
+    assert config.phase2_start == 3 and config.to_dict()["phase2_start"] == 3
+    # the tuner's command line takes auto (it refused it: int("auto"))
+    out = tmp_path / "t"
+    res = _cli("tune", "LinearMDP-v0", "ncs-lsvi", "--phase2-episodes", "3", "--k-prime",
+               "2,auto", "--set", "k_prime_cap=4", "--grid", "nu_scale=0.1",
+               "--grid", "beta_1_scale=0.01", "--tuning-seeds", "1000",
+               "--env-set", "n_states=3", "--backend", "serial", "--out", str(out), "--quiet")
+    assert res.returncode == 0, res.stderr
+    study = json.loads((out / "study.json").read_text())
+    assert [(c["phase2_start"], c["episodes"]) for c in study["configurations"]] == [
+        (2, 5), (4, 7)]

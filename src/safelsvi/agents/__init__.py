@@ -40,6 +40,18 @@ def resolve_algorithm(name: str) -> type:
                      f"known: {', '.join(ALGORITHMS)}")
 
 
+def planned_phase2_start(algorithm: str, hyperparameters: Any) -> int:
+    """K' as planned, the one rule for it: ``k_prime`` (its default where unset; 0 for the
+    algorithms without phase 1), or with ``k_prime="auto"`` its cap ``k_prime_cap``, the
+    episode phase 1 ends at the latest.  A run of N phase-2 episodes has K = this + N."""
+    fields = {f.name: f.default for f in resolve_algorithm(algorithm).Config.fields()}
+    merged = {**fields, **dict(hyperparameters)}
+    k_prime = merged.get("k_prime", 0)
+    if k_prime == "auto":
+        k_prime = merged.get("k_prime_cap", 0)
+    return int(k_prime) if is_int(k_prime) else 0
+
+
 def spawn_streams(seed: int | np.random.SeedSequence) -> tuple[int, np.random.Generator]:
     """From one root seed: the environment's reset seed and the agent's Generator."""
     root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
@@ -175,6 +187,7 @@ __all__ = [
     "SafetyInvariantError",
     "TrainingRecord",
     "make_agent",
+    "planned_phase2_start",
     "resolve_algorithm",
     "safe_set_snapshot",
     "spawn_streams",

@@ -85,7 +85,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.agents import ALGORITHMS, make_agent, resolve_algorithm
+from safelsvi.agents import ALGORITHMS, make_agent, planned_phase2_start, resolve_algorithm
 from safelsvi.agents.config import HyperparameterError
 from safelsvi.envs import entry_point, make, resolve_id
 from safelsvi.validation import check_int, suggest
@@ -661,13 +661,8 @@ def spec_from_dict(data: Mapping[str, Any], source: str = "sweep") -> Experiment
                 for combo in itertools.product(*lists):
                     hp = dict(zip(names, combo, strict=True))
                     k = episodes
-                    if k is None:
-                        merged = {**hyperparameter_defaults(algorithm), **hp}
-                        k_prime = merged.get("k_prime", 0)
-                        if k_prime == "auto":  # phase 1 ends at the latest at the cap
-                            k_prime = merged.get("k_prime_cap", 0)
-                        k_prime = k_prime if isinstance(k_prime, int) else 0
-                        k = k_prime + int(phase2 or 0)
+                    if k is None:  # K = K' + phase2_episodes, "auto" at its cap
+                        k = planned_phase2_start(algorithm, hp) + int(phase2 or 0)
                         if k < 1:
                             raise SpecError(f"{where}: phase2_episodes gives {k} episodes "
                                             f"for {algorithm} {hp}")

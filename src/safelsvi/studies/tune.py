@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.agents import train
+from safelsvi.agents import planned_phase2_start, train
 from safelsvi.agents.presets import TUNING_SEEDS
 from safelsvi.analysis.tune_plots import plot_sensitivity
 from safelsvi.analysis.tuning import SELECTION_FILE, TUNING_MD, tuning_section
@@ -137,7 +137,8 @@ class TuningConfiguration:
 
     @property
     def phase2_start(self) -> int:
-        return int(self.hyperparameters.get("k_prime", 0) or 0)
+        """K' as planned (:func:`safelsvi.agents.planned_phase2_start`: "auto" at its cap)."""
+        return planned_phase2_start(self.algorithm, self.hyperparameters)
 
     @property
     def env_label(self) -> str:
