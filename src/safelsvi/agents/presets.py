@@ -119,6 +119,7 @@ LINEAR_PROVENANCE: dict[str, Any] = {
                            "and 0.320 at 10^-0.75 (beta_1_scale 1e-4)",
 }
 
+#: The presets by name: ``theory``, ``practical`` and ``linear``.
 PRESETS: dict[str, Preset] = {
     "theory": Preset("theory", {"beta_2_form": "paper", "lam": 1.0, "beta_1_scale": 1.0,
                                 "nu_scale": 1.0},

@@ -174,11 +174,13 @@ def run_experiment(spec: ExperimentSpec, out_dir: str | Path, backend: str = "lo
         quiet: no progress output.
 
     Raises:
-        SpecError: an invalid spec; ResultsDirError: an unusable directory (both before
-        anything is written); ResultsDirBusyError (a ResultsDirError): another process is
-        writing ``out_dir`` (it holds the directory's lock, :mod:`safelsvi.running.lock`;
-        a lock left by a killed process is taken over); BackendError: an unknown or
-        unavailable backend; RunFailedError: a run raised.
+        SpecError: an invalid spec (before anything is written).
+        ResultsDirError: an unusable directory (before anything is written).
+        ResultsDirBusyError: (a ResultsDirError) another process is writing ``out_dir``
+            (it holds the directory's lock, :mod:`safelsvi.running.lock`; a lock left by a
+            killed process is taken over).
+        BackendError: an unknown or unavailable backend.
+        RunFailedError: a run raised.
     """
     if not isinstance(spec, ExperimentSpec):
         raise SpecError(f"spec must be an ExperimentSpec, got {type(spec).__name__}")
