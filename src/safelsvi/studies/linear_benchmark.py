@@ -118,13 +118,17 @@ def _algorithms(geometry: str) -> list[tuple[str, dict[str, Any]]]:
 
 
 def benchmark_spec(split: str = "evaluation", quick: bool = False,
-                   episodes: int | None = None, seeds: Any = None) -> ExperimentSpec:
-    """The runs of the benchmark on one split: every instance, algorithm and seed."""
+                   episodes: int | None = None, seeds: Any = None,
+                   preset: str | None = None) -> ExperimentSpec:
+    """The runs of the benchmark on one split: every instance, algorithm and seed; with
+    ``preset``, that preset instead of the default (nothing else is set but K' and the
+    schedule)."""
     episodes = episodes or (QUICK_EPISODES if quick else EPISODES)
     seeds = tuple(seeds) if seeds is not None else (EVALUATION_SEEDS[:3] if quick
                                                     else EVALUATION_SEEDS)
+    chosen = {} if preset is None else {"preset": preset}
     runs = [RunSpec(env="LinearMDP-v0", env_kwargs=inst.env_kwargs, algorithm=algorithm,
-                    hyperparameters=dict(hyper), seed=seed, episodes=episodes)
+                    hyperparameters={**hyper, **chosen}, seed=seed, episodes=episodes)
             for inst in instances(split, quick) for algorithm, hyper in _algorithms(inst.geometry)
             for seed in seeds]
     return ExperimentSpec(name=f"linear-benchmark-{split}" + ("-quick" if quick else ""),
@@ -263,10 +267,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true", help="a few instances, 3 seeds, "
                         f"{QUICK_EPISODES} episodes")
     parser.add_argument("--episodes", type=int, default=None)
+    parser.add_argument("--seeds", type=int, default=None, metavar="N",
+                        help="the first N evaluation seeds (default: 3 with --quick, else 10)")
+    parser.add_argument("--preset", default=None, help="a preset instead of the default")
     parser.add_argument("--backend", default="local")
     parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args(argv)
-    spec = benchmark_spec(args.split, args.quick, args.episodes)
+    seeds = None if args.seeds is None else EVALUATION_SEEDS[:args.seeds]
+    spec = benchmark_spec(args.split, args.quick, args.episodes, seeds, args.preset)
     run_experiment(spec, args.out, backend=args.backend, workers=args.workers)
     print(write_benchmark(args.out))
 
