@@ -491,3 +491,23 @@ def test_write_report_reuses_current_figures(results_dir: Path, tmp_path: Path) 
     text = report.write_report(out).read_text()  # no index: drawn
     assert png.stat().st_mtime_ns > stamp
     assert "](figures/regret_Merge-v0.png)" in text
+
+
+def test_readers_take_an_algorithms_kind_from_its_class_not_its_name():
+    """A group's safety and label come from the registered class's attributes."""
+    from safelsvi.agents import ALGORITHMS
+    from safelsvi.analysis.data import Group
+
+    kinds = {name: (cls.label, cls.has_safe_set, cls.has_phase_one)
+             for name, cls in ALGORITHMS.items()}
+    assert kinds == {"ncs-lsvi": ("NCS-LSVI", True, True),
+                     "slucb-qvi": ("SLUCB-QVI", True, False),
+                     "lsvi-ucb": ("LSVI-UCB", False, False),
+                     "safe-baseline": ("safe baseline", False, False)}
+    g = Group.__new__(Group)
+    g.algorithm, g.k_prime = "ncs-lsvi", 300
+    assert g.is_safe_algorithm and g.base_label() == "NCS-LSVI, K′=300"
+    g.algorithm = "slucb-qvi"
+    assert g.is_safe_algorithm and g.base_label() == "SLUCB-QVI (K′=0)"
+    g.algorithm = "a-newer-one"  # unknown to this version: shown by its name, not safe
+    assert not g.is_safe_algorithm and g.base_label() == "a-newer-one"

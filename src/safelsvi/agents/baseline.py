@@ -31,6 +31,8 @@ class SafeBaseline:
     """
 
     name = "safe-baseline"
+    #: what the readers show and how they group it (no reader names an algorithm)
+    label, has_safe_set, has_phase_one = "safe baseline", False, False
     Config = SafeBaselineConfig
     safe = True
 

@@ -27,6 +27,8 @@ class LSVIUCB(OptimisticLSVI):
     """LSVI-UCB: Q = <phi, w> + beta ||phi||_{Lambda^-1}, V = min(max_a Q, H), no safe set."""
 
     name = "lsvi-ucb"
+    #: what the readers show and how they group it (no reader names an algorithm)
+    label, has_safe_set, has_phase_one = "LSVI-UCB", False, False
     Config = LSVIUCBConfig
 
     def __init__(self, env: Any, config: LSVIUCBConfig | None = None, *,

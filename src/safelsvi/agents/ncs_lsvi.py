@@ -100,6 +100,8 @@ class NCSLSVI(OptimisticLSVI):
     """
 
     name = "ncs-lsvi"
+    #: what the readers show and how they group it (no reader names an algorithm)
+    label, has_safe_set, has_phase_one = "NCS-LSVI", True, True
     Config: type[NCSLSVIConfig] = NCSLSVIConfig
     _needs_exploration = True
 
@@ -378,5 +380,6 @@ class SLUCBQVI(NCSLSVI):
     """
 
     name = "slucb-qvi"
+    label, has_safe_set, has_phase_one = "SLUCB-QVI", True, False
     Config = SLUCBQVIConfig
     _needs_exploration = False

@@ -42,14 +42,13 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.agents import resolve_algorithm
+from safelsvi.agents import ALGORITHMS, resolve_algorithm
 from safelsvi.analysis import schema, statistics
 from safelsvi.analysis.provider import Provider, resolve
-from safelsvi.analysis.style import ALGORITHM_LABELS, REFERENCE_COLOURS, SAFE_COLOURS, slug
+from safelsvi.analysis.style import REFERENCE_COLOURS, SAFE_COLOURS, slug
 from safelsvi.envs import make
 
 __all__ = [
-    "SAFE_ALGORITHMS",
     "Group",
     "ResultsData",
     "RunInfo",
@@ -60,9 +59,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-#: The algorithms with a safe set (their groups form the radii families).
-SAFE_ALGORITHMS = ("ncs-lsvi", "slucb-qvi")
 
 # the runner writes ep{k}_<field>; the test helpers of the figures write episode{k}_<field>
 _SNAPSHOT_KEY = re.compile(r"(?:episode|ep)(\d+)_(actions|estimated|masked|truly_safe)")
@@ -176,8 +172,14 @@ class Group:
         return 0 if start is None else self.n_episodes - start
 
     @property
+    def algorithm_class(self) -> type | None:
+        """The registered class of the runs' algorithm (None: one this version does not know)."""
+        return ALGORITHMS.get(self.algorithm)
+
+    @property
     def is_safe_algorithm(self) -> bool:
-        return self.algorithm in SAFE_ALGORITHMS
+        """An algorithm with an estimated safe set (the class's ``has_safe_set``)."""
+        return bool(getattr(self.algorithm_class, "has_safe_set", False))
 
     @property
     def config(self) -> dict[str, Any]:
@@ -216,10 +218,11 @@ class Group:
         return None
 
     def base_label(self) -> str:
-        name = ALGORITHM_LABELS.get(self.algorithm, self.algorithm)
-        if self.algorithm == "ncs-lsvi" and self.k_prime is not None:
+        cls = self.algorithm_class
+        name = getattr(cls, "label", self.algorithm)
+        if getattr(cls, "has_phase_one", False) and self.k_prime is not None:
             return f"{name}, K′={self.k_prime}"
-        if self.algorithm == "slucb-qvi":
+        if self.is_safe_algorithm and not getattr(cls, "has_phase_one", False):
             return f"{name} (K′=0)"
         return name
 

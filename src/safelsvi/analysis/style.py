@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
-    "ALGORITHM_LABELS",
     "COLUMN_WIDTH_IN",
     "DPI",
     "FULL_WIDTH_IN",
@@ -36,8 +35,6 @@ SAFE_COLOURS = ("#0072B2", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#882255"
 REFERENCE_COLOURS = {"lsvi-ucb": "#D55E00", "safe-baseline": "#000000"}
 LINESTYLES: dict[str, Any] = {"ncs-lsvi": "-", "slucb-qvi": (0, (6, 1.5)), "lsvi-ucb": "--",
                               "safe-baseline": (0, (5, 2, 1, 2))}
-ALGORITHM_LABELS = {"ncs-lsvi": "NCS-LSVI", "slucb-qvi": "SLUCB-QVI", "lsvi-ucb": "LSVI-UCB",
-                    "safe-baseline": "safe baseline"}
 
 COLUMN_WIDTH_IN = 3.3
 FULL_WIDTH_IN = 6.9
