@@ -472,10 +472,6 @@ class ExperimentSpec:
         """SHA-256 of the canonical JSON: identifies the experiment's results directory."""
         return _sha256(self.canonical_json())
 
-    @classmethod
-    def from_toml(cls, path: str | Path) -> ExperimentSpec:
-        return load_sweep(path)
-
 
 # ------------------------------------------------------------------------- validation
 def _validate_values(runs: Sequence[RunSpec]) -> None:
