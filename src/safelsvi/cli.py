@@ -29,19 +29,17 @@ import numpy as np
 
 from safelsvi.agents import ALGORITHMS, planned_phase2_start
 from safelsvi.agents.presets import PRESETS, TUNING_SEEDS
+from safelsvi.agents.registry import config_class, hyperparameter_defaults
 from safelsvi.analysis.compare import compare_results
 from safelsvi.analysis.provider import resolve as resolve_provider
 from safelsvi.analysis.provider import set_default as set_default_provider
 from safelsvi.analysis.schema import CONFIG_FILE, TABLE_FILE, TUNE_DIR
-from safelsvi.envs import ENVIRONMENTS, make
+from safelsvi.envs import ENVIRONMENTS, env_defaults, make
 from safelsvi.running.lock import DirectoryLock, LockHeldError, describe_holder
 from safelsvi.running.runner import run_experiment
 from safelsvi.running.spec import (
     ExperimentSpec,
     RunSpec,
-    config_class,
-    env_defaults,
-    hyperparameter_defaults,
     load_sweep,
     parse_seeds,
 )

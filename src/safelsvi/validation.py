@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import difflib
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -37,6 +37,7 @@ __all__ = [
     "check_real",
     "is_int",
     "is_real",
+    "json_value",
     "suggest",
 ]
 
@@ -114,3 +115,30 @@ def check_probability(name: str, value: Any, *, error: type[Exception] = ValueEr
     if not (is_real(value) and 0 < value < 1):
         raise error(f"{name} must be in (0, 1), got {value!r}")
     return float(value)
+
+
+def json_value(value: Any, where: str, *, error: type[Exception] = ValueError) -> Any:
+    """``value`` as a JSON value (None, bool, int, finite float, str, lists, string-keyed
+    tables), numpy scalars as Python ones; ``error`` with a one-line message otherwise."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        if not math.isfinite(float(value)):
+            raise error(f"{where}: value must be finite, got {float(value)!r}")
+        return float(value)
+    if isinstance(value, (list, tuple)):
+        return [json_value(v, where, error=error) for v in value]
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise error(f"{where}: table keys must be strings, got {k!r}")
+            out[k] = json_value(v, f"{where}.{k}", error=error)
+        return out
+    raise error(f"{where}: unsupported value {value!r} of type {type(value).__name__} "
+                f"(expected a number, string, boolean or list)")
+

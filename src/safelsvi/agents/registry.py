@@ -7,14 +7,17 @@ dataclass.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import Any
 
 from safelsvi.agents.baseline import SafeBaseline
 from safelsvi.agents.lsvi_ucb import LSVIUCB
 from safelsvi.agents.ncs_lsvi import NCSLSVI, SLUCBQVI
-from safelsvi.validation import is_int, suggest
+from safelsvi.validation import is_int, json_value, suggest
 
-__all__ = ["ALGORITHMS", "planned_phase2_start", "resolve_algorithm"]
+__all__ = ["ALGORITHMS", "config_class", "hyperparameter_defaults", "planned_phase2_start",
+           "resolve_algorithm"]
 
 #: command-line name -> class
 ALGORITHMS: dict[str, type] = {
@@ -43,3 +46,26 @@ def planned_phase2_start(algorithm: str, hyperparameters: Any) -> int:
     if k_prime == "auto":
         k_prime = merged.get("k_prime_cap", 0)
     return int(k_prime) if is_int(k_prime) else 0
+
+
+def config_class(algorithm: str) -> type:
+    """The hyperparameter dataclass of an algorithm name."""
+    return resolve_algorithm(algorithm).Config
+
+
+def hyperparameter_defaults(algorithm: str) -> dict[str, Any]:
+    """Defaults of an algorithm's hyperparameters as JSON values (``episodes`` excluded: it
+    is set per run)."""
+    return dict(_hyperparameter_defaults(algorithm))
+
+
+@functools.cache
+def _hyperparameter_defaults(algorithm: str) -> dict[str, Any]:
+    out = {}
+    for f in dataclasses.fields(config_class(algorithm)):
+        if f.name == "episodes":
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else None
+        out[f.name] = json_value(default, f.name)
+    return out
+

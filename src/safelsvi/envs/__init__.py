@@ -19,13 +19,15 @@ unwrap it themselves.
 
 from __future__ import annotations
 
+import functools
 import importlib
+import inspect
 from typing import Any
 
 import gymnasium as gym
 
 from safelsvi.envs.base import SafeLinearEnv, SixTupleView
-from safelsvi.validation import suggest
+from safelsvi.validation import json_value, suggest
 
 NAMESPACE = "safelsvi"
 
@@ -124,8 +126,54 @@ __all__ = [
     "SafeLinearEnv",
     "SixTupleView",
     "entry_point",
+    "env_accepts_any",
+    "env_class",
+    "env_defaults",
     "known_ids",
     "make",
     "register_envs",
     "resolve_id",
 ]
+
+
+def env_class(env: str) -> tuple[Any, dict[str, Any]]:
+    """The class (or factory) behind an environment id and its registered kwargs."""
+    point, kwargs = entry_point(env)
+    if isinstance(point, str):
+        module, _, qualname = point.partition(":")
+        point = getattr(importlib.import_module(module), qualname)
+    return point, kwargs
+
+
+def env_defaults(env: str) -> dict[str, Any]:
+    """Constructor defaults of an environment, with its registration's kwargs applied (JSON
+    values; a default that is none is shown by its repr)."""
+    return dict(_env_defaults(env))
+
+
+@functools.cache
+def _env_defaults(env: str) -> dict[str, Any]:
+    cls, kwargs = env_class(env)
+    out: dict[str, Any] = {}
+    for name, param in _signature(cls).parameters.items():
+        if name == "self" or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
+            continue
+        default = None if param.default is inspect.Parameter.empty else param.default
+        try:
+            out[name] = json_value(default, name)
+        except ValueError:
+            out[name] = repr(default)
+    for name, value in kwargs.items():
+        out[name] = json_value(value, name)
+    return out
+
+
+def env_accepts_any(env: str) -> bool:
+    """Whether the environment's constructor takes ``**kwargs`` (any env_kwargs)."""
+    cls, _ = env_class(env)
+    return any(p.kind == p.VAR_KEYWORD for p in _signature(cls).parameters.values())
+
+
+def _signature(point: Any) -> inspect.Signature:
+    return inspect.signature(point.__init__ if isinstance(point, type) else point)
+

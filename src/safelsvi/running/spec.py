@@ -68,14 +68,9 @@ seeds, in that order (seeds innermost).  ``examples/sweeps/`` has complete files
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import hashlib
-import importlib
-import inspect
 import itertools
 import json
-import math
 import re
 import warnings
 from collections.abc import Mapping, Sequence
@@ -87,8 +82,9 @@ import numpy as np
 
 from safelsvi.agents import ALGORITHMS, make_agent, planned_phase2_start, resolve_algorithm
 from safelsvi.agents.config import HyperparameterError
-from safelsvi.envs import entry_point, make, resolve_id
-from safelsvi.validation import check_int, suggest
+from safelsvi.agents.registry import config_class, hyperparameter_defaults
+from safelsvi.envs import env_accepts_any, env_defaults, make, resolve_id
+from safelsvi.validation import check_int, json_value, suggest
 
 __all__ = [
     "ExperimentSpec",
@@ -121,28 +117,8 @@ def _one_line(text: Any) -> str:
 
 
 def _jsonable(value: Any, where: str) -> Any:
-    """A JSON value (None, bool, int, finite float, str, lists, string-keyed tables)."""
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        if not math.isfinite(float(value)):
-            raise SpecError(f"{where}: value must be finite, got {float(value)!r}")
-        return float(value)
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v, where) for v in value]
-    if isinstance(value, Mapping):
-        out = {}
-        for k, v in value.items():
-            if not isinstance(k, str):
-                raise SpecError(f"{where}: table keys must be strings, got {k!r}")
-            out[k] = _jsonable(v, f"{where}.{k}")
-        return out
-    raise SpecError(f"{where}: unsupported value {value!r} of type {type(value).__name__} "
-                    f"(expected a number, string, boolean or list)")
+    """A JSON value (:func:`safelsvi.validation.json_value`), as a SpecError otherwise."""
+    return json_value(value, where, error=SpecError)
 
 
 def _to_python(value: Any) -> Any:
@@ -209,68 +185,6 @@ def _resolve_algorithm(name: Any) -> str:
     except ValueError as exc:
         raise SpecError(_one_line(exc)) from None
     return next(k for k, v in ALGORITHMS.items() if v is cls)
-
-
-def config_class(algorithm: str) -> type:
-    """The hyperparameter dataclass of an algorithm name."""
-    return resolve_algorithm(algorithm).Config
-
-
-def hyperparameter_defaults(algorithm: str) -> dict[str, Any]:
-    """Defaults of an algorithm's hyperparameters (``episodes`` excluded: set per run)."""
-    return dict(_hyperparameter_defaults(algorithm))
-
-
-@functools.cache
-def _hyperparameter_defaults(algorithm: str) -> dict[str, Any]:
-    out = {}
-    for f in dataclasses.fields(config_class(algorithm)):
-        if f.name == "episodes":
-            continue
-        default = f.default if f.default is not dataclasses.MISSING else None
-        out[f.name] = _jsonable(default, f.name)
-    return out
-
-
-def env_defaults(env: str) -> dict[str, Any]:
-    """Constructor defaults of an environment, with its registration's kwargs applied."""
-    return dict(_env_defaults(env))
-
-
-@functools.cache
-def _env_defaults(env: str) -> dict[str, Any]:
-    cls, kwargs = _env_class(env)
-    out: dict[str, Any] = {}
-    for name, param in _signature(cls).parameters.items():
-        if name == "self" or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
-            continue
-        default = None if param.default is inspect.Parameter.empty else param.default
-        try:
-            out[name] = _jsonable(default, name)
-        except SpecError:
-            out[name] = repr(default)
-    for name, value in kwargs.items():
-        out[name] = _jsonable(value, name)
-    return out
-
-
-def _env_class(env: str) -> tuple[Any, dict[str, Any]]:
-    """The class (or factory) behind an environment id and its registered kwargs."""
-    point, kwargs = entry_point(env)
-    if isinstance(point, str):
-        module, _, qualname = point.partition(":")
-        point = getattr(importlib.import_module(module), qualname)
-    return point, kwargs
-
-
-def _signature(point: Any) -> inspect.Signature:
-    return inspect.signature(point.__init__ if isinstance(point, type) else point)
-
-
-def _env_accepts_any(env: str) -> bool:
-    cls, _ = _env_class(env)
-    return any(p.kind == p.VAR_KEYWORD
-               for p in _signature(cls).parameters.values())
 
 
 def _build_config(algorithm: str, hyper: Mapping[str, Any], episodes: int) -> Any:
@@ -486,7 +400,7 @@ def _validate_values(runs: Sequence[RunSpec]) -> None:
     for run in runs:
         env_key = canonical_json([run.env, run.env_kwargs])
         if env_key not in envs:
-            if not _env_accepts_any(run.env):
+            if not env_accepts_any(run.env):
                 known = [k for k in env_defaults(run.env)]
                 for key in run.env_kwargs:
                     if key not in known:
