@@ -21,7 +21,8 @@ from safelsvi.checks import EnvCheckError
 from safelsvi.envs.merge import MergeEnv
 from safelsvi.problem import ProblemError
 from safelsvi.running.runner import ResultsDirError, run_experiment
-from safelsvi.running.spec import ExperimentSpec, RunSpec, SpecError, load_sweep
+from safelsvi.running.spec import ExperimentSpec, RunSpec, SpecError
+from safelsvi.running.sweep import load_sweep
 
 
 class NaNFeatures(MergeEnv):

@@ -40,9 +40,9 @@ from safelsvi.running.runner import run_experiment
 from safelsvi.running.spec import (
     ExperimentSpec,
     RunSpec,
-    load_sweep,
     parse_seeds,
 )
+from safelsvi.running.sweep import load_sweep
 from safelsvi.running.worker import RunFailedError
 from safelsvi.studies import (
     paper,  # paper.f looked up at call time (tests patch it)

@@ -361,7 +361,7 @@ def test_cli_accepts_auto_and_refuses_bad_values(tmp_path):
 
 
 def test_sweep_with_phase2_episodes_gives_auto_its_cap_plus_phase_2(tmp_path):
-    from safelsvi.running.spec import load_sweep
+    from safelsvi.running.sweep import load_sweep
 
     path = tmp_path / "s.toml"
     path.write_text('name = "a"\nphase2_episodes = 4\nseeds = "0"\n[[grid]]\n'

@@ -281,7 +281,7 @@ def test_reproduce_tune_runs_the_study_then_the_experiment_in_a_fresh_directory(
 def test_one_rule_for_k_prime_in_specs_the_tuner_and_the_cli(tmp_path):
     """K = K' + phase-2 episodes, with K' = "auto" at its cap, wherever it is computed."""
     from safelsvi.agents import planned_phase2_start
-    from safelsvi.running.spec import spec_from_dict
+    from safelsvi.running.sweep import spec_from_dict
 
     assert planned_phase2_start("ncs-lsvi", {"k_prime": 30}) == 30
     assert planned_phase2_start("ncs-lsvi", {"k_prime": "auto"}) == 2000  # the default cap

@@ -23,10 +23,9 @@ from safelsvi.running.spec import (
     ExperimentSpec,
     RunSpec,
     SpecError,
-    load_sweep,
     parse_seeds,
-    spec_from_dict,
 )
+from safelsvi.running.sweep import load_sweep, spec_from_dict
 from safelsvi.running.worker import RunFailedError, execute_run
 
 __all__ = [

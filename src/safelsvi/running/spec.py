@@ -1,6 +1,3 @@
-# About 700 lines, one module: a run, a sweep file, their validation, canonical form,
-# fingerprint and settings are one format, and splitting them would scatter the rules
-# that a sweep file must meet (and that the fingerprint hashes) over several files.
 """Experiment specifications: runs, sweeps, canonical JSON, fingerprints and settings.
 
 A **run** (:class:`RunSpec`) is one training run: an environment (with constructor
@@ -39,48 +36,22 @@ SLUCB-QVI run give ``"k_prime=1"``, ``"k_prime=30"`` and ``"k_prime=0"``; an LSV
 (no ``k_prime``) is ``"default"``.  Two runs with the same (env, algorithm, setting, seed)
 are refused, as are runs of one (env, algorithm, setting) with different episode counts.
 
-Sweep files (TOML)
-------------------
-::
-
-    name = "merge-kprime"       # required
-    root_seed = 0               # default 0
-    episodes = 300              # K per run (both phases), or ...
-    # phase2_episodes = 1000    # ... K = k_prime + this (k_prime: 0 without phase 1;
-    #                           #     k_prime = "auto": k_prime_cap + this)
-    seeds = "0-4"               # "0-4" (inclusive), "0,3,5", 3, or [0, 3, 5]; default "0"
-    snapshot_episodes = [0, 10] # optional: safe-set snapshots before these episodes
-
-    [[grid]]                    # one or more; the runs of all grids are concatenated
-    env = ["Merge-v0"]          # a string or a list
-    algorithm = ["ncs-lsvi"]    # a string or a list
-    # episodes / phase2_episodes / seeds / snapshot_episodes: per-grid overrides
-    [grid.hyperparameters]      # each value a list to sweep (or a single value)
-    k_prime = [1, 30]
-    beta_2_form = ["logdet"]
-    lam = [0.05]
-    [grid.env_kwargs]           # optional: fixed constructor arguments (not swept; use
-    cost_noise = 0.05           # several grids to vary them)
-
-A grid expands to the cartesian product env x algorithm x each hyperparameter list x
-seeds, in that order (seeds innermost).  ``examples/sweeps/`` has complete files.
+Sweep files (TOML) are :mod:`safelsvi.running.sweep`'s: they expand to these specs.
 """
 
 from __future__ import annotations
 
 import hashlib
-import itertools
 import json
 import re
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safelsvi.agents import ALGORITHMS, make_agent, planned_phase2_start, resolve_algorithm
+from safelsvi.agents import ALGORITHMS, make_agent, resolve_algorithm
 from safelsvi.agents.config import HyperparameterError
 from safelsvi.agents.registry import config_class, hyperparameter_defaults
 from safelsvi.envs import env_accepts_any, env_defaults, make, resolve_id
@@ -91,9 +62,7 @@ __all__ = [
     "RunSpec",
     "SpecError",
     "canonical_json",
-    "load_sweep",
     "parse_seeds",
-    "spec_from_dict",
 ]
 
 
@@ -481,136 +450,3 @@ def _check_distinct(runs: Sequence[RunSpec], labels: Sequence[str]) -> None:
                             f"{run.episodes}); give them different hyperparameters or "
                             f"make the episodes equal")
         episodes.setdefault(group, (run.episodes, i))
-
-
-# ---------------------------------------------------------------------- sweep files
-_TOP_KEYS = ("name", "root_seed", "episodes", "phase2_episodes", "seeds",
-             "snapshot_episodes", "grid")
-_GRID_KEYS = ("env", "algorithm", "hyperparameters", "env_kwargs", "episodes",
-              "phase2_episodes", "seeds", "snapshot_episodes")
-
-
-def _check_keys(table: Mapping[str, Any], known: Sequence[str], where: str) -> None:
-    for key in table:
-        if key not in known:
-            raise SpecError(f"{where}: unknown key {key!r}{suggest(key, known)}; known: "
-                            f"{', '.join(known)}")
-
-
-def _names(value: Any, what: str, where: str) -> list[str]:
-    values = value if isinstance(value, list) else [value]
-    if not values or not all(isinstance(v, str) for v in values):
-        raise SpecError(f"{where}: {what} must be a string or a non-empty list of strings, "
-                        f"got {value!r}")
-    return values
-
-
-def _episodes(table: Mapping[str, Any], where: str) -> tuple[int | None, int | None]:
-    ep, p2 = table.get("episodes"), table.get("phase2_episodes")
-    if ep is not None and p2 is not None:
-        raise SpecError(f"{where}: give either episodes or phase2_episodes, not both")
-    return (None if ep is None else _check_int(ep, f"{where}: episodes", 1),
-            None if p2 is None else _check_int(p2, f"{where}: phase2_episodes", 0))
-
-
-def spec_from_dict(data: Mapping[str, Any], source: str = "sweep") -> ExperimentSpec:
-    """An :class:`ExperimentSpec` from a parsed sweep file (see the module docstring)."""
-    if not isinstance(data, Mapping):
-        raise SpecError(f"{source}: expected a table at the top level")
-    _check_keys(data, _TOP_KEYS, source)
-    name = data.get("name")
-    if not isinstance(name, str) or not name.strip():
-        raise SpecError(f"{source}: name must be a non-empty string, got {name!r}")
-    root_seed = _check_int(data.get("root_seed", 0), f"{source}: root_seed")
-    top_episodes = _episodes(data, source)
-    top_seeds = parse_seeds(data.get("seeds", "0"), f"{source}: seeds")
-    top_snaps = data.get("snapshot_episodes", [])
-    grids = data.get("grid")
-    if isinstance(grids, Mapping):
-        grids = [grids]
-    if not isinstance(grids, list) or not grids:
-        raise SpecError(f"{source}: needs at least one [[grid]] table")
-    runs: list[RunSpec] = []
-    for g, grid in enumerate(grids, start=1):
-        where = f"{source}: grid {g}"
-        if not isinstance(grid, Mapping):
-            raise SpecError(f"{where}: expected a table, got {grid!r}")
-        _check_keys(grid, _GRID_KEYS, where)
-        for key in ("env", "algorithm"):
-            if key not in grid:
-                raise SpecError(f"{where}: missing {key!r}")
-        envs = _names(grid["env"], "env", where)
-        algorithms = _names(grid["algorithm"], "algorithm", where)
-        hyper = grid.get("hyperparameters", {})
-        env_kwargs = grid.get("env_kwargs", {})
-        for key, table in (("hyperparameters", hyper), ("env_kwargs", env_kwargs)):
-            if not isinstance(table, Mapping):
-                raise SpecError(f"{where}: {key} must be a table, got {table!r}")
-        episodes, phase2 = _episodes(grid, where)
-        if episodes is None and phase2 is None:
-            episodes, phase2 = top_episodes
-        if episodes is None and phase2 is None:
-            raise SpecError(f"{where}: episodes (or phase2_episodes) is not given")
-        seeds = (parse_seeds(grid["seeds"], f"{where}: seeds") if "seeds" in grid
-                 else top_seeds)
-        snaps = grid.get("snapshot_episodes", top_snaps)
-        if not isinstance(snaps, list):
-            raise SpecError(f"{where}: snapshot_episodes must be a list, got {snaps!r}")
-        names = list(hyper)
-        lists = []
-        for hp_name in names:
-            values = hyper[hp_name]
-            values = values if isinstance(values, list) else [values]
-            if not values:
-                raise SpecError(f"{where}: hyperparameter {hp_name!r} has an empty list")
-            lists.append(values)
-        for env in envs:
-            env = _resolve_env(env)
-            for algorithm in algorithms:
-                algorithm = _resolve_algorithm(algorithm)
-                for combo in itertools.product(*lists):
-                    hp = dict(zip(names, combo, strict=True))
-                    k = episodes
-                    if k is None:  # K = K' + phase2_episodes, "auto" at its cap
-                        k = planned_phase2_start(algorithm, hp) + int(phase2 or 0)
-                        if k < 1:
-                            raise SpecError(f"{where}: phase2_episodes gives {k} episodes "
-                                            f"for {algorithm} {hp}")
-                    for seed in seeds:
-                        try:
-                            runs.append(RunSpec(env, env_kwargs, algorithm, hp, seed, k,
-                                                tuple(snaps)))
-                        except SpecError as exc:
-                            raise SpecError(f"{where}: {exc}") from None
-    try:
-        return ExperimentSpec(name, runs, root_seed)
-    except SpecError as exc:
-        raise SpecError(f"{source}: {exc}") from None
-
-
-def _tomllib() -> Any:
-    try:
-        import tomllib  # Python >= 3.11
-    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-        try:
-            import tomli as tomllib
-        except ModuleNotFoundError:
-            raise SpecError("reading TOML on Python 3.10 needs tomli: pip install tomli"
-                            ) from None
-    return tomllib
-
-
-def load_sweep(path: str | Path) -> ExperimentSpec:
-    """Read and validate a sweep file (format in the module docstring)."""
-    path = Path(path)
-    tomllib = _tomllib()
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(f"cannot read sweep file {str(path)!r}: "
-                        f"{_one_line(getattr(exc, 'strerror', None) or exc)}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"{path.name}: malformed TOML: {_one_line(exc)}") from None
-    return spec_from_dict(data, path.name)
