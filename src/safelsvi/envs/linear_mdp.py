@@ -1,7 +1,3 @@
-# About 820 lines, one module: one environment class whose generator (two geometries, the
-# checks of the paper's assumptions it guarantees by construction), protocol methods and
-# exact dynamic program share one model; a third of the file is the docstring that states
-# those assumptions.
 """Random *exact* linear MDPs with simplex features and a hard instantaneous constraint.
 
 The environment ``safelsvi/LinearMDP-v0`` is a test bed whose model satisfies the
