@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from safelsvi.agents.presets import DEFAULT_PRESET
 from safelsvi.analysis import statistics
 from safelsvi.analysis.style import FULL_WIDTH_IN, new_figure, save
 from safelsvi.running.runner import run_experiment
@@ -247,9 +248,12 @@ def write_benchmark(out: str | Path) -> Path:
     n_inst = len({r["instance"] for r in rows})
     worst = max((r["trend"].per_episode / r["v_star"] for r in rows if r["trend"]),
                 default=math.nan)
+    presets = sorted({str(r["config"].get("preset")) for r in rows})
+    which = ("the library's defaults" if presets == [DEFAULT_PRESET] else
+             f"the {', '.join(f'`{p}`' for p in presets)} preset")
     lines = ["# The exact linear-MDP benchmark", "",
              f"{n_inst} instances, {rows[0]['seeds']} seeds, {rows[0]['episodes']} episodes "
-             f"each, the library's defaults (nothing set but K' and the 2^k schedule). "
+             f"each, {which} (nothing else set but K' and the 2^k schedule). "
              f"Tail: statistics.classify_tail over the last decade of phase 2. Largest tail "
              f"regret per episode: {100 * worst:.2f}% of V*. Violations in all: "
              f"{sum(int(r['violations'].sum()) for r in rows)}.", "",
