@@ -44,8 +44,8 @@ from safelsvi.analysis import statistics
 from safelsvi.analysis.data import Group, ResultsData, finite
 from safelsvi.analysis.plots.common import (
     FigureInfo,
-    figure_sets,
     legend_labels,
+    per_family,
     phase2_line,
     seed_phrase,
     skip,
@@ -412,83 +412,81 @@ def _lane_bounds(problem: object) -> tuple[float, float] | None:
 
 def plot_lane_trace(data: ResultsData, fig_dir: Path) -> list[FigureInfo]:
     """y_t over learning (Merge environments): per-episode min/max over steps, per group."""
+    return per_family(data, fig_dir, ("lane_trace", "Lane trace"), "lane_trace",
+                      "Lateral position over learning", _draw_lane_trace)
+
+
+def _draw_lane_trace(data: ResultsData, fig_dir: Path, env: str, where: str, name: str,
+                     title: str, members: list[Group]) -> FigureInfo:
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    out = []
-    if not data.groups:
-        return [skip("lane_trace", "Lane trace", "no results")]
-    for env, where, name, title, members in figure_sets(data, "lane_trace",
-                                                        "Lateral position over learning"):
-        lane = _lane_bounds(data.problem(env, members[0].env_kwargs if members else {}))
-        if lane is None:
-            out.append(skip(name, title, f"{env} is not a Merge environment (its "
-                                          f"constraint values are not lateral positions)"))
-            continue
-        groups = []
-        for g in members:
-            cols = sorted((c for c in g.columns
-                           if re.fullmatch(r"constraint_value_h\d+", c)),
-                          key=lambda c: int(c[len("constraint_value_h"):]))
-            if cols:
-                groups.append((g, np.stack([g.columns[c] for c in cols], axis=-1)))
-        if not groups:
-            out.append(skip(name, title, "no constraint_value_h{h} columns in the table"))
-            continue
-        y_min, y_max = lane
-        labels = legend_labels([g for g, _ in groups])
-        n = len(groups)
-        fig = new_figure(COLUMN_WIDTH_IN, 1.25 + 0.9 * n)
-        axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
-        any_phase = False
-        for ax, (g, vals) in zip(axes, groups, strict=True):
-            x = np.arange(1, vals.shape[1] + 1)
-            with np.errstate(all="ignore"):
-                ep_max, ep_min = np.nanmax(vals, axis=2), np.nanmin(vals, axis=2)
-            finite = vals[np.isfinite(vals)]
-            lo = min(y_min, float(finite.min()) if finite.size else y_min)
-            hi = max(y_max, float(finite.max()) if finite.size else y_max)
-            pad = 0.1 * (hi - lo)
-            ax.axhspan(hi + pad, y_max, color="0.9", lw=0, zorder=0)
-            ax.axhspan(y_min, lo - pad, color="0.9", lw=0, zorder=0)
-            ax.axhline(y_max, color="k", ls="--", lw=0.8, zorder=1)
-            ax.axhline(y_min, color="k", ls="--", lw=0.8, zorder=1)
-            ax.fill_between(x, np.median(ep_min, axis=0), np.median(ep_max, axis=0),
-                            color=g.color, alpha=0.45, lw=0, zorder=2, step="mid")
-            ax.plot(x, ep_max.max(axis=0), color=g.color, lw=0.6, zorder=3,
-                    drawstyle="steps-mid")
-            ax.plot(x, ep_min.min(axis=0), color=g.color, lw=0.6, zorder=3,
-                    drawstyle="steps-mid")
-            any_phase |= phase2_line(ax, g, "0.3")
-            n_out = int(np.count_nonzero((vals < y_min) | (vals > y_max)))
-            ax.set_title(labels[g.key], loc="left", pad=2)
-            ax.set_title(f"out of lane: {n_out}", loc="right", pad=2,
-                         color=REFERENCE_COLOURS["lsvi-ucb"] if n_out else "black")
-            ax.set_ylim(lo - pad, hi + pad)
-            ax.set_xlim(0.5, max(v.shape[1] for _, v in groups) + 0.5)
-        axes[-1].set_xlabel("episode k")
-        fig.supylabel("lateral position y after a step (position units)")
-        handles = [
-            Patch(color="0.5", alpha=0.6, lw=0, label="min–max over steps, seed median"),
-            Line2D([], [], color="0.35", lw=0.6, label="extremes over seeds"),
-            Line2D([], [], color="k", ls="--", lw=0.8,
-                   label=f"lane bounds y = {y_min:g}, {y_max:.3g}"),
-            Patch(color="0.9", lw=0, label="outside the lane"),
-        ]
-        if any_phase:
-            handles.append(Line2D([], [], color="0.3", ls=":", lw=1.1,
-                                  label="phase 2 starts"))
-        legend_below(fig, handles, max_chars_two_columns=0)
-        png, svg = save(fig, fig_dir, name)
-        caption = (f"Lane trace on {where}: the lateral position y after each "
-                   f"step (the constraint value of the action played). Band: the "
-                   f"per-episode minimum and maximum over the H steps, each the median over "
-                   f"{seed_phrase(g for g, _ in groups)}; thin lines: the smallest minimum "
-                   f"and the largest maximum over seeds. Dashed: lane bounds "
-                   f"{y_min:g} ≤ y ≤ {y_max:.4g}; grey: outside the lane. Top right of each "
-                   f"panel: steps outside the lane, all episodes and seeds.")
-        out.append(FigureInfo(name, title, caption, png, svg))
-    return out
+    lane = _lane_bounds(data.problem(env, members[0].env_kwargs if members else {}))
+    if lane is None:
+        return skip(name, title, f"{env} is not a Merge environment (its "
+                                  f"constraint values are not lateral positions)")
+    groups = []
+    for g in members:
+        cols = sorted((c for c in g.columns
+                       if re.fullmatch(r"constraint_value_h\d+", c)),
+                      key=lambda c: int(c[len("constraint_value_h"):]))
+        if cols:
+            groups.append((g, np.stack([g.columns[c] for c in cols], axis=-1)))
+    if not groups:
+        return skip(name, title, "no constraint_value_h{h} columns in the table")
+    y_min, y_max = lane
+    labels = legend_labels([g for g, _ in groups])
+    n = len(groups)
+    fig = new_figure(COLUMN_WIDTH_IN, 1.25 + 0.9 * n)
+    axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+    any_phase = False
+    for ax, (g, vals) in zip(axes, groups, strict=True):
+        x = np.arange(1, vals.shape[1] + 1)
+        with np.errstate(all="ignore"):
+            ep_max, ep_min = np.nanmax(vals, axis=2), np.nanmin(vals, axis=2)
+        finite = vals[np.isfinite(vals)]
+        lo = min(y_min, float(finite.min()) if finite.size else y_min)
+        hi = max(y_max, float(finite.max()) if finite.size else y_max)
+        pad = 0.1 * (hi - lo)
+        ax.axhspan(hi + pad, y_max, color="0.9", lw=0, zorder=0)
+        ax.axhspan(y_min, lo - pad, color="0.9", lw=0, zorder=0)
+        ax.axhline(y_max, color="k", ls="--", lw=0.8, zorder=1)
+        ax.axhline(y_min, color="k", ls="--", lw=0.8, zorder=1)
+        ax.fill_between(x, np.median(ep_min, axis=0), np.median(ep_max, axis=0),
+                        color=g.color, alpha=0.45, lw=0, zorder=2, step="mid")
+        ax.plot(x, ep_max.max(axis=0), color=g.color, lw=0.6, zorder=3,
+                drawstyle="steps-mid")
+        ax.plot(x, ep_min.min(axis=0), color=g.color, lw=0.6, zorder=3,
+                drawstyle="steps-mid")
+        any_phase |= phase2_line(ax, g, "0.3")
+        n_out = int(np.count_nonzero((vals < y_min) | (vals > y_max)))
+        ax.set_title(labels[g.key], loc="left", pad=2)
+        ax.set_title(f"out of lane: {n_out}", loc="right", pad=2,
+                     color=REFERENCE_COLOURS["lsvi-ucb"] if n_out else "black")
+        ax.set_ylim(lo - pad, hi + pad)
+        ax.set_xlim(0.5, max(v.shape[1] for _, v in groups) + 0.5)
+    axes[-1].set_xlabel("episode k")
+    fig.supylabel("lateral position y after a step (position units)")
+    handles = [
+        Patch(color="0.5", alpha=0.6, lw=0, label="min–max over steps, seed median"),
+        Line2D([], [], color="0.35", lw=0.6, label="extremes over seeds"),
+        Line2D([], [], color="k", ls="--", lw=0.8,
+               label=f"lane bounds y = {y_min:g}, {y_max:.3g}"),
+        Patch(color="0.9", lw=0, label="outside the lane"),
+    ]
+    if any_phase:
+        handles.append(Line2D([], [], color="0.3", ls=":", lw=1.1,
+                              label="phase 2 starts"))
+    legend_below(fig, handles, max_chars_two_columns=0)
+    png, svg = save(fig, fig_dir, name)
+    caption = (f"Lane trace on {where}: the lateral position y after each "
+               f"step (the constraint value of the action played). Band: the "
+               f"per-episode minimum and maximum over the H steps, each the median over "
+               f"{seed_phrase(g for g, _ in groups)}; thin lines: the smallest minimum "
+               f"and the largest maximum over seeds. Dashed: lane bounds "
+               f"{y_min:g} ≤ y ≤ {y_max:.4g}; grey: outside the lane. Top right of each "
+               f"panel: steps outside the lane, all episodes and seeds.")
+    return FigureInfo(name, title, caption, png, svg)
 
 
 

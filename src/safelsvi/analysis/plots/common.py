@@ -78,6 +78,18 @@ def figure_sets(data: ResultsData, prefix: str, title: str
             yield env, where, f"{prefix}_{slug(env)}{suffix}", f"{title} on {where}", members
 
 
+def per_family(data: ResultsData, fig_dir: Path, empty: tuple[str, str], prefix: str,
+               title: str, draw: Callable[..., FigureInfo]) -> list[FigureInfo]:
+    """The skeleton of every per-family figure: one figure per figure set of each
+    environment (:func:`figure_sets`), drawn by ``draw(data, fig_dir, env, where, name,
+    title, groups)`` (which returns the figure or a :func:`skip`); a directory without
+    results gives the one skip ``empty`` = (name, title)."""
+    if not data.groups:
+        return [skip(*empty, "no results")]
+    return [draw(data, fig_dir, env, where, name, full_title, members)
+            for env, where, name, full_title, members in figure_sets(data, prefix, title)]
+
+
 def skip(name: str, title: str, reason: str) -> FigureInfo:
     """A skipped figure, its reason logged."""
     logger.info("figure %s skipped: %s", name, reason)

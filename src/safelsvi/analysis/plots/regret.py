@@ -15,8 +15,8 @@ from safelsvi.analysis.data import Group, ResultsData, finite
 from safelsvi.analysis.plots.common import (
     FigureInfo,
     band_points,
-    figure_sets,
     legend_labels,
+    per_family,
     phase2_line,
     seed_phrase,
     skip,
@@ -39,62 +39,61 @@ logger = logging.getLogger(__name__)
 
 def plot_cumulative_regret(data: ResultsData, fig_dir: Path) -> list[FigureInfo]:
     """Cumulative regret vs episode, mean ± 95% bootstrap CI over seeds, per env/family."""
+    return per_family(data, fig_dir, ("regret", "Cumulative regret"), "regret",
+                      "Cumulative regret", _draw_cumulative_regret)
+
+
+def _draw_cumulative_regret(data: ResultsData, fig_dir: Path, env: str, where: str, name: str,
+                            title: str, members: list[Group]) -> FigureInfo:
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    out = []
-    if not data.groups:
-        return [skip("regret", "Cumulative regret", "no results")]
-    for env, where, name, title, members in figure_sets(data, "regret", "Cumulative regret"):
-        groups = [g for g in members if "cumulative_regret" in g.columns
-                  and np.isfinite(g.columns["cumulative_regret"]).any()]
-        if not groups:
-            out.append(skip(name, title, "no cumulative_regret in episodes.parquet"
-                             if not data.has_table else f"no finite regret for {env}"))
-            continue
-        labels = legend_labels(groups)
-        longest = max(len(v) for v in labels.values())
-        rows = math.ceil((len(groups) + 2) / (2 if longest <= 17 else 1))
-        fig = new_figure(COLUMN_WIDTH_IN, 2.55 + 0.19 * rows)
-        ax = fig.add_subplot()
-        handles, any_band, any_phase = [], False, False
-        for g in groups:
-            values = g.columns["cumulative_regret"]
-            x = np.arange(1, values.shape[1] + 1)
-            (line,) = ax.plot(x, values.mean(axis=0), color=g.color,
-                              ls=LINESTYLES.get(g.algorithm, "-"), label=labels[g.key],
-                              zorder=3)
-            handles.append(line)
-            if g.n_seeds >= 2:
-                at = band_points(values.shape[1])
-                _, low, high = bootstrap_mean_ci(values[:, at], *g.bootstrap_params)
-                ax.fill_between(at + 1, low, high, color=g.color, alpha=0.22, lw=0,
-                                zorder=2)
-                any_band = True
-            any_phase |= phase2_line(ax, g)
-        ax.set_xlabel("episode k")
-        ax.set_ylabel("cumulative regret\n(return units)")
-        ax.set_xlim(0, max(g.n_episodes for g in groups) + 1)
-        ax.set_ylim(bottom=0)
-        if any_band:
-            handles.append(Patch(color="0.55", alpha=0.4, lw=0, label="95% bootstrap CI"))
-        if any_phase:
-            handles.append(Line2D([], [], color="0.3", ls=":", lw=1.1,
-                                  label="phase 2 starts"))
-        band = "mean ± 95% bootstrap CI" if any_band else "mean"
-        legend_below(fig, handles, title=f"{band} over {seed_phrase(groups)}")
-        png, svg = save(fig, fig_dir, name)
-        caption = (f"Cumulative regret against episode on {where}, one curve per "
-                   f"algorithm and setting: line = mean over seeds; shaded band = 95% "
-                   f"percentile-bootstrap confidence interval of that mean over "
-                   f"{seed_phrase(groups)} (seeds resampled with replacement, at each "
-                   f"episode; its right end is summary.json's interval)."
-                   + (" Dotted vertical lines: first episode of phase 2 (after the K′ "
-                      "pure-exploration episodes), in the colour of its curve."
-                      if any_phase else ""))
-        out.append(FigureInfo(name, title, caption, png, svg))
-    return out
-
+    groups = [g for g in members if "cumulative_regret" in g.columns
+              and np.isfinite(g.columns["cumulative_regret"]).any()]
+    if not groups:
+        return skip(name, title, "no cumulative_regret in episodes.parquet"
+                    if not data.has_table else f"no finite regret for {env}")
+    labels = legend_labels(groups)
+    longest = max(len(v) for v in labels.values())
+    rows = math.ceil((len(groups) + 2) / (2 if longest <= 17 else 1))
+    fig = new_figure(COLUMN_WIDTH_IN, 2.55 + 0.19 * rows)
+    ax = fig.add_subplot()
+    handles, any_band, any_phase = [], False, False
+    for g in groups:
+        values = g.columns["cumulative_regret"]
+        x = np.arange(1, values.shape[1] + 1)
+        (line,) = ax.plot(x, values.mean(axis=0), color=g.color,
+                          ls=LINESTYLES.get(g.algorithm, "-"), label=labels[g.key],
+                          zorder=3)
+        handles.append(line)
+        if g.n_seeds >= 2:
+            at = band_points(values.shape[1])
+            _, low, high = bootstrap_mean_ci(values[:, at], *g.bootstrap_params)
+            ax.fill_between(at + 1, low, high, color=g.color, alpha=0.22, lw=0,
+                            zorder=2)
+            any_band = True
+        any_phase |= phase2_line(ax, g)
+    ax.set_xlabel("episode k")
+    ax.set_ylabel("cumulative regret\n(return units)")
+    ax.set_xlim(0, max(g.n_episodes for g in groups) + 1)
+    ax.set_ylim(bottom=0)
+    if any_band:
+        handles.append(Patch(color="0.55", alpha=0.4, lw=0, label="95% bootstrap CI"))
+    if any_phase:
+        handles.append(Line2D([], [], color="0.3", ls=":", lw=1.1,
+                              label="phase 2 starts"))
+    band = "mean ± 95% bootstrap CI" if any_band else "mean"
+    legend_below(fig, handles, title=f"{band} over {seed_phrase(groups)}")
+    png, svg = save(fig, fig_dir, name)
+    caption = (f"Cumulative regret against episode on {where}, one curve per "
+               f"algorithm and setting: line = mean over seeds; shaded band = 95% "
+               f"percentile-bootstrap confidence interval of that mean over "
+               f"{seed_phrase(groups)} (seeds resampled with replacement, at each "
+               f"episode; its right end is summary.json's interval)."
+               + (" Dotted vertical lines: first episode of phase 2 (after the K′ "
+                  "pure-exploration episodes), in the colour of its curve."
+                  if any_phase else ""))
+    return FigureInfo(name, title, caption, png, svg)
 
 
 def bound_inputs(g: Group) -> tuple[dict[str, Any] | None, str]:

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from safelsvi.analysis.data import Group, ResultsData
-from safelsvi.analysis.plots.common import FigureInfo, figure_sets, legend_labels, skip
+from safelsvi.analysis.plots.common import FigureInfo, legend_labels, per_family, skip
 from safelsvi.analysis.style import (
     COLUMN_WIDTH_IN,
     FULL_WIDTH_IN,
@@ -114,95 +114,94 @@ def _a0(data: ResultsData, env: str, g: Group) -> np.ndarray | None:
 
 def plot_safe_sets(data: ResultsData, fig_dir: Path) -> list[FigureInfo]:
     """Estimated safe set at s1 over the action grid, one panel per snapshot episode."""
+    return per_family(data, fig_dir, ("safe_set", "Estimated safe sets"), "safe_set",
+                      "Estimated safe set at s1", _draw_safe_sets)
+
+
+def _draw_safe_sets(data: ResultsData, fig_dir: Path, env: str, where: str, name: str,
+                    title: str, members: list[Group]) -> FigureInfo:
     from matplotlib.lines import Line2D
 
-    out = []
-    if not data.groups:
-        return [skip("safe_set", "Estimated safe sets", "no results")]
-    for env, where, name, title, members in figure_sets(data, "safe_set",
-                                                        "Estimated safe set at s1"):
-        rows = []
-        for g in members:
-            if not g.is_safe_algorithm:
-                continue
-            for run in g.runs:  # the lowest seed with 2-D snapshots
-                snaps = run.snapshots()
-                if snaps and all(np.asarray(s["actions"]).ndim == 2
-                                 and np.asarray(s["actions"]).shape[1] == 2
-                                 for s in snaps.values()):
-                    rows.append((g, run, snaps))
-                    break
-        if not rows:
-            out.append(skip(name, title, "no safe-set snapshots (runs/*.npz) of NCS-LSVI "
-                                          "or SLUCB-QVI over a 2-D action grid"))
+    rows = []
+    for g in members:
+        if not g.is_safe_algorithm:
             continue
-        a0 = _a0(data, env, rows[0][0])
-        words = _words(data.problem(env, rows[0][0].env_kwargs))
-        x_axis, y_axis, symbols = words["action_axes"]
-        mask_label, mask_text = words["mask"]
-        labels = legend_labels([g for g, _, _ in rows])
-        ncols = max(len(s) for _, _, s in rows)
-        nrows = len(rows)
-        width = min(FULL_WIDTH_IN, (1.2 if ncols > 1 else 2.0) * ncols + 0.95)
-        panel = (width - 0.95) / ncols  # square panels; 0.95 in for the row labels
-        legend_rows = len(SAFE_SET_CATEGORIES) + 1 if width <= 5 else 3
-        fig = new_figure(width, nrows * (panel + 0.42) + 0.55 + 0.2 * legend_rows)
-        axes = fig.subplots(nrows, ncols, squeeze=False, sharex=True, sharey=True)
-        present: set[str] = set()
-        for r, (g, _run, snaps) in enumerate(rows):
-            items = list(snaps.items())
-            for c in range(ncols):
-                ax = axes[r, c]
-                if c >= len(items):
-                    ax.set_visible(False)
-                    continue
-                ep, snap = items[c]
-                acts = np.asarray(snap["actions"], dtype=float)
-                cats = safe_set_categories(snap)
-                nx = max(2, len(np.unique(np.round(acts[:, 0], 9))))
-                size = (0.78 * 72 * panel / nx) ** 2 * 0.75
-                for key, _label, colour, marker in SAFE_SET_CATEGORIES:
-                    sel = cats[key]
-                    if sel.any():
-                        present.add(key)
-                        ax.scatter(acts[sel, 0], acts[sel, 1], c=colour, marker=marker,
-                                   s=size * (1.3 if marker == "X" else 1.0), lw=0,
-                                   zorder=3 if marker == "X" else 2)
-                if a0 is not None:
-                    ax.scatter([a0[0]], [a0[1]], marker="*", s=70, c="k", zorder=4,
-                               edgecolors="white", linewidths=0.5)
-                n_est = int(cats["estimated"].sum() + cats["estimated_unsafe"].sum())
-                ax.set_title(f"after {ep} episodes\n{n_est} estimated safe", pad=2)
-                ax.set_box_aspect(1)
-                lim = float(np.abs(acts).max()) * 1.08 or 1.0
-                ax.set_xlim(-lim, lim)
-                ax.set_ylim(-lim, lim)
-                ax.spines[["top", "right"]].set_visible(True)
-                if c == 0:
-                    ax.set_ylabel(f"{labels[g.key]}\n{y_axis}")
-        for c in range(ncols):  # x label and tick labels under the lowest panel of each column
-            visible = [r for r in range(nrows) if axes[r, c].get_visible()]
-            if visible:
-                axes[visible[-1], c].tick_params(labelbottom=True)
-                axes[visible[-1], c].set_xlabel(x_axis)
-        handles = [Line2D([], [], ls="", marker=m, color=col, markersize=7,
-                          label=label or mask_label)
-                   for key, label, col, m in SAFE_SET_CATEGORIES if key in present]
-        if a0 is not None:
-            handles.append(Line2D([], [], ls="", marker="*", color="k", markersize=9,
-                                  label="safe action a₀(s₁)"))
-        legend_below(fig, handles, max_chars_two_columns=40 if width > 5 else 0)
-        png, svg = save(fig, fig_dir, name)
-        which = "; ".join(f"{labels[g.key]}: run {run.run_id}" for g, run, _ in rows)
-        caption = (f"Estimated safe set at the start state s₁ over the action grid "
-                   f"{symbols} on {where}, captured before the episode in "
-                   f"each panel's title (after that many episodes of data); one run per row "
-                   f"({which}). Grey: {mask_text}; vermillion: truly "
-                   f"unsafe ({words['constraint']} would break); light blue: truly safe, not "
-                   f"yet estimated safe; green: in the estimated safe set; black ×: "
-                   f"estimated safe but truly unsafe (the safety event says none); star: "
-                   f"the safe action a₀(s₁).")
-        out.append(FigureInfo(name, title, caption, png, svg))
-    return out
+        for run in g.runs:  # the lowest seed with 2-D snapshots
+            snaps = run.snapshots()
+            if snaps and all(np.asarray(s["actions"]).ndim == 2
+                             and np.asarray(s["actions"]).shape[1] == 2
+                             for s in snaps.values()):
+                rows.append((g, run, snaps))
+                break
+    if not rows:
+        return skip(name, title, "no safe-set snapshots (runs/*.npz) of NCS-LSVI "
+                                  "or SLUCB-QVI over a 2-D action grid")
+    a0 = _a0(data, env, rows[0][0])
+    words = _words(data.problem(env, rows[0][0].env_kwargs))
+    x_axis, y_axis, symbols = words["action_axes"]
+    mask_label, mask_text = words["mask"]
+    labels = legend_labels([g for g, _, _ in rows])
+    ncols = max(len(s) for _, _, s in rows)
+    nrows = len(rows)
+    width = min(FULL_WIDTH_IN, (1.2 if ncols > 1 else 2.0) * ncols + 0.95)
+    panel = (width - 0.95) / ncols  # square panels; 0.95 in for the row labels
+    legend_rows = len(SAFE_SET_CATEGORIES) + 1 if width <= 5 else 3
+    fig = new_figure(width, nrows * (panel + 0.42) + 0.55 + 0.2 * legend_rows)
+    axes = fig.subplots(nrows, ncols, squeeze=False, sharex=True, sharey=True)
+    present: set[str] = set()
+    for r, (g, _run, snaps) in enumerate(rows):
+        items = list(snaps.items())
+        for c in range(ncols):
+            ax = axes[r, c]
+            if c >= len(items):
+                ax.set_visible(False)
+                continue
+            ep, snap = items[c]
+            acts = np.asarray(snap["actions"], dtype=float)
+            cats = safe_set_categories(snap)
+            nx = max(2, len(np.unique(np.round(acts[:, 0], 9))))
+            size = (0.78 * 72 * panel / nx) ** 2 * 0.75
+            for key, _label, colour, marker in SAFE_SET_CATEGORIES:
+                sel = cats[key]
+                if sel.any():
+                    present.add(key)
+                    ax.scatter(acts[sel, 0], acts[sel, 1], c=colour, marker=marker,
+                               s=size * (1.3 if marker == "X" else 1.0), lw=0,
+                               zorder=3 if marker == "X" else 2)
+            if a0 is not None:
+                ax.scatter([a0[0]], [a0[1]], marker="*", s=70, c="k", zorder=4,
+                           edgecolors="white", linewidths=0.5)
+            n_est = int(cats["estimated"].sum() + cats["estimated_unsafe"].sum())
+            ax.set_title(f"after {ep} episodes\n{n_est} estimated safe", pad=2)
+            ax.set_box_aspect(1)
+            lim = float(np.abs(acts).max()) * 1.08 or 1.0
+            ax.set_xlim(-lim, lim)
+            ax.set_ylim(-lim, lim)
+            ax.spines[["top", "right"]].set_visible(True)
+            if c == 0:
+                ax.set_ylabel(f"{labels[g.key]}\n{y_axis}")
+    for c in range(ncols):  # x label and tick labels under the lowest panel of each column
+        visible = [r for r in range(nrows) if axes[r, c].get_visible()]
+        if visible:
+            axes[visible[-1], c].tick_params(labelbottom=True)
+            axes[visible[-1], c].set_xlabel(x_axis)
+    handles = [Line2D([], [], ls="", marker=m, color=col, markersize=7,
+                      label=label or mask_label)
+               for key, label, col, m in SAFE_SET_CATEGORIES if key in present]
+    if a0 is not None:
+        handles.append(Line2D([], [], ls="", marker="*", color="k", markersize=9,
+                              label="safe action a₀(s₁)"))
+    legend_below(fig, handles, max_chars_two_columns=40 if width > 5 else 0)
+    png, svg = save(fig, fig_dir, name)
+    which = "; ".join(f"{labels[g.key]}: run {run.run_id}" for g, run, _ in rows)
+    caption = (f"Estimated safe set at the start state s₁ over the action grid "
+               f"{symbols} on {where}, captured before the episode in "
+               f"each panel's title (after that many episodes of data); one run per row "
+               f"({which}). Grey: {mask_text}; vermillion: truly "
+               f"unsafe ({words['constraint']} would break); light blue: truly safe, not "
+               f"yet estimated safe; green: in the estimated safe set; black ×: "
+               f"estimated safe but truly unsafe (the safety event says none); star: "
+               f"the safe action a₀(s₁).")
+    return FigureInfo(name, title, caption, png, svg)
 
 
