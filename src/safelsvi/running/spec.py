@@ -63,6 +63,7 @@ __all__ = [
     "SpecError",
     "canonical_json",
     "parse_seeds",
+    "seed_sequence",
 ]
 
 
@@ -166,6 +167,13 @@ def _build_config(algorithm: str, hyper: Mapping[str, Any], episodes: int) -> An
         raise SpecError(f"{algorithm}: wrong hyperparameter value: {_one_line(exc)}") from None
 
 
+def seed_sequence(root_seed: int, seed: int) -> np.random.SeedSequence:
+    """The one rule of a run's randomness: ``SeedSequence(root_seed, spawn_key=(seed,))``
+    (the module docstring says why); :meth:`RunSpec.seed_sequence` and the tuner's trials
+    on environment instances use it."""
+    return np.random.SeedSequence(root_seed, spawn_key=(seed,))
+
+
 # ---------------------------------------------------------------------------- RunSpec
 @dataclass(frozen=True)
 class RunSpec:
@@ -263,7 +271,7 @@ class RunSpec:
         return f"{env}_{self.algorithm}_seed{self.seed}_{self.fingerprint[:10]}"
 
     def seed_sequence(self, root_seed: int) -> np.random.SeedSequence:
-        return np.random.SeedSequence(root_seed, spawn_key=(self.seed,))
+        return seed_sequence(root_seed, self.seed)
 
     def effective_hyperparameters(self) -> dict[str, Any]:
         """Every hyperparameter's value for this run: the given ones, the preset's for the

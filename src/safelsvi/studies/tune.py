@@ -57,6 +57,7 @@ from safelsvi.running.spec import (
     SpecError,
     canonical_json,
     parse_seeds,
+    seed_sequence,
 )
 from safelsvi.validation import is_int, is_real
 
@@ -355,8 +356,7 @@ def _trials_in_process(study: TuningStudy, quiet: bool) -> list[dict[str, Any]]:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     record = train(env, c.algorithm, c.episodes,
-                                   seed=np.random.SeedSequence(study.root_seed,
-                                                               spawn_key=(seed,)),
+                                   seed=seed_sequence(study.root_seed, seed),
                                    **c.hyperparameters, **point)
                 cfg = {**record.config, "optimal_value": record.optimal_value}
                 run = _InstanceRun(c.env_label, c.algorithm, {**c.hyperparameters, **point},
