@@ -91,6 +91,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 
 from safelsvi.envs.base import SafeLinearEnv
+from safelsvi.envs.linear_dp import optimal_values, policy_values
 from safelsvi.problem import LinearConstraint, Policy, TabularPolicy
 from safelsvi.validation import check_int, check_real
 
@@ -707,25 +708,15 @@ class LinearMDPEnv(SafeLinearEnv):
 
     def _solve(self, allowed: Any = None) -> tuple[float, np.ndarray]:
         """Backward DP over candidates + a0, restricted to truly safe actions (and, with
-        ``allowed``, to a0 and the candidates ``allowed(s, h, candidates)`` marks).
+        ``allowed``, to a0 and the candidates ``allowed(s, h, candidates)`` marks):
+        :func:`~safelsvi.envs.linear_dp.optimal_values` on this model.
 
         Returns V*(s1) and the argmax index into ``_action_set(s)``, shape (H, n_states).
         """
-        V = np.zeros(self.n_states)
-        choice = np.zeros((self.horizon, self.n_states), dtype=int)
-        for h in reversed(range(self.horizon)):
-            new_v = np.empty(self.n_states)
-            for s in range(self.n_states):
-                actions = self._action_set(s)
-                phi = self._features_of(s, actions)
-                q = phi @ self._theta[h] + (phi @ self._mu[h]) @ V
-                ok = phi @ self._gamma[h] <= self.tau
-                if allowed is not None:  # a0 (the last row) is always allowed
-                    ok[:-1] &= np.asarray(allowed(s, h, actions[:-1]), dtype=bool)
-                q = np.where(ok, q, -np.inf)
-                j = int(np.argmax(q))
-                choice[h, s], new_v[s] = j, q[j]
-            V = new_v
+        sets = [self._action_set(s) for s in range(self.n_states)]
+        features = [self._features_of(s, a) for s, a in enumerate(sets)]
+        mask = None if allowed is None else (lambda s, h: allowed(s, h, sets[s][:-1]))
+        V, choice = optimal_values(features, self._theta, self._mu, self._gamma, self.tau, mask)
         return float(V[self.start_state]), choice
 
     def restricted_optimal_value(self, allowed: Any) -> float:
@@ -775,11 +766,7 @@ class LinearMDPEnv(SafeLinearEnv):
                     actions[h, s] = self._validate_action(s, policy(s, h), h)
         # phi(s, pi(s, h)) for every (h, s): the per-state permutation of each action
         phi_all = np.take_along_axis(actions, self.feature_permutations[None, :, :], axis=2)
-        V = np.zeros(self.n_states)
-        for h in reversed(range(self.horizon)):
-            phi = phi_all[h]
-            V = phi @ self._theta[h] + (phi @ self._mu[h]) @ V
-        return float(V[self.start_state])
+        return float(policy_values(phi_all, self._theta, self._mu)[self.start_state])
 
     def _validate_table(self, table: Any) -> np.ndarray:
         """:meth:`_validate_action` on a (H, n_states, d) table of actions at once."""
