@@ -261,8 +261,11 @@ class OptimisticLSVI:
         hit = self._greedy_memo.get(key)
         if hit is None:
             q, adm = self._greedy_arrays(cands, h)
-            i = int(choose(q, adm, cands.phi, np.ones(len(q), dtype=bool), cands.upper,
-                           cands.lower, self.planner.params(h), self._expansion))
+            if self._expansion:  # the parameters only where the rule needs them
+                i = int(choose(q, adm, cands.phi, np.ones(len(q), dtype=bool), cands.upper,
+                               cands.lower, self.planner.params(h), True))
+            else:
+                i = int(np.argmax(np.where(adm, q, -np.inf)))
             hit = self._greedy_memo[key] = (i, adm, cands.actions[i])
         return hit[0], hit[1]
 
