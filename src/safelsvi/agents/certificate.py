@@ -23,10 +23,7 @@ import numpy as np
 
 from safelsvi import theory
 
-__all__ = ["SCOPES", "SafeSetCertificate"]
-
-#: what a certificate covers, from the strongest
-SCOPES = ("declared", "every state", "visited states")
+__all__ = ["SafeSetCertificate"]
 
 
 class SafeSetCertificate:
