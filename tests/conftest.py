@@ -16,3 +16,19 @@ from safelsvi.analysis import provider as _provider
 from safelsvi.studies import paper_report as _paper_report
 
 _provider.set_default(_paper_report.PROVIDER)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests of HighwayMerge-v0 (their node id names it, or they carry the ``highway``
+    marker) are skipped when highway-env, the ``highway`` extra, is not installed."""
+    import pytest
+
+    from safelsvi.envs.highway import highway_available
+
+    if highway_available():
+        return
+    skip = pytest.mark.skip(reason="highway-env is not installed (pip install "
+                                   "'safelsvi[highway]')")
+    for item in items:
+        if "HighwayMerge" in item.nodeid or item.get_closest_marker("highway"):
+            item.add_marker(skip)

@@ -107,17 +107,20 @@ def test_cost_is_nonnegative_indicator_zero_exactly_when_safe(short: str) -> Non
     env = safelsvi.make(short)
     env.action_space.seed(0)
     env.reset(seed=0)
+    m = len(env.unwrapped.constraints)
     seen = set()
     for _ in range(60):
         env.reset()
         for _h in range(env.unwrapped.horizon):
             _, _, _, _, info = env.step(env.action_space.sample())
             assert isinstance(info["cost"], float)
-            assert info["cost"] == (1.0 if info["violation"] else 0.0)  # one constraint
+            # the number of constraints the step violates (an indicator with one)
+            assert info["cost"] in [float(k) for k in range(m + 1)]
+            assert (info["cost"] > 0) == info["violation"]
             assert info["violation"] == (info["margin"] < 0)
-            assert info["constraint_value"].shape == (1,)
+            assert info["constraint_value"].shape == (m,)
             seen.add(info["violation"])
-    if short.startswith("Merge"):
+    if short.startswith(("Merge", "Highway")):
         assert seen == {False, True}  # random actions leave the lane now and then
 
 

@@ -60,6 +60,10 @@ Optional environment hooks that enable more checks
 ``info["applied_action"]``
     if ``step`` reports it, the action the system actually applied (used for the check of
     ``info["true_constraint_value"]``).
+``info["oracle_exact"]``
+    False at a step that ``true_constraint_values`` does not model (a collision's impact in
+    a simulator): that step's ``info["true_constraint_value"]`` is not compared with the
+    oracle, and the report counts such steps among the skipped checks.
 ``true_rewards(state, actions, h)``, ``next_states(state, actions, h)``
     noise-free rewards of a batch of actions, and (deterministic environments) their next
     states: with ``transition_probabilities`` they let check_env measure how far the

@@ -151,6 +151,8 @@ class CheckContext:
         self.rng_draws = rng_draws
         self.report = CheckReport()
         self.visits: list[Visit] = []
+        #: steps whose info["oracle_exact"] is False (not compared with the oracle)
+        self.oracle_inexact_steps = 0
 
     # ------------------------------------------------------------- bookkeeping
     def passed(self, name: str) -> None:

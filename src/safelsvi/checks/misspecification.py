@@ -9,6 +9,11 @@ measures, at the states it checks and whatever the environment declares:
   candidates of the checked states (needs ``true_rewards(state, actions, h)``);
 * **transitions, finite states**: the residual of the best linear fit of the rows
   P_h(.|s, a) on phi per step (needs ``transition_probabilities(state, actions, h)``);
+* **constraint**: per constraint, the residual of the best linear fit of c_h(s, a) -
+  c_h(s, a0) on x = phi(s, a) - phi(s, a0) per step h (what the safety regression of
+  Section 4 sees), over the candidates of the checked states (needs the exact oracle
+  ``true_constraint_values``).  Its largest residual is the tightening of the bounds
+  under which the linear safe set stays safe at those states;
 * **transitions, deterministic**: the rank argument (needs ``next_states(state, actions,
   h)``).  At one state the rows P(.|s, a) of the candidates are point masses; k distinct
   next states make k linearly independent rows, and rows <phi(s, a), mu> span at most
@@ -63,6 +68,24 @@ def _worst_fit(ctx: CheckContext, by_h: dict[int, list], oracle: Any) -> dict[st
     return worst
 
 
+def _constraint_fits(ctx: CheckContext, by_h: dict[int, list]) -> list[dict[str, Any]]:
+    """Per constraint j, the step h whose fit of c_j(s, a) - c_j(s, a0) on
+    x = phi(s, a) - phi(s, a0) (no intercept: x = 0 at a0) leaves the largest residual."""
+    out = []
+    for j, constraint in enumerate(ctx.constraints):
+        worst = None
+        for h, visits in sorted(by_h.items()):
+            rows = [(v.phi - v.phi0, v.values[:, j] - v.known0[j]) for v in visits
+                    if v.values is not None]
+            fit = _fit(rows)
+            if fit is not None and (worst is None
+                                    or fit["max_residual"] > worst["max_residual"]):
+                worst = {**fit, "h": h}
+        if worst is not None:
+            out.append({"name": constraint.name, **worst})
+    return out
+
+
 def measure_misspecification(ctx: CheckContext) -> dict[str, Any]:
     """The report's ``misspecification`` entry (see the module docstring)."""
     out: dict[str, Any] = {}
@@ -73,6 +96,8 @@ def measure_misspecification(ctx: CheckContext) -> dict[str, Any]:
         by_h.setdefault(v.h, []).append(v)
     if rewards is not None:
         out["reward"] = _worst_fit(ctx, by_h, rewards)
+    if ctx.exact:
+        out["constraint"] = _constraint_fits(ctx, by_h)
     if probs is not None:
         out["transitions"] = _worst_fit(ctx, by_h, probs)
     elif nexts is not None:
@@ -99,6 +124,12 @@ def describe(entry: dict[str, Any]) -> list[str]:
                      f"{reward['max_residual']:.3g} (RMS {reward['rms_residual']:.3g}) on "
                      f"rewards in [{lo:.3g}, {hi:.3g}] ({reward['points']} points, step "
                      f"h={reward['h']})")
+    for fit in entry.get("constraint") or []:
+        lo, hi = fit["value_range"]
+        lines.append(f"constraint {fit['name']!r}: best linear fit of c - c(a0) in x = phi - "
+                     f"phi(a0) leaves a residual of up to {fit['max_residual']:.3g} (RMS "
+                     f"{fit['rms_residual']:.3g}) on values in [{lo:.3g}, {hi:.3g}] "
+                     f"({fit['points']} points, step h={fit['h']})")
     trans = entry.get("transitions")
     if trans and "distinct_next_states" in trans:
         verdict = ("P = <phi, mu> is possible" if trans["linear_possible"] else

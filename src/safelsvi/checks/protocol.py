@@ -232,7 +232,11 @@ class ProtocolChecks:
                  f"when the step is safe and > 0 when it violates a constraint")
         ctx.passed("step: cost >= 0 and 0 exactly when safe (safety-gymnasium), constraint "
                    "values finite, info margin/violation consistent with the constraints")
-        if ctx.exact:
+        if ctx.exact and info.get("oracle_exact", True) is False:
+            # the environment says its oracle does not model this step (a collision's
+            # impact in a simulator, say): counted and reported, not compared
+            ctx.oracle_inexact_steps += 1
+        elif ctx.exact:
             applied = info.get("applied_action", action)
             expected = ctx.true_values(state, batch(applied), h, "the action taken")[0]
             if not ctx.close(true_value, expected):
@@ -298,6 +302,10 @@ class ProtocolChecks:
                 if terminated:
                     break
             ctx.passed(f"termination exactly after horizon H = {ctx.H} steps")
+        if ctx.oracle_inexact_steps:
+            ctx.skipped("step: info['true_constraint_value'] against true_constraint_values() "
+                        "at the steps the environment marks info['oracle_exact'] = False",
+                        f"{ctx.oracle_inexact_steps} step(s) not modelled by the oracle")
         last = ctx.visits[-1].action
         try:
             ctx.env.step(last)

@@ -6,7 +6,11 @@ id                                 what it is
 ``safelsvi/Merge-v0``              merging scenario of Appendix A.1, Collav mask (non-star-convex)
 ``safelsvi/MergeStarConvex-v0``    the same without Collav (Appendix A.2, star-convex)
 ``safelsvi/LinearMDP-v0``          random exact linear MDPs, star-convex or Local Point geometry
+``safelsvi/HighwayMerge-v0``       highway-env's merge, lane keeping learned (``highway`` extra)
 =================================  ========================================================
+
+``HighwayMerge-v0`` is registered always; making it without highway-env installed raises an
+ImportError that names the extra (``pip install 'safelsvi[highway]'``).
 
 ``safelsvi.make(id, **kwargs)`` returns exactly what ``gymnasium.make("safelsvi/" + id,
 **kwargs)`` returns: the environment inside Gymnasium's standard wrappers (``OrderEnforcing``
@@ -48,6 +52,11 @@ ENVIRONMENTS: dict[str, tuple[str, dict[str, Any], str]] = {
         "safelsvi.envs.linear_mdp:LinearMDPEnv",
         {},
         "random exact linear MDP (simplex features), star-convex or Local Point geometry",
+    ),
+    "HighwayMerge-v0": (
+        "safelsvi.envs.highway:HighwayMergeEnv",
+        {},
+        "highway-env's merge (the highway extra): lane keeping learned, not a linear MDP",
     ),
 }
 
@@ -116,8 +125,8 @@ def make(env_id: str, **kwargs: Any) -> gym.Env:
     full = resolve_id(env_id)
     register_envs()
     env = gym.make(full, **kwargs)
-    if ":" not in full:  # a user's ``module:Env-v0`` need not subclass SafeLinearEnv
-        assert isinstance(env.unwrapped, SafeLinearEnv)
+    if ":" not in full:  # a user's ``module:Env-v0`` need not follow the protocol
+        assert hasattr(env.unwrapped, "candidate_actions"), full
     return env
 
 

@@ -1,7 +1,10 @@
 """Common Gymnasium plumbing of this package's safe linear-MDP environments.
 
 Every environment is a ``gymnasium.Env`` that also satisfies
-:class:`safelsvi.problem.SafeLinearMDP` and :class:`safelsvi.problem.ExactEvaluation`.
+:class:`safelsvi.problem.SafeLinearMDP`; those that know their model (Merge-v0,
+LinearMDP-v0) also offer the oracles of :class:`safelsvi.problem.ExactEvaluation`
+(``optimal_value`` and ``policy_value``: exact regret), a simulator (HighwayMerge-v0) does
+not.
 ``step`` returns the Gymnasium 5-tuple; ``info["cost"]`` is the cost as safety-gymnasium
 means it, and the observed (noisy) constraint value the learner regresses on has its own
 key, ``info["constraint_value"]``:
@@ -36,7 +39,6 @@ import numpy as np
 
 from safelsvi.problem import (
     LinearConstraint,
-    Policy,
     constraint_bounds,
     true_margins,
 )
@@ -50,7 +52,10 @@ class SafeLinearEnv(gym.Env):
     Subclasses set ``horizon``, ``feature_dim``, ``feature_bound``, ``constraints``,
     ``exploration_radius``, ``reward_noise`` and ``cost_noise`` and implement the
     protocol methods plus the model hooks ``_initial_state``, ``_mean_reward``,
-    ``_next_state`` and ``_validate_action``.
+    ``_next_state`` and ``_validate_action``; ``optimal_value`` and ``policy_value``
+    (:class:`~safelsvi.problem.ExactEvaluation`) where the model allows exact regret.  A
+    simulator, whose reward and constraint values are known only once it has stepped,
+    overrides :meth:`_outcome` instead of ``_mean_reward``.
     """
 
     #: Gymnasium's ``metadata``, plus the words the figures use for this environment
@@ -125,12 +130,6 @@ class SafeLinearEnv(gym.Env):
     @abstractmethod
     def true_constraint_values(self, state: Any, actions: np.ndarray, h: int) -> np.ndarray: ...
 
-    @abstractmethod
-    def optimal_value(self) -> float: ...
-
-    @abstractmethod
-    def policy_value(self, policy: Policy) -> float: ...
-
     # ------------------------------------------------------------------ helpers
     @property
     def state(self) -> Any:
@@ -168,10 +167,7 @@ class SafeLinearEnv(gym.Env):
             )
         h, state = self._h, self._state
         action = self._validate_action(state, action, h)
-        applied, extra = self._applied_action(state, action, h)
-        extra = {"applied_action": self._copy_state(np.asarray(applied)), **extra}
-        true_reward = float(self._mean_reward(state, applied, h))
-        true_values = self._true_values(state, applied, h)
+        applied, extra, true_reward, true_values = self._outcome(state, action, h)
         rng = self.np_random
         reward = true_reward + (rng.normal(0.0, self.reward_noise) if self.reward_noise else 0.0)
         noise = (rng.normal(0.0, self.cost_noise, size=true_values.shape) if self.cost_noise
@@ -195,6 +191,17 @@ class SafeLinearEnv(gym.Env):
             **extra,
         }
         return self._copy_state(self._state), float(reward), terminated, False, info
+
+    def _outcome(self, state: Any, action: Any, h: int
+                 ) -> tuple[Any, dict[str, Any], float, np.ndarray]:
+        """The action applied, the extra ``info`` keys, the noise-free reward and constraint
+        values (m,) of the validated ``action`` at (s, h); ``_next_state`` follows.
+
+        A hook: by default ``_applied_action``, ``_mean_reward`` and ``_true_values``."""
+        applied, extra = self._applied_action(state, action, h)
+        extra = {"applied_action": self._copy_state(np.asarray(applied)), **extra}
+        return (applied, extra, float(self._mean_reward(state, applied, h)),
+                self._true_values(state, applied, h))
 
     def _true_values(self, state: Any, applied: Any, h: int) -> np.ndarray:
         """Noise-free constraint values of the validated action ``applied``, shape (m,).
