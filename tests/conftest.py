@@ -19,8 +19,9 @@ _provider.set_default(_paper_report.PROVIDER)
 
 
 def pytest_collection_modifyitems(config, items):
-    """Tests of HighwayMerge-v0 (their node id names it, or they carry the ``highway``
-    marker) are skipped when highway-env, the ``highway`` extra, is not installed."""
+    """Tests of HighwayMerge-v0 (their node id names it or docs/highway.md, or they carry
+    the ``highway`` marker) are skipped when highway-env, the ``highway`` extra, is not
+    installed."""
     import pytest
 
     from safelsvi.envs.highway import highway_available
@@ -30,5 +31,6 @@ def pytest_collection_modifyitems(config, items):
     skip = pytest.mark.skip(reason="highway-env is not installed (pip install "
                                    "'safelsvi[highway]')")
     for item in items:
-        if "HighwayMerge" in item.nodeid or item.get_closest_marker("highway"):
+        if ("HighwayMerge" in item.nodeid or "highway.md" in item.nodeid
+                or item.get_closest_marker("highway")):
             item.add_marker(skip)

@@ -188,6 +188,7 @@ def test_the_learners_run_on_it_without_exact_regret():
 def test_without_highway_env_making_it_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "highway_env", None)
     monkeypatch.setitem(sys.modules, "highway_env.envs.merge_env", None)
+    monkeypatch.delitem(vars(hw), "SafeMergeSimulator", raising=False)  # defined on first use
     assert hw.highway_available() is False
     with pytest.raises(ImportError, match=r"safelsvi\[highway\]"):
         safelsvi.make("HighwayMerge-v0")

@@ -12,6 +12,8 @@ from safelsvi.agents.common import (
     RadiusShrinks,
     as_problem,
     configure,
+    count_info,
+    env_counters,
     episode_row,
     explore_action,
     translated_thresholds,
@@ -87,11 +89,14 @@ class SafeBaseline:
         start = time.perf_counter()
         obs, _ = env.reset()
         values, rewards, obs_return, refs = [], [], 0.0, []
+        counters = env_counters(self.problem)
         for h in range(self.problem.horizon):
             refs.append(np.atleast_1d(np.asarray(
                 self.problem.safe_action_constraint_values(obs, h), dtype=float)))
             obs, reward, _, _, info = env.step(self.act(obs, h))
             obs_return += float(reward)
+            if counters:
+                count_info(counters, info)
             values.append(np.atleast_1d(np.asarray(info["true_constraint_value"],
                                                     dtype=float)))
             rewards.append(float(info["true_reward"]))
@@ -102,6 +107,7 @@ class SafeBaseline:
         else:
             value = float(np.sum(rewards))
         self.k += 1
+        self._env_counts = counters
         sizes = [0] * self.problem.horizon
         return episode_row(self, 1 if self.config.policy == "exploration" else 2, obs_return,
                             rewards, np.array(values), sizes, value, 0,

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from safelsvi.agents.record import ENV_COUNTER_PREFIX
 from safelsvi.problem import (
     ProblemError,
     SafeLinearMDP,
@@ -30,7 +31,8 @@ from safelsvi.problem import (
 )
 
 __all__ = ["DEBUG_ENV_VAR", "Candidates", "RadiusShrinks", "SafetyInvariantError", "as_problem",
-           "candidate_set", "configure", "debug_safety_enabled", "episode_row",
+           "candidate_set", "configure", "count_info", "debug_safety_enabled",
+           "env_counters", "episode_row",
            "explore_action", "translated_thresholds", "true_safe"]
 
 #: Environment variable that turns on the debug assertion of the safety event at every step.
@@ -210,6 +212,19 @@ def true_safe(problem: Any, state: Any, actions: np.ndarray, h: int) -> np.ndarr
     return np.all(true_margins(problem, state, actions, h) >= 0.0, axis=-1)
 
 
+def env_counters(problem: Any) -> dict[str, int]:
+    """Zeroed counts of the ``info`` keys the environment declares in ``episode_counters``
+    (steps whose ``info[key]`` is true; the record's ``env_<key>`` columns)."""
+    return {key: 0 for key in getattr(problem, "episode_counters", ())}
+
+
+def count_info(counters: dict[str, int], info: dict[str, Any]) -> None:
+    """Count one step into :func:`env_counters`' counts."""
+    for key in counters:
+        if info.get(key):
+            counters[key] += 1
+
+
 def episode_row(agent: Any, phase: int, obs_return: float, step_rewards: list[float],
                 values: np.ndarray, sizes: list[int], policy_value: float,
                 unsafe_in_set: int, wall: float,
@@ -239,4 +254,7 @@ def episode_row(agent: Any, phase: int, obs_return: float, step_rewards: list[fl
         "step_rewards": np.array(step_rewards),
         # phase-1 draws of this episode and how often threshold(s)/S shrank their radius
         **(agent._shrinks().row() if hasattr(agent, "_shrinks") else {}),
+        # the environment's own per-episode counts (episode_counters)
+        **{ENV_COUNTER_PREFIX + k: v
+           for k, v in (getattr(agent, "_env_counts", None) or {}).items()},
     }

@@ -27,7 +27,9 @@ from safelsvi.agents.common import (
     as_problem,
     candidate_set,
     configure,
+    count_info,
     debug_safety_enabled,
+    env_counters,
     true_safe,
 )
 from safelsvi.agents.planner import (
@@ -429,6 +431,7 @@ class OptimisticLSVI:
         debug = debug_safety_enabled() and self.safe and not self.guarantee_void
         transitions, step_values, step_rewards, sizes, step_refs = [], [], [], [], []
         unsafe_in_set, total_obs_reward = 0, 0.0
+        counters = env_counters(p)
         cands = self._candidates(obs, 0)
         for h in range(H):
             if phase == 1:
@@ -459,6 +462,8 @@ class OptimisticLSVI:
                 raise SafetyInvariantError(
                     f"{self.name}: episode {self.k}, step {h}: exploration action violated")
             total_obs_reward += float(reward)
+            if counters:
+                count_info(counters, info)
             step_values.append(np.atleast_1d(np.asarray(info["true_constraint_value"],
                                                          dtype=float)))
             step_refs.append(cands.tau0)
@@ -477,6 +482,7 @@ class OptimisticLSVI:
         for h, (c, action, reward, cost, nxt) in enumerate(transitions):
             self._store(h, c, action, reward, cost, nxt)
         self.k += 1
+        self._env_counts = counters
         row_args = (total_obs_reward, step_rewards, values, sizes, policy_value, unsafe_in_set)
         return [t[0] for t in transitions], row_args, np.array(step_refs)
 

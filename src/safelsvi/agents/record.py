@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["EPISODE_COLUMNS", "TrainingRecord"]
+__all__ = ["ENV_COUNTER_PREFIX", "EPISODE_COLUMNS", "TrainingRecord"]
 
 #: Scalar columns: one value per episode.
 EPISODE_COLUMNS = {
@@ -31,6 +31,10 @@ EPISODE_COLUMNS = {
                                  "(Section 4; a radius of 0 plays a0)",
     "min_exploration_radius": "the smallest radius of the episode's draws (inf: no draw)",
 }
+
+#: Further scalar columns ``env_<key>``: for each ``info`` key an environment declares in
+#: ``episode_counters``, the steps of the episode whose ``info[key]`` is true.
+ENV_COUNTER_PREFIX = "env_"
 
 #: Per-step columns: arrays of shape (episodes, H) or (episodes, H, m).
 STEP_COLUMNS = {

@@ -304,6 +304,11 @@ class ResultsData:
         flag = getattr(problem, "linear_mdp", None)
         return None if flag is None else bool(flag)
 
+    def is_constraint_linear(self, env: str) -> bool:
+        """Whether the constraint is linear in phi (Assumption 2.1's c = <phi, gamma*>):
+        False only where the environment says so (``linear_constraint = False``)."""
+        return bool(getattr(self.problem_of(env), "linear_constraint", True))
+
     def is_star_convex(self, env: str) -> bool:
         """Whether the environment declares Assumption 3.1 (star-convex feature sets)."""
         return "3.1" in (getattr(self.problem_of(env), "declared_assumptions", None) or ())

@@ -56,6 +56,11 @@ BASE_COLUMNS = (
 #: lateral position y after step h: the lane trace.
 STEP_COLUMN_PATTERNS = ("safe_set_size_h{h}", "constraint_value_h{h}", "margin_h{h}")
 
+#: Columns of the environment's per-episode counts, after the per-step ones: ``env_<key>``
+#: (int64) for each ``info`` key the environment declares in ``episode_counters``, the
+#: number of steps of the episode whose ``info[key]`` is true (HighwayMerge-v0:
+#: ``env_collision``, ``env_lane_violation``); the prefix is ``agents.record``'s.
+
 #: Columns that are excluded when tables are compared for bit-identity.
 NONDETERMINISTIC_COLUMNS = ("wall_time_s",)
 

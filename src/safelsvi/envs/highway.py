@@ -17,7 +17,9 @@ What is the simulator's and what is chosen here
 * **Actions**: highway-env's ``ContinuousAction`` convention, ``u in [-1, 1]^2`` mapped
   onto the acceleration ``[-accel_limit, accel_limit]`` (m/s^2) and the steering angle
   ``[-steer_limit, steer_limit]`` (rad).  The candidate set is the grid ``accelerations x
-  steerings`` (given in m/s^2 and rad; 5 x 9 by default, steering within +-0.04 rad).
+  (a0's steering + steering_offsets)`` (given in m/s^2 and rad; 5 x 5 by default, within
+  +-0.04 rad of a0's steering): the candidates that keep a0's steering differ from it in
+  the acceleration only, which the lane constraint barely depends on.
 * **Horizon**: a fixed H steps (highway-env's own termination is not used; after a
   collision the episode stays in an absorbing crashed state: reward 0, the car frozen,
   a0 = [0, 0] the only candidate, constraint value 0 -- a stopped car keeps no lane; the
@@ -33,7 +35,10 @@ What is the simulator's and what is chosen here
   arctan(tan(delta) / 2) the slip angle of the steering delta, a the acceleration and
   ``closing = (v - v_front) / gap`` (the inverse time to collision with the car ahead),
   ``phi(s, a) = scale * [1, e, v psi, v beta, v^2 beta, v, a, a psi, closing,
-  a closing]``, each raw feature clipped to a declared range and scaled so that
+  a closing]``, each raw feature clipped to a declared range (the operating envelope:
+  ``lateral_range`` for e, ``heading_range`` for psi, the limits of the box and of the
+  speed; a state outside it, which only a learner that leaves its lane reaches, has
+  clipped features) and scaled so that
   ||phi|| <= 1 (Assumption 2.1's L).  The
   small-angle solution of the bicycle model over one step of T = n dt seconds (n
   sub-steps) is ``e' = e + T v psi + T v beta + T^2 (n - 1) / (n L_car) v^2 beta``: the
@@ -96,6 +101,8 @@ FEATURES = ("1", "e", "v psi", "v beta", "v^2 beta", "v", "a", "a psi", "closing
 CAR_LENGTH, MAX_SPEED, MIN_SPEED = 5.0, 40.0, -40.0
 #: the ego car starts on lane ("a", "b", 1) of merge-v0, whose centre is at y = 4 m
 LANE_CENTRE = 4.0
+#: the ramp's converging and merging lanes of merge-v0: a car there is merging ahead
+MERGING_LANES = (("k", "b", 0), ("b", "c", 2))
 #: the gap (m) observed when no car is ahead in the ego car's lane, and its cap
 FREE_GAP = 200.0
 #: the range of the closing rate (1/s)
@@ -118,8 +125,19 @@ def highway_available() -> bool:
     return True
 
 
+def __getattr__(name: str) -> Any:
+    """``SafeMergeSimulator``, defined on first use (highway-env is imported then), under
+    its module-level name so that environments pickle (the process pool sends them)."""
+    if name == "SafeMergeSimulator":
+        return _simulator_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def _simulator_class() -> type:
     """highway-env's MergeEnv with a reward that does not assume meta-actions."""
+    known = globals().get("SafeMergeSimulator")
+    if known is not None:
+        return known
     try:
         from highway_env import utils
         from highway_env.envs.merge_env import MergeEnv
@@ -153,6 +171,8 @@ def _simulator_class() -> type:
             high = w["high_speed_reward"] + w["right_lane_reward"]
             return float(np.clip((total - low) / (high - low), 0.0, 1.0))
 
+    globals()["SafeMergeSimulator"] = SafeMergeSimulator
+    SafeMergeSimulator.__qualname__ = "SafeMergeSimulator"
     return SafeMergeSimulator
 
 
@@ -161,9 +181,11 @@ class HighwayMergeEnv(SafeLinearEnv):
 
     Observations are ``np.array([x, e, psi, v, crashed, gap, v_front])``: the ego car's
     longitudinal position (m), lateral offset from its starting lane's centre (m), heading
-    (rad), speed (m/s), 1.0 once it has crashed, the gap to the car ahead in its lane (m,
-    ``FREE_GAP`` when there is none) and that car's speed (m/s).  Actions are
-    ``np.array([acceleration, steering])``.
+    (rad), speed (m/s), 1.0 once it has crashed, the gap to the car ahead (m, ``FREE_GAP``
+    when there is none) and that car's speed (m/s).  Actions are
+    ``np.array([u_a, u_delta])`` in [-1, 1]^2 (acceleration / accel_limit, steering /
+    steer_limit).  The car ahead is the nearest one ahead in the ego car's lane or on the
+    ramp's converging and merging lanes (``MERGING_LANES``).
     """
 
     metadata: ClassVar[dict[str, Any]] = {
@@ -176,6 +198,10 @@ class HighwayMergeEnv(SafeLinearEnv):
     #: what check_env verifies; Assumption 2.1 is not claimed (see the module docstring)
     declared_assumptions = ("2.3",)
     linear_mdp = False
+    #: the constraints are linear in phi only to first order (check_env measures the rest)
+    linear_constraint = False
+    #: counted per episode by the learners (the record's env_collision, env_lane_violation)
+    episode_counters = ("collision", "lane_violation")
     reward_noise = cost_noise = 0.0
 
     def __init__(
@@ -185,14 +211,15 @@ class HighwayMergeEnv(SafeLinearEnv):
         policy_frequency: int = 2,
         simulation_frequency: int = 10,
         accelerations: tuple[float, ...] = (-4.0, -2.0, 0.0, 2.0, 4.0),
-        steerings: tuple[float, ...] = (-0.04, -0.03, -0.02, -0.01, 0.0, 0.01, 0.02, 0.03,
-                                        0.04),
+        steering_offsets: tuple[float, ...] = (-0.04, -0.02, 0.0, 0.02, 0.04),
         accel_limit: float = 5.0,
         steer_limit: float = 0.1,
         safe_steering_grid: int = 201,
+        lateral_range: float = 2.5,
+        heading_range: float = 0.15,
         lane_tolerance: float = 1.0,
         tightening: float = 0.0,
-        epsilon: float = 0.004,
+        epsilon: float = 0.008,
     ) -> None:
         super().__init__()
         self.horizon = check_int("horizon", horizon, 1)
@@ -211,15 +238,20 @@ class HighwayMergeEnv(SafeLinearEnv):
             raise ValueError(f"tightening ({tightening}) must be below lane_tolerance "
                              f"({lane_tolerance})")
         accel = np.asarray(accelerations, dtype=float)
-        steer = np.asarray(steerings, dtype=float)
+        steer = np.asarray(steering_offsets, dtype=float)
         for name, values, limit in (("accelerations", accel, self.accel_limit),
-                                    ("steerings", steer, self.steer_limit)):
+                                    ("steering_offsets", steer, self.steer_limit)):
             if values.ndim != 1 or not len(values) or np.any(np.abs(values) > limit):
                 raise ValueError(f"{name} must be a non-empty list within +-{limit}, got "
                                  f"{list(np.atleast_1d(values))}")
-        # actions are normalised, u = (a / accel_limit, delta / steer_limit)
+        # actions are normalised, u = (a / accel_limit, delta / steer_limit); the steering
+        # of a candidate is a0's plus an offset
         self._grid = np.stack(np.meshgrid(accel / self.accel_limit, steer / self.steer_limit,
                                           indexing="ij"), -1).reshape(-1, 2)
+        self.lateral_range = check_real("lateral_range", lateral_range, low=0.0,
+                                        low_open=True)
+        self.heading_range = check_real("heading_range", heading_range, low=0.0,
+                                        low_open=True, high=math.pi / 2)
         self._safe_steer = np.linspace(-1.0, 1.0,
                                        check_int("safe_steering_grid", safe_steering_grid, 3))
         self.substeps = self.simulation_frequency // self.policy_frequency
@@ -227,8 +259,8 @@ class HighwayMergeEnv(SafeLinearEnv):
         self.period = self.substeps * self.dt  # T
         # raw feature ranges: each feature is clipped to +-range and scaled to |.| <= 1/sqrt(d)
         beta_max = math.atan(math.tan(self.steer_limit) / 2)
-        psi_max = math.pi / 4
-        self._ranges = np.array([1.0, 8.0, MAX_SPEED * psi_max, MAX_SPEED * beta_max,
+        psi_max = self.heading_range
+        self._ranges = np.array([1.0, self.lateral_range, MAX_SPEED * psi_max, MAX_SPEED * beta_max,
                                  MAX_SPEED ** 2 * beta_max, MAX_SPEED, self.accel_limit,
                                  self.accel_limit * psi_max, CLOSING_RANGE,
                                  CLOSING_RANGE * self.accel_limit])
@@ -320,9 +352,14 @@ class HighwayMergeEnv(SafeLinearEnv):
         return np.clip(raw, -self._ranges, self._ranges) * self._scale
 
     def candidate_actions(self, state: Any, h: int) -> np.ndarray:
-        """The acceleration x steering grid; once crashed, the one action [0, 0] (= a0)."""
+        """accelerations x (a0's steering + steering_offsets), within the box; once crashed,
+        the one action [0, 0] (= a0)."""
         s = self._check_state(state)
-        return np.zeros((1, 2)) if s[4] else self._grid.copy()
+        if s[4]:
+            return np.zeros((1, 2))
+        grid = self._grid.copy()
+        grid[:, 1] = np.clip(grid[:, 1] + self.safe_action(s, h)[1], -1.0, 1.0)
+        return np.unique(grid, axis=0)
 
     def safe_action(self, state: Any, h: int) -> np.ndarray:
         """a0(s): the IDM acceleration and a lane-keeping steering (module docstring)."""
@@ -382,7 +419,11 @@ class HighwayMergeEnv(SafeLinearEnv):
     def _observe(self) -> np.ndarray:
         sim = self.sim.unwrapped
         ego = sim.vehicle
-        front, _ = sim.road.neighbour_vehicles(ego, ego.lane_index)
+        # the car ahead: in the ego car's lane, or merging into it from the ramp
+        ahead = [v for v in sim.road.vehicles if v is not ego
+                 and v.position[0] > ego.position[0]
+                 and (v.lane_index == ego.lane_index or v.lane_index in MERGING_LANES)]
+        front = min(ahead, key=lambda v: v.position[0], default=None)
         if front is None:
             gap, v_front = FREE_GAP, ego.speed
         else:
@@ -423,6 +464,7 @@ class HighwayMergeEnv(SafeLinearEnv):
             "applied_action": applied.copy(),
             "lane_violation": bool(abs(metres[0]) > self.lane_tolerance),
             "crashed": bool(nxt[4]),
+            "collision": bool(nxt[4] and not state[4]),  # the step that ends in one
             # a collision's impact moves the car in ways the ego replica does not model
             "oracle_exact": not (nxt[4] and not state[4]),
         }

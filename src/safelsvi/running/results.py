@@ -73,6 +73,7 @@ from typing import Any
 
 import numpy as np
 
+from safelsvi.agents.record import ENV_COUNTER_PREFIX
 from safelsvi.analysis.schema import (
     BASE_COLUMNS,
     NONDETERMINISTIC_COLUMNS,
@@ -259,6 +260,9 @@ def run_table(record: Any, *, env: str, algorithm: str, setting: str, seed: int,
     for h in range(horizon):
         cols[f"margin_h{h}"] = pa.array(margins[:, h, :].min(axis=1) if m else
                                         np.full(n, np.nan), type=pa.float64())
+    for name in record.columns:  # the environment's own counts (episode_counters)
+        if name.startswith(ENV_COUNTER_PREFIX):
+            cols[name] = pa.array(np.asarray(record[name]).astype(np.int64), type=pa.int64())
     for name, kind, value in swept:
         cols[name] = pa.array([_swept_value(value, kind)] * n, type=_arrow_type(kind))
     table = pa.table(cols)

@@ -369,6 +369,12 @@ def _coverage_section(data: ResultsData) -> list[str]:
             text = ("a linear MDP for its features (Assumption 2.1): the safety guarantee "
                     "and the regret bounds of Theorems 5.1 and 5.4 both apply, so a "
                     "sublinear claim tests the theorems")
+        elif linear is False and not data.is_constraint_linear(env):
+            text = ("not a linear MDP for its features, and its constraint is only "
+                    "approximately linear in phi (`safelsvi.check_env` measures the "
+                    "residual): neither the safety guarantee nor the regret bounds apply as "
+                    "stated, so every claim here is a measurement; a tightening of the "
+                    "bounds by the measured residual is what can restore safety")
         elif linear is False:
             text = ("not a linear MDP for its features (Assumption 2.1 fails; only the "
                     "constraint is linear in phi): the safety guarantee applies, so claims "

@@ -152,9 +152,11 @@ def plot_regret_vs_bound(data: ResultsData, fig_dir: Path) -> list[FigureInfo]:
             name = f"regret_vs_bound_{slug(env)}{suffix}"
             title = f"Regret against Theorem 5.4 on {env}{title_suffix}"
             cands = [g for g in members if g.is_safe_algorithm
-                     and "cumulative_regret" in g.columns]
+                     and "cumulative_regret" in g.columns
+                     and not np.all(np.isnan(g.columns["cumulative_regret"]))]
             if not cands:
-                out.append(skip(name, title, "no NCS-LSVI / SLUCB-QVI regret in the table"))
+                out.append(skip(name, title, "no NCS-LSVI / SLUCB-QVI regret in the table "
+                                             "(none without V*)"))
                 continue
             drawn, reasons = [], []
             for g in cands:
