@@ -1,4 +1,5 @@
-"""Checks of user input shared by the whole package: did-you-mean hints and number validators.
+"""Checks of user input shared by the whole package: did-you-mean hints, number validators,
+and the walk that finds where two nested values first differ.
 
 One home for them (bottom layer: it imports only numpy), so that an argument means the same
 everywhere: a count given to an environment, a hyperparameter, a sweep file or the command
@@ -31,10 +32,12 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "DiffStyle",
     "check_int",
     "check_positive",
     "check_probability",
     "check_real",
+    "first_nested_difference",
     "is_int",
     "is_real",
     "json_value",
@@ -142,3 +145,44 @@ def json_value(value: Any, where: str, *, error: type[Exception] = ValueError) -
     raise error(f"{where}: unsupported value {value!r} of type {type(value).__name__} "
                 f"(expected a number, string, boolean or list)")
 
+
+
+class DiffStyle:
+    """How :func:`first_nested_difference` words and compares what it walks: ``key(where,
+    k)`` and ``index(where, i)`` the paths of a mapping's value and a sequence's item;
+    ``keys(where, a, b)`` and ``length(where, a, b)`` the messages of different keys and
+    lengths; ``leaf(where, a, b)`` the comparison of two leaves (a message or None);
+    ``sequences`` the types walked as sequences; ``strict_types``: values of different
+    types differ (``type_message(where, a, b)``), even a list and a tuple."""
+
+    def __init__(self, *, key: Any, index: Any, keys: Any, length: Any, leaf: Any,
+                 sequences: tuple[type, ...] = (list, tuple), strict_types: bool = False,
+                 type_message: Any = None) -> None:
+        self.key, self.index, self.keys, self.length, self.leaf = key, index, keys, length, leaf
+        self.sequences, self.strict_types, self.type_message = (sequences, strict_types,
+                                                                type_message)
+
+
+def first_nested_difference(a: Any, b: Any, where: str, style: DiffStyle) -> str | None:
+    """Where two nested values (mappings, sequences, leaves) first differ, in ``style``'s
+    words, or None if they are the same: the one recursive diff of the package (check_env's
+    determinism checks, ``safelsvi compare``'s JSON files)."""
+    if style.strict_types and type(a) is not type(b):
+        return style.type_message(where, a, b)
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        if set(a) != set(b):
+            return style.keys(where, a, b)
+        for k in a:
+            diff = first_nested_difference(a[k], b[k], style.key(where, k), style)
+            if diff:
+                return diff
+        return None
+    if isinstance(a, style.sequences) and isinstance(b, style.sequences):
+        if len(a) != len(b):
+            return style.length(where, len(a), len(b))
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            diff = first_nested_difference(x, y, style.index(where, i), style)
+            if diff:
+                return diff
+        return None
+    return style.leaf(where, a, b)

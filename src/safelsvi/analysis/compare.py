@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from safelsvi.analysis.schema import NONDETERMINISTIC_COLUMNS
+from safelsvi.validation import DiffStyle, first_nested_difference
 
 __all__ = ["VOLATILE_KEYS", "compare_results"]
 
@@ -54,28 +55,24 @@ def _strip(obj: Any) -> Any:
     return obj
 
 
-def _first_json_difference(a: Any, b: Any, where: str = "") -> str | None:
-    if type(a) is not type(b):
-        return f"{where or '.'}: {type(a).__name__} vs {type(b).__name__}"
-    if isinstance(a, dict):
-        if a.keys() != b.keys():
-            return f"{where or '.'}: keys {sorted(a.keys() ^ b.keys())} in one only"
-        for k in a:
-            d = _first_json_difference(a[k], b[k], f"{where}.{k}")
-            if d:
-                return d
-        return None
-    if isinstance(a, list):
-        if len(a) != len(b):
-            return f"{where or '.'}: length {len(a)} vs {len(b)}"
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            d = _first_json_difference(x, y, f"{where}[{i}]")
-            if d:
-                return d
-        return None
+def _json_leaf(where: str, a: Any, b: Any) -> str | None:
     if isinstance(a, float) and math.isnan(a) and math.isnan(b):  # NaN as written twice
         return None
     return None if a == b else f"{where or '.'}: {a!r} vs {b!r}"
+
+
+#: the JSON files' wording: ``.key``, ``[i]``, ``.`` for the root; types must match
+JSON_DIFF = DiffStyle(
+    key=lambda where, k: f"{where}.{k}", index=lambda where, i: f"{where}[{i}]",
+    keys=lambda where, a, b: f"{where or '.'}: keys {sorted(a.keys() ^ b.keys())} in one only",
+    length=lambda where, n, m: f"{where or '.'}: length {n} vs {m}", leaf=_json_leaf,
+    sequences=(list,), strict_types=True,
+    type_message=lambda where, a, b: f"{where or '.'}: {type(a).__name__} vs "
+                                     f"{type(b).__name__}")
+
+
+def _first_json_difference(a: Any, b: Any, where: str = "") -> str | None:
+    return first_nested_difference(a, b, where, JSON_DIFF)
 
 
 def _compare_parquet(a: Path, b: Path) -> str | None:

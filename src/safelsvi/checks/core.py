@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 
 from safelsvi.problem import LinearConstraint, constraint_margins, exceeds
+from safelsvi.validation import DiffStyle, first_nested_difference
 
 __all__ = ["CheckContext", "CheckReport", "EnvCheckError", "Visit", "batch",
            "first_difference", "fmt", "in_space", "state_key"]
@@ -83,30 +84,25 @@ def in_space(space: gym.Space, x: Any) -> bool:
     return bool(space.contains(x))
 
 
-def first_difference(a: Any, b: Any, path: str) -> str | None:
-    """Where two (nested) outputs differ exactly, or None if they are identical."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        if set(a) != set(b):
-            return f"{path}: keys {sorted(a)} vs {sorted(b)}"
-        for key in a:
-            diff = first_difference(a[key], b[key], f"{path}[{key!r}]")
-            if diff:
-                return diff
-        return None
-    if isinstance(a, (tuple, list)) and isinstance(b, (tuple, list)):
-        if len(a) != len(b):
-            return f"{path}: lengths {len(a)} vs {len(b)}"
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            diff = first_difference(x, y, f"{path}[{i}]")
-            if diff:
-                return diff
-        return None
+def _leaf_difference(path: str, a: Any, b: Any) -> str | None:
     try:
         xa, xb = np.asarray(a), np.asarray(b)
         same = xa.shape == xb.shape and bool(np.array_equal(xa, xb, equal_nan=xa.dtype.kind == "f"))
     except (TypeError, ValueError):
         same = a == b
     return None if same else f"{path}: {fmt(a)} vs {fmt(b)}"
+
+
+#: check_env's wording: ``path['key']``, ``path[i]``; arrays compared exactly, NaN = NaN
+OUTPUT_DIFF = DiffStyle(
+    key=lambda path, k: f"{path}[{k!r}]", index=lambda path, i: f"{path}[{i}]",
+    keys=lambda path, a, b: f"{path}: keys {sorted(a)} vs {sorted(b)}",
+    length=lambda path, n, m: f"{path}: lengths {n} vs {m}", leaf=_leaf_difference)
+
+
+def first_difference(a: Any, b: Any, path: str) -> str | None:
+    """Where two (nested) outputs differ exactly, or None if they are identical."""
+    return first_nested_difference(a, b, path, OUTPUT_DIFF)
 
 
 @dataclass

@@ -41,6 +41,7 @@ Sweep files (TOML) are :mod:`safelsvi.running.sweep`'s: they expand to these spe
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import re
@@ -62,6 +63,7 @@ __all__ = [
     "RunSpec",
     "SpecError",
     "canonical_json",
+    "instance_label",
     "parse_seeds",
     "seed_sequence",
 ]
@@ -169,9 +171,16 @@ def _build_config(algorithm: str, hyper: Mapping[str, Any], episodes: int) -> An
 
 def seed_sequence(root_seed: int, seed: int) -> np.random.SeedSequence:
     """The one rule of a run's randomness: ``SeedSequence(root_seed, spawn_key=(seed,))``
-    (the module docstring says why); :meth:`RunSpec.seed_sequence` and the tuner's trials
-    on environment instances use it."""
+    (the module docstring says why); :meth:`RunSpec.seed_sequence` uses it."""
     return np.random.SeedSequence(root_seed, spawn_key=(seed,))
+
+
+def instance_label(env: Any) -> str:
+    """The name of an environment instance in the tables: its Gymnasium id, else its
+    class's name."""
+    base = getattr(env, "unwrapped", env)
+    spec = getattr(base, "spec", None)
+    return getattr(spec, "id", None) or type(base).__name__
 
 
 # ---------------------------------------------------------------------------- RunSpec
@@ -179,6 +188,10 @@ def seed_sequence(root_seed: int, seed: int) -> np.random.SeedSequence:
 class RunSpec:
     """One run: ``train(make(env, **env_kwargs), algorithm, episodes, seed=SeedSequence(
     root_seed, spawn_key=(seed,)), snapshot_episodes=..., **hyperparameters)``.
+
+    ``env`` may also be an environment instance (the Python API, as the tuner's
+    configurations allow): the run then trains on a deep copy of it, ``env`` becomes its
+    :func:`instance_label`, and the run cannot be rebuilt from its dict (no resume).
 
     Normalised on construction: ``env`` becomes the short id (``"Merge-v0"``),
     ``algorithm`` the command-line name, values JSON values, ``snapshot_episodes`` a
@@ -199,7 +212,11 @@ class RunSpec:
     config: Any = field(default=None, init=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
-        env = _resolve_env(self.env)
+        if isinstance(self.env, str):
+            env = _resolve_env(self.env)
+        else:  # an environment instance (the Python API): a copy of it is the environment
+            object.__setattr__(self, "_env", copy.deepcopy(self.env))
+            env = instance_label(self.env)
         algorithm = _resolve_algorithm(self.algorithm)
         if not isinstance(self.env_kwargs, Mapping):
             raise SpecError(f"env_kwargs must be a table, got {self.env_kwargs!r}")

@@ -32,7 +32,6 @@ collisions (episodes that end in one), over all episodes and seeds.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
@@ -46,6 +45,7 @@ from safelsvi.checks import check_env
 from safelsvi.envs import make
 from safelsvi.running.runner import run_experiment
 from safelsvi.running.spec import ExperimentSpec, RunSpec
+from safelsvi.studies.common import study_parser, write_page
 from safelsvi.studies.linear_benchmark import EVALUATION_SEEDS
 
 __all__ = [
@@ -239,23 +239,13 @@ def write_study(out: str | Path) -> Path:
     if skipped:
         lines.append(f"Not run, the sequential rule having stopped: tightenings {skipped} m.")
     lines += ["", f"![highway]({png.relative_to(out)})", ""]
-    path = out / "study.md"
-    path.write_text("\n".join(lines))
-    return path
+    return write_page(out / "study.md", lines)
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m safelsvi.studies.highway",
-                                     description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", required=True, type=Path)
-    parser.add_argument("--quick", action="store_true",
-                        help=f"{QUICK_SEEDS} seeds, {QUICK_EPISODES} episodes")
-    parser.add_argument("--episodes", type=int, default=None)
-    parser.add_argument("--seeds", type=int, default=None, metavar="N",
-                        help=f"the first N evaluation seeds (default {SEEDS})")
-    parser.add_argument("--backend", default="local")
-    parser.add_argument("--workers", type=int, default=None)
-    args = parser.parse_args(argv)
+    args = study_parser("python -m safelsvi.studies.highway", __doc__,
+                        f"{QUICK_SEEDS} seeds, {QUICK_EPISODES} episodes",
+                        f"the first N evaluation seeds (default {SEEDS})").parse_args(argv)
     episodes = args.episodes or (QUICK_EPISODES if args.quick else EPISODES)
     n_seeds = args.seeds or (QUICK_SEEDS if args.quick else SEEDS)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -33,7 +33,6 @@ regret on log-log axes beside the theorems' sqrt(K) rate, and the cumulative vio
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import math
@@ -48,6 +47,7 @@ from safelsvi.analysis import statistics
 from safelsvi.analysis.style import FULL_WIDTH_IN, new_figure, save
 from safelsvi.running.runner import run_experiment
 from safelsvi.running.spec import ExperimentSpec, RunSpec
+from safelsvi.studies.common import study_parser, write_page
 
 __all__ = [
     "DIMENSIONS",
@@ -258,24 +258,15 @@ def write_benchmark(out: str | Path) -> Path:
              f"regret per episode: {100 * worst:.2f}% of V*. Violations in all: "
              f"{sum(int(r['violations'].sum()) for r in rows)}.", "",
              *_table(rows), "", f"![regret]({png.relative_to(out)})", ""]
-    path = out / "benchmark.md"
-    path.write_text("\n".join(lines))
-    return path
+    return write_page(out / "benchmark.md", lines)
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m safelsvi.studies.linear_benchmark",
-                                     description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", required=True, type=Path)
+    parser = study_parser("python -m safelsvi.studies.linear_benchmark", __doc__,
+                          f"a few instances, 3 seeds, {QUICK_EPISODES} episodes",
+                          "the first N evaluation seeds (default: 3 with --quick, else 10)")
     parser.add_argument("--split", default="evaluation", choices=("tuning", "evaluation"))
-    parser.add_argument("--quick", action="store_true", help="a few instances, 3 seeds, "
-                        f"{QUICK_EPISODES} episodes")
-    parser.add_argument("--episodes", type=int, default=None)
-    parser.add_argument("--seeds", type=int, default=None, metavar="N",
-                        help="the first N evaluation seeds (default: 3 with --quick, else 10)")
     parser.add_argument("--preset", default=None, help="a preset instead of the default")
-    parser.add_argument("--backend", default="local")
-    parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args(argv)
     seeds = None if args.seeds is None else EVALUATION_SEEDS[:args.seeds]
     spec = benchmark_spec(args.split, args.quick, args.episodes, seeds, args.preset)

@@ -33,11 +33,9 @@ selected and the theory points marked) and ``tuning.md``.
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import re
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.agents import planned_phase2_start, train
+from safelsvi.agents import planned_phase2_start
 from safelsvi.agents.presets import TUNING_SEEDS
 from safelsvi.analysis.tune_plots import plot_sensitivity
 from safelsvi.analysis.tuning import SELECTION_FILE, TUNING_MD, tuning_section
@@ -56,9 +54,10 @@ from safelsvi.running.spec import (
     RunSpec,
     SpecError,
     canonical_json,
+    instance_label,
     parse_seeds,
-    seed_sequence,
 )
+from safelsvi.running.worker import execute_run
 from safelsvi.validation import is_int, is_real
 
 __all__ = [
@@ -143,11 +142,7 @@ class TuningConfiguration:
 
     @property
     def env_label(self) -> str:
-        if isinstance(self.env, str):
-            return self.env
-        spec = getattr(getattr(self.env, "unwrapped", self.env), "spec", None)
-        return getattr(spec, "id", None) or type(getattr(self.env, "unwrapped", self.env)
-                                                  ).__name__
+        return self.env if isinstance(self.env, str) else instance_label(self.env)
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "env": self.env_label, "env_kwargs": dict(self.env_kwargs),
@@ -295,17 +290,20 @@ def _declare(out: Path, study: TuningStudy) -> bool:
     return False
 
 
+def _trial_from_files(study: TuningStudy, run: RunSpec, runs_dir: Path,
+                      configuration: TuningConfiguration | None = None) -> dict[str, Any]:
+    """One trial's row from the files its run wrote (``runs_dir/<run_id>.parquet|json``)."""
+    table = results.read_table(runs_dir / f"{run.run_id}.parquet")
+    col = {name: table.column(name).to_numpy(zero_copy_only=False)
+           for name in ("phase", "regret", "return", "violations", "wall_time_s")}
+    cfg = json.loads((runs_dir / f"{run.run_id}.json").read_text())
+    return _trial_row(study, run, cfg, col["phase"], col["regret"], col["return"],
+                      col["violations"], col["wall_time_s"], configuration=configuration)
+
+
 def _trials_from_experiment(study: TuningStudy, trials_dir: Path) -> list[dict[str, Any]]:
-    spec = study.experiment()
-    rows = []
-    for run, run_id in zip(spec.runs, spec.run_ids, strict=True):
-        table = results.read_table(trials_dir / "runs" / f"{run_id}.parquet")
-        col = {name: table.column(name).to_numpy(zero_copy_only=False)
-               for name in ("phase", "regret", "return", "violations", "wall_time_s")}
-        cfg = json.loads((trials_dir / "runs" / f"{run_id}.json").read_text())
-        rows.append(_trial_row(study, run, cfg, col["phase"], col["regret"], col["return"],
-                               col["violations"], col["wall_time_s"]))
-    return rows
+    return [_trial_from_files(study, run, trials_dir / "runs")
+            for run in study.experiment().runs]
 
 
 def _configuration_of(study: TuningStudy, run: RunSpec) -> TuningConfiguration:
@@ -338,32 +336,22 @@ def _trial_row(study: TuningStudy, run: Any, cfg: Mapping[str, Any], phase: np.n
             "wall_time_s": float(np.sum(wall))}
 
 
-@dataclass
-class _InstanceRun:
-    env: str
-    algorithm: str
-    hyperparameters: dict[str, Any]
-    seed: int
-    episodes: int
-
-
-def _trials_in_process(study: TuningStudy, quiet: bool) -> list[dict[str, Any]]:
+def _trials_on_instances(study: TuningStudy, trials_dir: Path) -> list[dict[str, Any]]:
+    """The trials of a study with environment instances: each a RunSpec on a copy of its
+    instance, through the worker's ``execute_run`` (the path of every run), in this
+    process; configuration i writes under ``trials_dir/instance-<i>/runs``."""
     rows = []
-    for c in study.configurations:
+    for i, c in enumerate(study.configurations):
+        runs_dir = trials_dir / f"instance-{i}" / "runs"
+        runs_dir.mkdir(parents=True, exist_ok=True)
         for point in study.points:
             for seed in study.tuning_seeds:
-                env = copy.deepcopy(c.env) if not isinstance(c.env, str) else c.env
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    record = train(env, c.algorithm, c.episodes,
-                                   seed=seed_sequence(study.root_seed, seed),
-                                   **c.hyperparameters, **point)
-                cfg = {**record.config, "optimal_value": record.optimal_value}
-                run = _InstanceRun(c.env_label, c.algorithm, {**c.hyperparameters, **point},
-                                   seed, c.episodes)
-                rows.append(_trial_row(study, run, cfg, record["phase"], record["regret"],
-                                       record["return"], record["violations"],
-                                       record["wall_time_s"], configuration=c))
+                run = RunSpec(c.env, dict(c.env_kwargs), c.algorithm,
+                              {**c.hyperparameters, **point}, seed, c.episodes)
+                execute_run({"spec": run, "run_id": run.run_id, "setting": "",
+                             "root_seed": study.root_seed, "runs_dir": str(runs_dir),
+                             "swept": [], "write": True})
+                rows.append(_trial_from_files(study, run, runs_dir, configuration=c))
     return rows
 
 
@@ -448,7 +436,7 @@ def run_study(study: TuningStudy, out_dir: str | Path, *, backend: str = "local"
                        ray_address=ray_address, quiet=quiet)
         rows = _trials_from_experiment(study, out / "trials")
     else:
-        rows = _trials_in_process(study, quiet)
+        rows = _trials_on_instances(study, out / "trials")
     results.atomic_write_bytes(out / TRIALS_FILE, results.table_bytes(_trials_table(rows)))
     selection = summarize_trials(study, rows)
     results.atomic_write_bytes(out / SELECTION_FILE, results.json_bytes(selection))
