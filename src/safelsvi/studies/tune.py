@@ -326,7 +326,7 @@ def _trial_row(study: TuningStudy, run: Any, cfg: Mapping[str, Any], phase: np.n
     point = {k: float(run.hyperparameters[k]) for k in study.grid}
     phase2 = np.asarray(phase) == 2
     return {"configuration": c.name, "env": c.env_label, "algorithm": c.algorithm,
-            "k_prime": c.phase2_start, **point, "seed": int(run.seed), "objective": value,
+            "phase2_start": c.phase2_start, **point, "seed": int(run.seed), "objective": value,
             "objective_kind": kind,
             "phase2_regret_per_episode": float(np.mean(np.asarray(regret)[phase2]))
             if phase2.any() else math.nan,
