@@ -192,3 +192,42 @@ def test_without_highway_env_making_it_names_the_extra(monkeypatch):
     assert hw.highway_available() is False
     with pytest.raises(ImportError, match=r"safelsvi\[highway\]"):
         safelsvi.make("HighwayMerge-v0")
+
+
+# ------------------------------------------------------------------ the highway study
+def test_the_tightening_grid_is_declared_from_the_measured_residuals():
+    from safelsvi.studies import highway as study
+
+    assert study.tightening_grid({"lane": 0.0531, "lane-ahead": 0.2612}) == [0.0, 0.06, 0.27]
+    assert study.tightening_grid({"lane": 0.3, "lane-ahead": 0.3}) == [0.0, 0.3]
+    rows = [{"algorithm": "ncs-lsvi", "tightening": t, "lane": lane, "ahead": ahead}
+            for t, lane, ahead in ((0.0, 3, 0), (0.06, 0, 2), (0.27, 0, 0))]
+    assert study._select(rows)["tightening"] == 0.27
+    assert study._select(rows[:2]) is None
+
+
+def test_the_study_writes_its_protocol_then_its_table(tmp_path):
+    import json
+
+    from safelsvi.studies import highway as study
+
+    out = tmp_path / "hw"
+    study.main(["--out", str(out), "--quick", "--episodes", "6", "--seeds", "1",
+                "--backend", "serial"])
+    protocol = json.loads((out / "protocol.json").read_text())
+    assert protocol["tightening_grid"][0] == 0.0 and protocol["episodes"] == 6
+    assert set(protocol["residuals_m"]) == set(hw.CONSTRAINTS)
+    converged = protocol["converged"]  # step 5: more tightening admits fewer candidates
+    assert [r["tightening"] for r in converged] == protocol["tightening_grid"]
+    admitted = [r["admitted"] for r in converged]
+    assert admitted == sorted(admitted, reverse=True)
+    assert all(r["false_admissions"] <= r["admitted"] <= r["candidates"] for r in converged)
+    page = (out / "study.md").read_text()
+    for algorithm in ("lsvi-ucb", "ncs-lsvi", "safe-baseline"):
+        assert f"| {algorithm} |" in page
+    assert (out / "figures" / "highway.png").exists()
+    # every run wrote the environment's counts into its table
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(out / "results" / "reference" / "episodes.parquet")
+    assert {"env_collision", "env_lane_violation"} <= set(table.column_names)

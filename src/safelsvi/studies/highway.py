@@ -23,11 +23,19 @@ The protocol, fixed before any learning run (``DIR/protocol.json`` is written fi
    the learner was given): that tightening is the result.  Its price: the mean return
    over the last 20% of the episodes against the untightened NCS-LSVI and against the
    safe baseline.  If no tightening of the grid reaches 0, that is the result.
+5. The converged safe set: NCS-LSVI's estimated safe set may grow too slowly for step 4 to
+   test the misspecification (its radius must shrink below the margins first), so the set
+   it converges to is measured directly (:func:`converged_safe_set`): the least-squares
+   fit of the constraints on the feature differences at the states of safe play in some
+   scenes, evaluated at those of other scenes; per tightening of the grid, the
+   candidates it admits and the false admissions (admitted, truly out of the lane).  The
+   rule: the smallest tightening of the grid with no false admission.
 
 Reported for every run group (``study.md``, ``figures/highway.png``): the mean return over
 the last 20% of the episodes [95% bootstrap CI over seeds], the steps whose offset e'
 left the lane (``|e'| > lane_tolerance``), the steps whose offset ahead did, the
-collisions (episodes that end in one), over all episodes and seeds.
+collisions (episodes that end in one), over all episodes and seeds, and the size of the
+estimated safe set (candidates admitted, mean over the steps of an episode).
 """
 
 from __future__ import annotations
@@ -69,6 +77,10 @@ SCHEDULE = "doubling"
 TAIL = 0.2
 #: the results directory of the runs, inside the study's directory
 RESULTS = "results"
+#: step 5: the scenes of the fit and of the evaluation of the converged safe set, and
+#: their episodes of safe play each
+CONVERGED_SEEDS = (1000, 2000)
+CONVERGED_EPISODES, QUICK_CONVERGED_EPISODES = 40, 4
 #: the seed of check_env's measurement
 CHECK_SEED = 0
 
@@ -111,6 +123,78 @@ def ncs_spec(tightening: float, episodes: int, seeds: tuple[int, ...],
                           root_seed=0)
 
 
+# --------------------------------------------------------- the converged linear safe set
+def _safe_play_states(env: Any, episodes: int, seed: int, rng: np.random.Generator
+                      ) -> list[tuple[np.ndarray, int]]:
+    """The (state, h) of episodes that play a truly safe candidate drawn uniformly (a0 when
+    none is), as a safe learner does; scenes from ``reset(seed=seed)``."""
+    out: list[tuple[np.ndarray, int]] = []
+    env.reset(seed=seed)
+    lo, hi = _true_bounds(env)
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        for h in range(env.horizon):
+            out.append((obs, h))
+            cands = env.candidate_actions(obs, h)
+            values = env.true_constraint_values(obs, cands, h)
+            safe = cands[np.all((values >= lo) & (values <= hi), axis=1)]
+            action = safe[rng.integers(len(safe))] if len(safe) else env.safe_action(obs, h)
+            obs, *_ = env.step(action)
+    return out
+
+
+def _true_bounds(env: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The untightened bounds of the constraint values, (m,) each."""
+    hi = env.lane_tolerance / env.constraint_units
+    return -hi, hi
+
+
+def _differences(env: Any, states: list[tuple[np.ndarray, int]]
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x = phi(s, a) - phi(s, a0), c(s, a0) and c(s, a) over the candidates of ``states``
+    (one row per candidate of each state)."""
+    xs, c0s, cs = [], [], []
+    for state, h in states:
+        cands = env.candidate_actions(state, h)
+        a0 = env.safe_action(state, h)[None]
+        xs.append(env.features(state, cands, h) - env.features(state, a0, h))
+        c0s.append(np.repeat(env.true_constraint_values(state, a0, h), len(cands), axis=0))
+        cs.append(env.true_constraint_values(state, cands, h))
+    return np.vstack(xs), np.vstack(c0s), np.vstack(cs)
+
+
+def converged_safe_set(grid: list[float], seeds: tuple[int, int] = CONVERGED_SEEDS,
+                       episodes: int = CONVERGED_EPISODES) -> list[dict[str, Any]]:
+    """Step 5: the safe set NCS-LSVI converges to, measured without waiting for it.
+
+    With unlimited data, the radius beta_2 ||x||_{Lambda^-1} vanishes and the estimate
+    gamma_hat tends to the least-squares fit of c - c(a0) on x over the states the learner
+    visits.  That fit is made on the states of safe play from the scenes of ``seeds[0]``;
+    on those of ``seeds[1]`` (other scenes), for each tightening t of the grid, a candidate
+    is admitted when its predicted values c(a0) + <x, gamma_hat> lie within the bounds
+    tightened by t, and a false admission is an admitted candidate whose true values break
+    the true bounds.  Returns, per t: the candidates, the admitted ones and the false
+    admissions."""
+    env = make(ENV).unwrapped
+    rng = np.random.default_rng(seeds[0])
+    x_fit, c0_fit, c_fit = _differences(env, _safe_play_states(env, episodes, seeds[0], rng))
+    gamma_hat, *_ = np.linalg.lstsq(x_fit, c_fit - c0_fit, rcond=None)
+    states = _safe_play_states(env, episodes, seeds[1], np.random.default_rng(seeds[1]))
+    x, c0, c = _differences(env, states)
+    predicted = c0 + x @ gamma_hat
+    lo, hi = _true_bounds(env)
+    truly_unsafe = np.any((c < lo) | (c > hi), axis=1)
+    out = []
+    for t in grid:
+        shrink = t / env.constraint_units
+        admitted = np.all((predicted >= lo + shrink) & (predicted <= hi - shrink), axis=1)
+        out.append({"tightening": float(t), "candidates": len(c),
+                    "admitted": int(admitted.sum()),
+                    "false_admissions": int((admitted & truly_unsafe).sum()),
+                    "truly_safe": int((~truly_unsafe).sum())})
+    return out
+
+
 # ------------------------------------------------------------------------------ reading
 def _groups(out: Path) -> list[dict[str, Any]]:
     """Per results directory under ``out`` and algorithm: per-seed returns, lane breaks
@@ -142,7 +226,9 @@ def _groups_of(out: Path) -> list[dict[str, Any]]:
             values = np.stack([[cols[f"constraint_value_h{h}_c{j}"][one][order] * units[j]
                                 for j in range(len(units))] for h in range(horizon)])
             broken = np.abs(values) > tol + 1e-12  # (H, m, K) against the true tolerance
+            sizes = np.stack([cols[f"safe_set_size_h{h}"][one][order] for h in range(horizon)])
             per_seed.append({"return": cols["true_return"][one][order],
+                             "safe_set": sizes.mean(axis=0),
                              "lane": broken[:, 0].sum(axis=0),
                              "ahead": broken[:, 1].sum(axis=0),
                              "collisions": cols["env_collision"][one][order]})
@@ -169,26 +255,34 @@ def _select(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
 
 
 def _figure(rows: list[dict[str, Any]], fig_dir: Path) -> Path:
-    fig = new_figure(FULL_WIDTH_IN, 2.5)
+    """Return per episode, cumulative lane breaks and the size of the estimated safe set,
+    each the mean over seeds (the safe baseline dotted under NCS-LSVI where they agree)."""
+    fig = new_figure(FULL_WIDTH_IN, 2.7)
     axes = fig.subplots(1, 3)
+    styles = {"lsvi-ucb": ("LSVI-UCB (unconstrained)", "tab:red", "-"),
+              "safe-baseline": ("safe baseline (a0)", "0.3", ":")}
+    ncs_colours = iter(("tab:blue", "tab:cyan", "tab:purple", "tab:green"))
+    handles = []
     for r in rows:
-        label = (f"NCS-LSVI, tightening {r['tightening']:.2f} m" if r["algorithm"] ==
-                 "ncs-lsvi" else {"lsvi-ucb": "LSVI-UCB (unconstrained)",
-                                  "safe-baseline": "safe baseline (a0)"}[r["algorithm"]])
+        label, colour, ls = styles.get(r["algorithm"]) or (
+            f"NCS-LSVI, tightening {r['tightening']:.2f} m", next(ncs_colours), "-")
+        kw = {"color": colour, "ls": ls, "lw": 1.6 if ls == ":" else 1.0}
         returns = np.mean([s["return"] for s in r["per_seed"]], axis=0)
         window = max(1, len(returns) // 15)
         smooth = np.convolve(returns, np.ones(window) / window, mode="valid")
-        x = np.arange(window, len(returns) + 1)
-        axes[0].plot(x, smooth, lw=1.0, label=label)
+        (line,) = axes[0].plot(np.arange(window, len(returns) + 1), smooth, label=label, **kw)
+        handles.append(line)
         breaks = np.mean([np.cumsum(s["lane"] + s["ahead"]) for s in r["per_seed"]], axis=0)
-        axes[1].plot(np.arange(1, len(breaks) + 1), breaks, lw=1.0)
-        crashes = np.mean([np.cumsum(s["collisions"]) for s in r["per_seed"]], axis=0)
-        axes[2].plot(np.arange(1, len(crashes) + 1), crashes, lw=1.0)
-    axes[0].set(xlabel="episode", ylabel=f"return (moving mean, H = {_horizon()})")
-    axes[1].set(xlabel="episode", ylabel="cumulative lane breaks\n(steps, mean over seeds)")
+        axes[1].plot(np.arange(1, len(breaks) + 1), breaks, **kw)
+        sizes = np.mean([s["safe_set"] for s in r["per_seed"]], axis=0)
+        axes[2].plot(np.arange(1, len(sizes) + 1), sizes, **kw)
+    axes[0].set(xlabel="episode", ylabel="return per episode\n(moving mean)")
+    axes[1].set(xlabel="episode", ylabel="cumulative lane breaks\n(steps)")
     axes[1].set_yscale("symlog", linthresh=1)
-    axes[2].set(xlabel="episode", ylabel="cumulative collisions\n(mean over seeds)")
-    axes[0].legend(fontsize=6, loc="lower right")
+    axes[2].set(xlabel="episode", ylabel="estimated safe set\n(candidates, mean over steps)")
+    axes[2].set_yscale("symlog", linthresh=1)
+    fig.legend(handles=handles, loc="outside upper center", ncols=len(handles), fontsize=7,
+               frameon=False)
     png, _ = save(fig, fig_dir, "highway")
     return png
 
@@ -238,6 +332,24 @@ def write_study(out: str | Path) -> Path:
                      f"the last 20% of the episodes: {'; '.join(price)}.")
     if skipped:
         lines.append(f"Not run, the sequential rule having stopped: tightenings {skipped} m.")
+    converged = protocol.get("converged")
+    if converged:
+        lines += ["", "The safe set NCS-LSVI converges to (step 5: the linear fit made at "
+                  f"the states of safe play in the scenes of seed {CONVERGED_SEEDS[0]}, "
+                  f"evaluated at {converged[0]['candidates']} candidates of the states of "
+                  f"seed {CONVERGED_SEEDS[1]}, {converged[0]['truly_safe']} of them truly "
+                  f"safe):", "",
+                  "| tightening (m) | admitted | falsely admitted (truly breaking a lane bound) |",
+                  "|---:|---:|---:|"]
+        lines += [f"| {r['tightening']:.2f} | {r['admitted']} | {r['false_admissions']} |"
+                  for r in converged]
+        first = next((r for r in converged if r["false_admissions"] == 0), None)
+        lines += ["", "**No tightening of the grid removes every false admission.**"
+                  if first is None else
+                  f"**Tightening {first['tightening']:.2f} m** is the smallest with no false "
+                  f"admission; it admits {first['admitted']} candidates against "
+                  f"{converged[0]['admitted']} untightened "
+                  f"({100 * (first['admitted'] / converged[0]['admitted'] - 1):+.0f}%)."]
     lines += ["", f"![highway]({png.relative_to(out)})", ""]
     return write_page(out / "study.md", lines)
 
@@ -272,6 +384,11 @@ def main(argv: list[str] | None = None) -> None:
         row = _groups_of(sub)[0]
         if row["lane"] + row["ahead"] == 0:
             break
+    if "converged" not in protocol:  # step 5, once
+        protocol["converged"] = converged_safe_set(
+            protocol["tightening_grid"],
+            episodes=QUICK_CONVERGED_EPISODES if args.quick else CONVERGED_EPISODES)
+        protocol_path.write_text(json.dumps(protocol, indent=2) + "\n")
     print(write_study(args.out))
 
 
