@@ -28,6 +28,36 @@ def test_linear_mdp_is_exactly_linear():
     assert mis["reward"]["max_residual"] < 1e-12
     assert mis["transitions"]["max_residual"] < 1e-12
     assert "best linear fit of P" in str(report)
+    # the constraint, fitted on the differences x = phi - phi(a0) the safe set sees
+    (cost,) = mis["constraint"]
+    assert cost["name"] == "cost" and cost["max_residual"] < 1e-12
+
+
+def test_a_constraint_that_is_not_linear_leaves_the_residual_of_its_best_fit():
+    """The example robot with its wear squared: the fit of c - c(a0) on x (no intercept)
+    leaves a residual (the fit itself is checked against a closed form above)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    from custom_env import RingRobotEnv
+
+    class Squared(RingRobotEnv):
+        declared_assumptions = ("2.3",)  # no longer a linear constraint: 2.1 not claimed
+        mu = theta = gamma = None  # no exact model to check either
+
+        def true_constraint_values(self, state, actions, h):
+            wear = self.features(state, actions, h) @ (self.step_factor[h] * self._gamma)
+            return (wear ** 2)[:, None]
+
+        def safe_action_constraint_values(self, state, h):
+            return self.true_constraint_values(state, self.safe_action(state, h)[None], h)[0]
+
+    env = Squared()
+    report = safelsvi.check_env(env)
+    (fit,) = report.misspecification["constraint"]
+    assert fit["max_residual"] > 1e-3 and fit["rank"] >= 1
+    assert "constraint 'wear'" in str(report)
 
 
 @pytest.mark.parametrize("env_id", ["Merge-v0", "MergeStarConvex-v0"])
