@@ -175,6 +175,13 @@ def seed_sequence(root_seed: int, seed: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(root_seed, spawn_key=(seed,))
 
 
+def _set(spec: Any, **values: Any) -> None:
+    """Set fields of a frozen spec while it is built (its normalised values, its caches):
+    the one place the specs bypass their frozenness."""
+    for name, value in values.items():
+        object.__setattr__(spec, name, value)
+
+
 def instance_label(env: Any) -> str:
     """The name of an environment instance in the tables: its Gymnasium id, else its
     class's name."""
@@ -215,7 +222,7 @@ class RunSpec:
         if isinstance(self.env, str):
             env = _resolve_env(self.env)
         else:  # an environment instance (the Python API): a copy of it is the environment
-            object.__setattr__(self, "_env", copy.deepcopy(self.env))
+            _set(self, _env=copy.deepcopy(self.env))
             env = instance_label(self.env)
         algorithm = _resolve_algorithm(self.algorithm)
         if not isinstance(self.env_kwargs, Mapping):
@@ -240,18 +247,15 @@ class RunSpec:
             raise SpecError(f"snapshot episode {snaps[-1]} is not below episodes={episodes} "
                             f"(0-based)")
         config = _build_config(algorithm, hyper, episodes)
-        for name, value in (("env", env), ("algorithm", algorithm), ("env_kwargs", env_kwargs),
-                            ("hyperparameters", hyper), ("seed", seed),
-                            ("episodes", episodes), ("snapshot_episodes", snaps),
-                            ("config", config)):
-            object.__setattr__(self, name, value)
+        _set(self, env=env, algorithm=algorithm, env_kwargs=env_kwargs, hyperparameters=hyper,
+             seed=seed, episodes=episodes, snapshot_episodes=snaps, config=config)
 
     def environment(self) -> Any:
         """The run's environment, built once (``make(env, **env_kwargs)``) and kept."""
         env = self.__dict__.get("_env")
         if env is None:
             env = make(self.env, **_to_python(self.env_kwargs))
-            object.__setattr__(self, "_env", env)
+            _set(self, _env=env)
         return env
 
     def to_dict(self) -> dict[str, Any]:
@@ -314,19 +318,18 @@ class ExperimentSpec:
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name.strip():
             raise SpecError(f"name must be a non-empty string, got {self.name!r}")
-        object.__setattr__(self, "root_seed", _check_int(self.root_seed, "root_seed"))
+        _set(self, root_seed=_check_int(self.root_seed, "root_seed"))
         runs = []
         for run in self.runs:
             runs.append(run if isinstance(run, RunSpec) else RunSpec.from_dict(run))
         if not runs:
             raise SpecError("the experiment has no runs")
-        object.__setattr__(self, "runs", runs)
+        _set(self, runs=runs)
         _validate_values(runs)
         swept, env_swept = _swept(runs)
-        object.__setattr__(self, "_swept", swept)
-        object.__setattr__(self, "_env_swept", env_swept)
+        _set(self, _swept=swept, _env_swept=env_swept)
         labels = [_setting(run, swept, env_swept) for run in runs]
-        object.__setattr__(self, "_settings", labels)
+        _set(self, _settings=labels)
         _check_distinct(runs, labels)
 
     # ---------------------------------------------------------------- derived views
@@ -409,7 +412,7 @@ def _validate_values(runs: Sequence[RunSpec]) -> None:
                 raise SpecError(f"{run.env} env_kwargs: {_one_line(exc) or type(exc).__name__}"
                                 ) from None
         elif "_env" not in run.__dict__:
-            object.__setattr__(run, "_env", envs[env_key])
+            _set(run, _env=envs[env_key])
         agent_key = canonical_json([env_key, run.algorithm, run.hyperparameters,
                                     run.episodes])
         if agent_key in agents:
