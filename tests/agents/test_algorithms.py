@@ -203,7 +203,8 @@ def test_exact_gamma_and_zero_radius_give_the_true_safe_set():
     env = MergeEnv(collav=True)
     agent = NCSLSVI(env, k_prime=0, beta_2=0.0, episodes=10)
     obs, _ = env.reset(seed=0)
-    agent._resolve(obs)
+    with pytest.warns(GuaranteeWarning, match="beta_2=0.0"):  # a zero radius voids it
+        agent._resolve(obs)
     gamma_star = np.array([0, 1, 0, 1, 0, 0.5]) / env.feature_scale
     for h in range(env.horizon):
         agent.steps[h].g_reg.estimate = lambda g=gamma_star: g[:, None]
