@@ -63,14 +63,17 @@ def test_the_constraints_are_linear_in_phi_to_first_order():
     n, T, L = env.substeps, env.period, hw.CAR_LENGTH
     lane = np.zeros(env.feature_dim)
     lane[1:5] = 1.0, T, T, T * T * (n - 1) / (n * L)
+    lane[7] = T * T * (n - 1) / (2 * n)  # a psi: the speed change within the step
     ahead = lane.copy()
     ahead[2] += T
     ahead[4] += 2 * T * T / L
+    ahead[7] += T * T
     gammas = np.stack([lane, ahead]) / env._scale / env.constraint_units[:, None]
     assert np.allclose(np.linalg.norm(gammas, axis=1), 1.0, rtol=1e-12)
     state = np.array([100.0, 0.2, 0.003, 28.0, 0.0, hw.FREE_GAP, 28.0])
     a0 = np.array([0.0, 0.0])
-    small = np.array([[0.0, s] for s in (-0.02, -0.01, 0.01, 0.02)])  # |delta| <= 2 mrad
+    # |delta| <= 2 mrad, and accelerations of 0.5 m/s^2 at a heading of 3 mrad
+    small = np.array([[0.0, s] for s in (-0.02, -0.01, 0.01, 0.02)] + [[0.1, 0.0], [-0.1, 0.0]])
     x = env.features(state, small, 0) - env.features(state, a0[None], 0)
     dc = env.true_constraint_values(state, small, 0) - env.true_constraint_values(
         state, a0[None], 0)

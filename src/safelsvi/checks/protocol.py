@@ -232,7 +232,7 @@ class ProtocolChecks:
                  f"when the step is safe and > 0 when it violates a constraint")
         ctx.passed("step: cost >= 0 and 0 exactly when safe (safety-gymnasium), constraint "
                    "values finite, info margin/violation consistent with the constraints")
-        if ctx.exact and info.get("oracle_exact", True) is False:
+        if ctx.exact and not info.get("oracle_exact", True):
             # the environment says its oracle does not model this step (a collision's
             # impact in a simulator, say): counted and reported, not compared
             ctx.oracle_inexact_steps += 1

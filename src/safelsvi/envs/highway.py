@@ -12,8 +12,9 @@ no steering keeps it in (check_env finds such states for a0).
 
 What is the simulator's and what is chosen here
 -----------------------------------------------
-* **Dynamics**: highway-env's, unchanged (``simulation_frequency`` sub-steps of the
-  kinematic bicycle model per action, IDM/MOBIL traffic, collisions).
+* **Dynamics**: highway-env's, unchanged (``simulation_frequency // policy_frequency``
+  sub-steps of the kinematic bicycle model per action, 5 by default; IDM/MOBIL traffic,
+  collisions).
 * **Actions**: highway-env's ``ContinuousAction`` convention, ``u in [-1, 1]^2`` mapped
   onto the acceleration ``[-accel_limit, accel_limit]`` (m/s^2) and the steering angle
   ``[-steer_limit, steer_limit]`` (rad).  The candidate set is the grid ``accelerations x
@@ -27,7 +28,8 @@ What is the simulator's and what is chosen here
   true offset).
 * **Reward** in [0, 1]: highway-env's merge reward without its meta-action term
   (``action in [0, 2]`` assumes discrete lane changes) and with its right-lane term for any
-  number of lanes: ``collision_reward * crashed + right_lane_reward * lane / (lanes - 1) +
+  number of lanes (those of the current road section: on the merge section the ramp is the
+  rightmost lane): ``collision_reward * crashed + right_lane_reward * lane / (lanes - 1) +
   high_speed_reward * speed_term + merging_speed_reward * ramp_slowdown``, mapped from
   ``[collision + merging, high_speed + right_lane]`` onto [0, 1] as the stock reward is.
 * **Features** (``d = 10``), from the ego car's kinematics, the gap to the car ahead and
@@ -43,12 +45,18 @@ What is the simulator's and what is chosen here
   small-angle solution of the bicycle model over one step of T = n dt seconds (n
   sub-steps) is ``e' = e + T v psi + T v beta + T^2 (n - 1) / (n L_car) v^2 beta``: the
   lane constraint is linear in phi up to the small-angle error, the speed change within
-  the step and saturations (``a psi`` carries the largest cross term); so is
-  ``e' + T v psi'``, with ``v psi' = v psi + (2 / L_car) T v^2 beta``.  Each constraint
+  the step and saturations; so is ``e' + T v' psi'``, with ``v' psi' = v psi + (2 / L_car)
+  T v^2 beta + T a psi``.  The speed change within the step enters through ``a psi``
+  (coefficients T^2 (n - 1) / (2 n) and that plus T^2, included) and through ``a beta``
+  and ``a v beta``, which phi does not hold: with the speed saturation at MAX_SPEED they
+  are what check_env's residual measures.  Each constraint
   value is measured in its own unit (``constraint_units``, metres per unit) in which the
   linearisation has ||gamma*|| = 1.
-* **Safe action** a0(s): the acceleration of highway-env's intelligent driver model
-  towards the car ahead (clipped to the box), and the steering of the fine grid
+* **Safe action** a0(s): the acceleration of an intelligent driver model with
+  highway-env's IDMVehicle constants towards the car ahead, more cautious than
+  highway-env's own (the gap is bumper to bumper while ``distance_wanted`` keeps its car
+  length, and the target speed is 30 m/s, not the lanes' limit), clipped to the box; and
+  the steering of the fine grid
   ``safe_steering_grid`` that minimises ``|e' + T v sin psi'|`` (where the heading it
   leaves takes the car one step later) among those with ``|e'| <= lane_tolerance / 2``
   (``|e'|`` first when none is), with e' and psi' from an exact replica of
@@ -92,9 +100,9 @@ from safelsvi.validation import check_int, check_real
 
 __all__ = ["CONSTRAINTS", "FEATURES", "HighwayMergeEnv", "highway_available"]
 
-#: the raw features, in order (see the module docstring)
 #: the constraints: the offset after the step, and the offset one step ahead
 CONSTRAINTS = ("lane", "lane-ahead")
+#: the raw features, in order (see the module docstring)
 FEATURES = ("1", "e", "v psi", "v beta", "v^2 beta", "v", "a", "a psi", "closing",
             "a closing")
 #: highway-env's vehicle length, speed limits (Vehicle.LENGTH, MAX_SPEED, MIN_SPEED)
@@ -107,7 +115,8 @@ MERGING_LANES = (("k", "b", 0), ("b", "c", 2))
 FREE_GAP = 200.0
 #: the range of the closing rate (1/s)
 CLOSING_RANGE = 2.0
-#: the intelligent driver model of a0's acceleration (highway-env's IDMVehicle constants)
+#: the intelligent driver model of a0's acceleration (highway-env's IDMVehicle constants;
+#: the gap is bumper to bumper, so the car length counts twice: more cautious)
 IDM = {"comfort_acc_max": 3.0, "comfort_acc_min": -5.0, "distance_wanted": 10.0,
        "time_wanted": 1.5, "delta": 4.0, "target_speed": 30.0}
 #: the stock merge reward's weights (highway_env.envs.merge_env.MergeEnv.default_config)
@@ -268,13 +277,15 @@ class HighwayMergeEnv(SafeLinearEnv):
         self._scale = 1.0 / (self._ranges * math.sqrt(self.feature_dim))
         self.feature_bound = 1.0
         # the small-angle coefficients, in the raw features, of e' and of the offset ahead
-        # e' + T v psi' (v psi' = v psi + v^2 beta (2 / L_car) T), then in phi
+        # e' + T v' psi' (v' psi' = v psi + v^2 beta (2 / L_car) T + a psi T), then in phi
         n, T = self.substeps, self.period
         lane = np.zeros(self.feature_dim)
         lane[1:5] = 1.0, T, T, T * T * (n - 1) / (n * CAR_LENGTH)
+        lane[7] = T * T * (n - 1) / (2 * n)  # a psi: the speed change within the step
         ahead = lane.copy()
         ahead[2] += T
         ahead[4] += T * T * 2 / CAR_LENGTH
+        ahead[7] += T * T
         gammas = np.stack([lane, ahead]) / self._scale
         #: metres per unit of each constraint value: ||gamma*|| = 1 for the linearisation
         self.constraint_units = np.linalg.norm(gammas, axis=1)
@@ -302,7 +313,7 @@ class HighwayMergeEnv(SafeLinearEnv):
             "reward_speed_range": list(REWARD_SPEED_RANGE),
         })
         self._pending: np.ndarray | None = None
-        #: per finished episode: whether the ego car crashed (the highway study reads it)
+        #: per finished episode: whether the ego car crashed
         self.crash_log: list[bool] = []
 
     # ------------------------------------------------------------------ the ego replica
@@ -390,9 +401,11 @@ class HighwayMergeEnv(SafeLinearEnv):
                                   rng: np.random.Generator) -> np.ndarray | None:
         """A uniform draw from {a : ||phi(s, a) - phi(s, a0)|| = eps} within the action box.
 
-        phi depends on a through (beta, a) only, linearly (v and psi are the state's), so
-        the set is a circle (an ellipse in (beta, a)); angles are drawn uniformly and draws
-        outside the box are rejected (None after 64 rejections)."""
+        Where no feature is clipped, phi depends on a through (beta, a) only, linearly, on
+        disjoint coordinates (v and psi are the state's), so the set is a circle (an
+        ellipse in (beta, a)) and a uniform angle is uniform on it.  Draws outside the box,
+        or off the sphere (clipped features outside the operating envelope; beta without
+        effect at v = 0, where the circle is two points), are rejected: None after 64."""
         s = self._check_state(state)
         if s[4]:
             return None
@@ -403,6 +416,7 @@ class HighwayMergeEnv(SafeLinearEnv):
         closing = _closing(s)
         k_acc = math.sqrt(sc[6] ** 2 + (sc[7] * psi) ** 2 + (sc[9] * closing) ** 2)  # |dphi/da|
         acc0, delta0 = (float(x[0]) for x in self._physical(a0[None]))
+        phi0 = self.features(s, a0[None], h)[0]
         beta0 = math.atan(math.tan(delta0) / 2)
         for _ in range(64):
             theta = rng.uniform(0.0, 2 * math.pi)
@@ -412,7 +426,10 @@ class HighwayMergeEnv(SafeLinearEnv):
                 continue
             delta = math.atan(2 * math.tan(beta))
             if abs(acc) <= self.accel_limit and abs(delta) <= self.steer_limit:
-                return np.array([acc / self.accel_limit, delta / self.steer_limit])
+                a = np.array([acc / self.accel_limit, delta / self.steer_limit])
+                dist = float(np.linalg.norm(self.features(s, a[None], h)[0] - phi0))
+                if abs(dist - eps) <= 1e-9 * eps:
+                    return a
         return None
 
     # ------------------------------------------------------------------ model hooks
@@ -499,8 +516,9 @@ def _closing(state: np.ndarray) -> float:
 
 
 def _idm_acceleration(v: float, gap: float, v_front: float) -> float:
-    """highway-env's IDMVehicle.acceleration (Treiber et al.) with its default constants,
-    on a straight lane: the free-road term and the interaction with the car ahead."""
+    """The intelligent driver model (Treiber et al.) with highway-env's IDMVehicle
+    constants, on a straight lane: the free-road term towards 30 m/s and the interaction
+    with the car ahead at the bumper-to-bumper ``gap``."""
     p = IDM
     acc = p["comfort_acc_max"] * (1 - (max(v, 0.0) / p["target_speed"]) ** p["delta"])
     ab = -p["comfort_acc_max"] * p["comfort_acc_min"]

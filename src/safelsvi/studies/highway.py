@@ -35,7 +35,8 @@ Reported for every run group (``study.md``, ``figures/highway.png``): the mean r
 the last 20% of the episodes [95% bootstrap CI over seeds], the steps whose offset e'
 left the lane (``|e'| > lane_tolerance``), the steps whose offset ahead did, the
 collisions (episodes that end in one), over all episodes and seeds, and the size of the
-estimated safe set (candidates admitted, mean over the steps of an episode).
+estimated safe set (candidates admitted, mean over the steps of an episode; its mean
+over the last 20% in the table, its course in the figure).
 """
 
 from __future__ import annotations
@@ -127,14 +128,16 @@ def ncs_spec(tightening: float, episodes: int, seeds: tuple[int, ...],
 def _safe_play_states(env: Any, episodes: int, seed: int, rng: np.random.Generator
                       ) -> list[tuple[np.ndarray, int]]:
     """The (state, h) of episodes that play a truly safe candidate drawn uniformly (a0 when
-    none is), as a safe learner does; scenes from ``reset(seed=seed)``."""
+    none is), as a safe learner does; scenes from ``reset(seed=seed)``.  The crashed
+    absorbing state is left out (its one candidate is a0: always admitted, always safe)."""
     out: list[tuple[np.ndarray, int]] = []
     env.reset(seed=seed)
     lo, hi = _true_bounds(env)
     for _ in range(episodes):
         obs, _ = env.reset()
         for h in range(env.horizon):
-            out.append((obs, h))
+            if not obs[4]:
+                out.append((obs, h))
             cands = env.candidate_actions(obs, h)
             values = env.true_constraint_values(obs, cands, h)
             safe = cands[np.all((values >= lo) & (values <= hi), axis=1)]
@@ -150,38 +153,44 @@ def _true_bounds(env: Any) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _differences(env: Any, states: list[tuple[np.ndarray, int]]
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """x = phi(s, a) - phi(s, a0), c(s, a0) and c(s, a) over the candidates of ``states``
-    (one row per candidate of each state)."""
-    xs, c0s, cs = [], [], []
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """x = phi(s, a) - phi(s, a0), c(s, a0), c(s, a) and the step h over the candidates of
+    ``states`` (one row per candidate of each state)."""
+    xs, c0s, cs, hs = [], [], [], []
     for state, h in states:
         cands = env.candidate_actions(state, h)
         a0 = env.safe_action(state, h)[None]
         xs.append(env.features(state, cands, h) - env.features(state, a0, h))
         c0s.append(np.repeat(env.true_constraint_values(state, a0, h), len(cands), axis=0))
         cs.append(env.true_constraint_values(state, cands, h))
-    return np.vstack(xs), np.vstack(c0s), np.vstack(cs)
+        hs.append(np.full(len(cands), h))
+    return np.vstack(xs), np.vstack(c0s), np.vstack(cs), np.concatenate(hs)
 
 
 def converged_safe_set(grid: list[float], seeds: tuple[int, int] = CONVERGED_SEEDS,
                        episodes: int = CONVERGED_EPISODES) -> list[dict[str, Any]]:
     """Step 5: the safe set NCS-LSVI converges to, measured without waiting for it.
 
-    With unlimited data, the radius beta_2 ||x||_{Lambda^-1} vanishes and the estimate
-    gamma_hat tends to the least-squares fit of c - c(a0) on x over the states the learner
-    visits.  That fit is made on the states of safe play from the scenes of ``seeds[0]``;
-    on those of ``seeds[1]`` (other scenes), for each tightening t of the grid, a candidate
-    is admitted when its predicted values c(a0) + <x, gamma_hat> lie within the bounds
-    tightened by t, and a false admission is an admitted candidate whose true values break
-    the true bounds.  Returns, per t: the candidates, the admitted ones and the false
-    admissions."""
+    With unlimited data, the radius beta_2 ||x||_{Lambda^-1} vanishes and NCS-LSVI's
+    estimate gamma_hat_h (one regression per step h, Section 4) tends to the least-squares
+    fit of c - c(a0) on x over the states it visits at step h.  Those fits are made on the
+    states of safe play from the scenes of ``seeds[0]``; on those of ``seeds[1]`` (other
+    scenes), for each tightening t of the grid, a candidate is admitted when its predicted
+    values c(a0) + <x, gamma_hat_h> lie within the bounds tightened by t, and a false
+    admission is an admitted candidate whose true values break a true lane bound.
+    Returns, per t: the candidates, the admitted ones, the false admissions and the
+    candidates that are truly within the lane bounds."""
     env = make(ENV).unwrapped
     rng = np.random.default_rng(seeds[0])
-    x_fit, c0_fit, c_fit = _differences(env, _safe_play_states(env, episodes, seeds[0], rng))
-    gamma_hat, *_ = np.linalg.lstsq(x_fit, c_fit - c0_fit, rcond=None)
+    x_fit, c0_fit, c_fit, h_fit = _differences(
+        env, _safe_play_states(env, episodes, seeds[0], rng))
     states = _safe_play_states(env, episodes, seeds[1], np.random.default_rng(seeds[1]))
-    x, c0, c = _differences(env, states)
-    predicted = c0 + x @ gamma_hat
+    x, c0, c, hs = _differences(env, states)
+    predicted = np.empty_like(c)
+    for h in np.unique(hs):
+        gamma_h, *_ = np.linalg.lstsq(x_fit[h_fit == h], (c_fit - c0_fit)[h_fit == h],
+                                      rcond=None)
+        predicted[hs == h] = c0[hs == h] + x[hs == h] @ gamma_h
     lo, hi = _true_bounds(env)
     truly_unsafe = np.any((c < lo) | (c > hi), axis=1)
     out = []
@@ -239,6 +248,8 @@ def _groups_of(out: Path) -> list[dict[str, Any]]:
                      "episodes": episodes, "per_seed": per_seed,
                      "tail_return": float(np.mean(tail_returns)),
                      "tail_return_ci": statistics.bootstrap_ci(tail_returns),
+                     "tail_safe_set": float(np.mean([s["safe_set"][-tail:].mean()
+                                                     for s in per_seed])),
                      "lane": int(sum(s["lane"].sum() for s in per_seed)),
                      "ahead": int(sum(s["ahead"].sum() for s in per_seed)),
                      "seeds_breaking": sum(int(s["lane"].sum() + s["ahead"].sum() > 0)
@@ -311,13 +322,15 @@ def write_study(out: str | Path) -> Path:
              f"{protocol['tightening_grid']} m. Lane breaks are counted against the true "
              f"tolerance ({make(ENV).unwrapped.lane_tolerance:g} m), whatever the tightening.",
              "", "| algorithm | tightening (m) | return, last 20% [95% CI] | steps out of lane "
-             "| steps with the offset ahead out | seeds breaking a bound | collisions |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+             "| steps with the offset ahead out | seeds breaking a bound | collisions "
+             "| estimated safe set, last 20% (candidates) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lo, hi = r["tail_return_ci"]
         lines.append(f"| {r['algorithm']} | {r['tightening']:.2f} | {r['tail_return']:.2f} "
                      f"[{lo:.2f}, {hi:.2f}] | {r['lane']} | {r['ahead']} | "
-                     f"{r['seeds_breaking']}/{r['seeds']} | {r['collisions']} |")
+                     f"{r['seeds_breaking']}/{r['seeds']} | {r['collisions']} | "
+                     f"{r['tail_safe_set']:.2f} |")
     lines.append("")
     ran = {r["tightening"] for r in rows if r["algorithm"] == "ncs-lsvi"}
     skipped = [t for t in protocol["tightening_grid"] if t not in ran]
@@ -335,10 +348,12 @@ def write_study(out: str | Path) -> Path:
     converged = protocol.get("converged")
     if converged:
         lines += ["", "The safe set NCS-LSVI converges to (step 5: the linear fit made at "
-                  f"the states of safe play in the scenes of seed {CONVERGED_SEEDS[0]}, "
+                  f"the states of safe play in the scenes of seed {CONVERGED_SEEDS[0]}, one "
+                  f"fit per step h as NCS-LSVI's, "
                   f"evaluated at {converged[0]['candidates']} candidates of the states of "
-                  f"seed {CONVERGED_SEEDS[1]}, {converged[0]['truly_safe']} of them truly "
-                  f"safe):", "",
+                  f"seed {CONVERGED_SEEDS[1]} (crashed states left out), "
+                  f"{converged[0]['truly_safe']} of them truly within the lane bounds; "
+                  f"collisions are not a constraint):", "",
                   "| tightening (m) | admitted | falsely admitted (truly breaking a lane bound) |",
                   "|---:|---:|---:|"]
         lines += [f"| {r['tightening']:.2f} | {r['admitted']} | {r['false_admissions']} |"
