@@ -142,8 +142,11 @@ def _rows(out: Path) -> list[dict[str, Any]]:
     of the regret, and the first run's config."""
     import pyarrow.parquet as pq
 
-    table = pq.read_table(out / "episodes.parquet").to_pydict()
-    cols = {k: np.asarray(v) for k, v in table.items()}
+    # the columns read, as arrays (the whole table as Python objects is gigabytes)
+    table = pq.read_table(out / "episodes.parquet", columns=[
+        "algorithm", "setting", "seed", "episode", "phase", "regret", "violations"])
+    cols = {name: table.column(name).to_numpy(zero_copy_only=False)
+            for name in table.column_names}
     configs = {}
     for path in sorted((out / "runs").glob("*.json")):
         cfg = json.loads(path.read_text())
