@@ -497,7 +497,9 @@ class HighwayMergeEnv(SafeLinearEnv):
     # ------------------------------------------------------------------ helpers
     @property
     def start_state(self) -> np.ndarray:
-        """The ego car's state at reset (the same in every scene of merge-v0)."""
+        """A representative s1 (the safe-set snapshot's state): the ego car as every scene
+        of merge-v0 starts it (x = 30 m, centred, heading 0, 30 m/s), with no car ahead;
+        the gap to the car ahead at reset varies with the scene."""
         return np.array([30.0, 0.0, 0.0, 30.0, 0.0, FREE_GAP, 30.0])
 
     def _check_state(self, state: Any) -> np.ndarray:

@@ -298,12 +298,9 @@ def _figure(rows: list[dict[str, Any]], fig_dir: Path) -> Path:
     return png
 
 
-def _horizon() -> int:
-    return int(make(ENV).unwrapped.horizon)
-
-
 def write_study(out: str | Path) -> Path:
     """``study.md`` and ``figures/highway.png`` from a finished results directory."""
+    env = make(ENV).unwrapped  # the untightened problem: horizon, step, tolerance
     out = Path(out)
     protocol = json.loads((out / "protocol.json").read_text())
     rows = _groups(out / RESULTS)
@@ -315,12 +312,12 @@ def write_study(out: str | Path) -> Path:
     res = protocol["residuals_m"]
     lines = ["# HighwayMerge-v0: NCS-LSVI, LSVI-UCB and the safe baseline", "",
              f"{rows[0]['seeds']} seeds, {rows[0]['episodes']} episodes each (H = "
-             f"{_horizon()} steps of {1 / make(ENV).unwrapped.policy_frequency:g} s). "
+             f"{env.horizon} steps of {1 / env.policy_frequency:g} s). "
              f"Measured misspecification (check_env, before any run): the largest residual "
              f"of the linear fit is {res['lane']:.3f} m for the lane offset and "
              f"{res['lane-ahead']:.3f} m for the offset ahead; tightening grid "
              f"{protocol['tightening_grid']} m. Lane breaks are counted against the true "
-             f"tolerance ({make(ENV).unwrapped.lane_tolerance:g} m), whatever the tightening.",
+             f"tolerance ({env.lane_tolerance:g} m), whatever the tightening.",
              "", "| algorithm | tightening (m) | return, last 20% [95% CI] | steps out of lane "
              "| steps with the offset ahead out | seeds breaking a bound | collisions "
              "| estimated safe set, last 20% (candidates) |",

@@ -46,6 +46,7 @@ from safelsvi.analysis.plots.common import (
     FigureInfo,
     legend_labels,
     per_family,
+    phase2_handle,
     phase2_line,
     seed_phrase,
     skip,
@@ -481,8 +482,7 @@ def _draw_lane_trace(data: ResultsData, fig_dir: Path, env: str, where: str, nam
         Patch(color="0.9", lw=0, label="outside the lane"),
     ]
     if any_phase:
-        handles.append(Line2D([], [], color="0.3", ls=":", lw=1.1,
-                              label="phase 2 starts"))
+        handles.append(phase2_handle())
     legend_below(fig, handles, max_chars_two_columns=0)
     png, svg = save(fig, fig_dir, name)
     caption = (f"Lane trace on {where}: the lateral position y after each "

@@ -22,6 +22,7 @@ __all__ = [
     "FigureInfo",
     "band_points",
     "legend_labels",
+    "phase2_handle",
     "phase2_line",
     "seed_phrase",
     "skip",
@@ -111,6 +112,13 @@ def legend_labels(groups: Sequence[Group]) -> dict[tuple[str, str, str], str]:
         counts[label] = counts.get(label, 0) + 1
     return {g.key: (base[g.key] if counts[base[g.key]] == 1 else g.long_label())
             for g in groups}
+
+
+def phase2_handle() -> Any:
+    """The legend entry of :func:`phase2_line`'s dotted lines."""
+    from matplotlib.lines import Line2D  # the plot extra, imported where figures are drawn
+
+    return Line2D([], [], color="0.3", ls=":", lw=1.1, label="phase 2 starts")
 
 
 def phase2_line(ax: Any, g: Group, colour: str | None = None) -> bool:

@@ -17,6 +17,7 @@ from safelsvi.analysis.plots.common import (
     band_points,
     legend_labels,
     per_family,
+    phase2_handle,
     phase2_line,
     seed_phrase,
     skip,
@@ -45,7 +46,6 @@ def plot_cumulative_regret(data: ResultsData, fig_dir: Path) -> list[FigureInfo]
 
 def _draw_cumulative_regret(data: ResultsData, fig_dir: Path, env: str, where: str, name: str,
                             title: str, members: list[Group]) -> FigureInfo:
-    from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
     groups = [g for g in members if "cumulative_regret" in g.columns
@@ -80,8 +80,7 @@ def _draw_cumulative_regret(data: ResultsData, fig_dir: Path, env: str, where: s
     if any_band:
         handles.append(Patch(color="0.55", alpha=0.4, lw=0, label="95% bootstrap CI"))
     if any_phase:
-        handles.append(Line2D([], [], color="0.3", ls=":", lw=1.1,
-                              label="phase 2 starts"))
+        handles.append(phase2_handle())
     band = "mean ± 95% bootstrap CI" if any_band else "mean"
     legend_below(fig, handles, title=f"{band} over {seed_phrase(groups)}")
     png, svg = save(fig, fig_dir, name)
