@@ -33,6 +33,7 @@ LAYERS = {
     "safelsvi.problem": 0,
     "safelsvi.estimators": 0,
     "safelsvi.kernels": 0,
+    "safelsvi.kernels_numba": 0,
     "safelsvi.theory": 0,
     "safelsvi.validation": 0,
     "safelsvi.version": 0,
@@ -46,12 +47,16 @@ LAYERS = {
     "safelsvi": 7,  # the package's __init__ (re-exports) and __main__
 }
 
-#: The one deliberate import at call time: the command line looks the figures and the report
+#: The deliberate imports at call time: the command line looks the figures and the report
 #: up when it writes them, so that a missing plotting extra (or a module replaced in
 #: sys.modules) is skipped with a message instead of failing the run; cli is the top layer,
-#: so this dodges no circle (the edges still count in the search for cycles).
+#: so this dodges no circle (the edges still count in the search for cycles).  And the
+#: kernels import their compiled twin when a run first needs it.
 AT_CALL_TIME = {("safelsvi.cli", "safelsvi.analysis.plots"),
-                ("safelsvi.cli", "safelsvi.analysis.report")}
+                ("safelsvi.cli", "safelsvi.analysis.report"),
+                # numba's import and the load of its compiled kernel (about a second) are
+                # paid only by the runs that do enough work to win them back
+                ("safelsvi.kernels", "safelsvi.kernels_numba")}
 
 
 def _module_name(path: Path) -> str:

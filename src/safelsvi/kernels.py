@@ -13,40 +13,75 @@ which costs d j flops per pair for j new samples (j = 1 with every-episode updat
 instead of d^2; a periodic exact recomputation bounds the drift.
 
 :func:`next_state_values` has two implementations with the same contract: a NumPy one
-(always available) and a fused single-pass Numba one (used when numba is installed and
-``SAFELSVI_KERNEL`` is not ``numpy``).  The slow, obvious twin of both is
+(always available) and a fused single-pass Numba one (:mod:`safelsvi.kernels_numba`, when
+numba is installed).  ``SAFELSVI_KERNEL`` picks one (``numpy``, ``numba``) or lets each
+run start on NumPy and move to Numba once its work pays for Numba's import (``auto``, the
+default; :func:`kernel_for`).  The slow, obvious twin of both is
 ``tests/agents/reference.py``.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from typing import Any
 
 import numpy as np
 
-__all__ = ["KERNEL", "exact_quadratic_forms", "next_state_values", "set_num_threads"]
+__all__ = ["KERNEL", "NUMBA_AFTER_PAIRS", "NUMBA_AVAILABLE", "exact_quadratic_forms",
+           "kernel_for", "next_state_values", "set_num_threads"]
 
-try:  # pragma: no cover - exercised when numba is installed
-    import numba as _numba
-except ImportError:  # pragma: no cover
-    _numba = None
+#: Whether numba is installed (the ``fast`` extra); it is imported only when first used.
+NUMBA_AVAILABLE = importlib.util.find_spec("numba") is not None
+
+#: Pairs (stored next state x candidate) a run evaluates with the NumPy kernel before
+#: ``auto`` moves it to the Numba one.  Numba's import and the load of the compiled
+#: kernel from its cache cost about one second, which the NumPy kernel spends on about
+#: 10^7 pairs (50 to 130 ns a pair against 10 to 20 ns); a run that stays below this never
+#: pays it, and a longer one pays it once it has done that much work.
+NUMBA_AFTER_PAIRS = 10_000_000
 
 
 def _choose_kernel() -> str:
     wanted = os.environ.get("SAFELSVI_KERNEL", "auto").strip().lower()
     if wanted not in ("auto", "numpy", "numba"):
         raise ValueError(f"SAFELSVI_KERNEL must be auto, numpy or numba, got {wanted!r}")
-    if wanted == "numba" and _numba is None:
+    if wanted == "numba" and not NUMBA_AVAILABLE:
         raise ImportError("SAFELSVI_KERNEL=numba but numba is not installed "
                           "(pip install safelsvi[fast])")
-    if wanted == "auto":
-        return "numba" if _numba is not None else "numpy"
+    if wanted == "auto" and not NUMBA_AVAILABLE:
+        return "numpy"
     return wanted
 
 
-#: The kernel in use: "numba" or "numpy".
+#: The kernel setting: "numpy", "numba", or "auto" (NumPy for a run's first
+#: ``NUMBA_AFTER_PAIRS`` pairs, Numba after; "numpy" when numba is not installed).
 KERNEL = _choose_kernel()
+
+_compiled: Any = None  # safelsvi.kernels_numba once imported
+_threads: int | None = None  # set_num_threads before the import
+
+
+def kernel_for(pairs_done: int) -> str:
+    """The kernel of a call made after a run has evaluated ``pairs_done`` pairs.
+
+    The rule depends on the run's own work only, so a run's results do not depend on what
+    ran before it in the same process."""
+    if KERNEL != "auto":
+        return KERNEL
+    return "numba" if pairs_done >= NUMBA_AFTER_PAIRS else "numpy"
+
+
+def _numba_kernel() -> Any:
+    """:mod:`safelsvi.kernels_numba`, imported at the first call that uses it."""
+    global _compiled
+    if _compiled is None:
+        # numba's import and the cached compiled code load only when a run gains from them
+        from safelsvi import kernels_numba
+        if _threads is not None:
+            kernels_numba.set_num_threads(_threads)
+        _compiled = kernels_numba
+    return _compiled
 
 
 def exact_quadratic_forms(phi: np.ndarray, a: np.ndarray, centred: bool) -> np.ndarray:
@@ -94,111 +129,13 @@ def _values_numpy(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, be
     return np.minimum(np.max(np.where(admissible, q, -np.inf), axis=1), horizon)
 
 
-_ROW_BLOCK = 64  # stored next states per parallel task
-
-
-if _numba is not None:  # pragma: no branch
-
-    @_numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
-    def _downdate(q, z, m, acc):  # pragma: no cover - compiled
-        """In place, per candidate a: q[a] = max(q[a] - z[:, a]^T M z[:, a], 0)."""
-        n = q.shape[0]
-        acc[:] = 0.0
-        for j in range(z.shape[0]):
-            for l in range(z.shape[0]):
-                mjl = m[j, l]
-                for a in range(n):
-                    acc[a] += z[j, a] * mjl * z[l, a]
-        for a in range(n):
-            q[a] = max(q[a] - acc[a], 0.0)
-
-    @_numba.njit(cache=True, fastmath=True, nogil=True)
-    def _values_rows(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, beta_1,
-                     beta_2, nu, horizon, safe, lo, hi, out):  # pragma: no cover - compiled
-        """Rows [lo, hi): projections of each row's (d, n) features, then a branch-free max."""
-        d, n = phi.shape[1], phi.shape[2]
-        m = gamma.shape[1]
-        jq, jg = vq.shape[1], vg.shape[1]
-        lin = np.empty(n)
-        zq = np.empty((jq, n))
-        zg = np.empty((jg, n))
-        pred = np.empty((m, n))
-        acc = np.empty(n)
-        q = np.empty(n)
-        width = np.empty(n)
-        ok = np.empty(n, dtype=np.bool_)
-        for r in range(lo, hi):
-            lin[:] = 0.0
-            zq[:, :] = 0.0
-            zg[:, :] = 0.0
-            pred[:, :] = 0.0
-            # lin = phi.w, z = phi.V, pred = phi.gamma: the inner loops run contiguously
-            # over the candidates and vectorise
-            for i in range(d):
-                wi = w[i]
-                for a in range(n):
-                    lin[a] += phi[r, i, a] * wi
-                for j in range(jq):
-                    vij = vq[i, j]
-                    for a in range(n):
-                        zq[j, a] += phi[r, i, a] * vij
-                if safe:
-                    for j in range(jg):
-                        vij = vg[i, j]
-                        for a in range(n):
-                            zg[j, a] += phi[r, i, a] * vij
-                    for c in range(m):
-                        gic = gamma[i, c]
-                        for a in range(n):
-                            pred[c, a] += phi[r, i, a] * gic
-            # Woodbury updates of the cached squared norms (x = phi - phi(a0) for qg)
-            if jq > 0:
-                _downdate(qq[r], zq, mq, acc)
-            if safe and jg > 0:
-                for j in range(jg):
-                    z0 = zg[j, 0]
-                    for a in range(n):
-                        zg[j, a] -= z0
-                _downdate(qg[r], zg, mg, acc)
-            for a in range(n):
-                q[a] = lin[a] + beta_1 * np.sqrt(qq[r, a])
-                ok[a] = valid[r, a]
-            if safe:
-                nu_r = nu[r]
-                for a in range(n):
-                    width[a] = beta_2 * np.sqrt(qg[r, a])
-                    q[a] += nu_r * horizon * width[a]
-                for c in range(m):
-                    p0, up, low = pred[c, 0], upper[r, c], lower[r, c]
-                    for a in range(n):
-                        x = pred[c, a] - p0
-                        ok[a] = ok[a] & (x + width[a] <= up) & (x - width[a] >= low)
-            ok[0] = True  # a0 is always admissible
-            best = -np.inf
-            for a in range(n):
-                v = q[a] if ok[a] else -np.inf
-                best = v if v > best else best
-            out[r] = best if best < horizon else horizon
-
-    @_numba.njit(cache=True, parallel=True, nogil=True)
-    def _values_numba(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, beta_1,
-                      beta_2, nu, horizon, safe):  # pragma: no cover - compiled
-        # Rows are independent, so the result does not depend on the number of threads.
-        k = phi.shape[0]
-        out = np.empty(k)
-        blocks = (k + _ROW_BLOCK - 1) // _ROW_BLOCK
-        for b in _numba.prange(blocks):
-            lo = b * _ROW_BLOCK
-            hi = min(k, lo + _ROW_BLOCK)
-            _values_rows(phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, beta_1,
-                         beta_2, nu, horizon, safe, lo, hi, out)
-        return out
-
-
 def set_num_threads(n: int) -> None:
-    """Threads of the Numba kernel (worker processes of a pool use 1)."""
-    if _numba is not None:
-        _numba.set_num_threads(max(1, min(int(n), _numba.config.NUMBA_NUM_THREADS)))
+    """Threads of the Numba kernel (worker processes of a pool use 1), now or at its
+    import."""
+    global _threads
+    _threads = int(n)
+    if _compiled is not None:
+        _compiled.set_num_threads(_threads)
 
 
 def next_state_values(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray,
@@ -221,15 +158,17 @@ def next_state_values(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray,
         nu: the weight of the safety bonus, one number or one per stored next state (k,)
             (per-state nu(s) = 2/tau(s) of Remark 2.4).
         safe: False for LSVI-UCB (no safe set, no g bonus).
+        kernel: "numpy" or "numba"; by default ``KERNEL`` ("numba" under ``auto``: a
+            caller that counts its work passes :func:`kernel_for` of it).
 
     Returns:
         (k,) values min(max over A^k_{h+1}(s') ∪ {a0} of Q^k_{h+1}(s', a), H).
     """
-    use = kernel or KERNEL
+    use = kernel or ("numba" if KERNEL == "auto" else KERNEL)
     nu_rows = np.ascontiguousarray(np.broadcast_to(np.asarray(nu, dtype=float),
                                                    (phi.shape[0],)))
     args = (phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, float(beta_1),
             float(beta_2), nu_rows, float(horizon), bool(safe))
     if use == "numba":
-        return _values_numba(*args)
+        return _numba_kernel().values(*args)
     return _values_numpy(*args)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -9,7 +13,7 @@ from safelsvi import kernels
 from safelsvi.agents import NCSLSVI
 from safelsvi.envs.linear_mdp import LinearMDPEnv
 
-KERNELS = ["numpy"] + (["numba"] if kernels._numba is not None else [])
+KERNELS = ["numpy"] + (["numba"] if kernels.NUMBA_AVAILABLE else [])
 
 
 def _direct_values(phi, valid, upper, lower, inv_q, inv_g, w, gamma, beta_1, beta_2, nu, H):
@@ -199,3 +203,46 @@ def test_downdated_forms_below_zero_are_clipped_at_zero(kernel):
     assert np.all(qq == 0.0) and np.all(qg == 0.0)
     # with zero forms: Q = <phi, w>, every candidate admissible (|pred| < 10)
     assert np.allclose(got, np.max(np.einsum("kdn,d->kn", phi, w), axis=1), rtol=0, atol=1e-12)
+
+
+def test_auto_starts_on_numpy_and_moves_to_numba_at_the_threshold(monkeypatch):
+    monkeypatch.setattr(kernels, "KERNEL", "auto")
+    monkeypatch.setattr(kernels, "NUMBA_AFTER_PAIRS", 1000)
+    assert kernels.kernel_for(0) == "numpy"
+    assert kernels.kernel_for(999) == "numpy"
+    assert kernels.kernel_for(1000) == "numba"
+    monkeypatch.setattr(kernels, "KERNEL", "numpy")
+    assert kernels.kernel_for(10**12) == "numpy"
+
+
+def _regret_curve(monkeypatch, kernel: str, after: int) -> tuple[np.ndarray, int]:
+    monkeypatch.setattr(kernels, "KERNEL", kernel)
+    monkeypatch.setattr(kernels, "NUMBA_AFTER_PAIRS", after)
+    env = LinearMDPEnv(n_states=6, d=6, horizon=3, n_actions=12, seed=3)
+    env.reset(seed=0)
+    agent = NCSLSVI(env, k_prime=10, episodes=120, rng=np.random.default_rng(0),
+                    beta_2_form="logdet", lam=0.05, beta_1_scale=0.02)
+    rows = [agent.run_episode(env) for _ in range(120)]
+    return np.array([r["regret"] for r in rows]), agent.planner.pairs_evaluated
+
+
+def test_a_run_that_moves_to_numba_midway_keeps_the_numpy_run_to_1e12(monkeypatch):
+    if not kernels.NUMBA_AVAILABLE:
+        pytest.skip("numba is not installed")
+    numpy_only, pairs = _regret_curve(monkeypatch, "numpy", 0)
+    assert pairs > 0
+    moved, moved_pairs = _regret_curve(monkeypatch, "auto", pairs // 2)
+    assert moved_pairs == pairs  # the same work, half of it on each kernel
+    assert np.max(np.abs(moved - numpy_only)) < 1e-12
+
+
+def test_importing_the_package_and_a_short_run_leave_numba_unimported():
+    code = ("import sys, safelsvi\n"
+            "assert 'numba' not in sys.modules, 'import'\n"
+            "safelsvi.train(safelsvi.make('LinearMDP-v0'), 'ncs-lsvi', episodes=30, seed=0,"
+            " k_prime=5)\n"
+            "assert 'numba' not in sys.modules, 'run'\n")
+    env = {k: v for k, v in os.environ.items() if k != "SAFELSVI_KERNEL"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env)
+    assert done.returncode == 0, done.stderr[-2000:]

@@ -13,7 +13,7 @@ from safelsvi.envs.merge import MergeEnv
 
 @pytest.mark.parametrize("kernel", ["numpy", "numba"])
 def test_a_per_row_nu_equals_one_call_per_row_with_its_own_nu(kernel):
-    if kernel == "numba" and kernels.KERNEL != "numba":
+    if kernel == "numba" and not kernels.NUMBA_AVAILABLE:
         pytest.skip("numba not installed")
     rng = np.random.default_rng(0)
     k, d, n, m = 7, 4, 5, 1

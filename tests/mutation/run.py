@@ -116,7 +116,7 @@ TARGETS: dict[str, dict] = {
     # safe-set test and the safety Woodbury downdate; see tests/MUTATION.md for the mutants
     # checked with the JIT on.
     "kernel-numba": {
-        "module": "src/safelsvi/kernels.py",
+        "module": "src/safelsvi/kernels_numba.py",
         "functions": ["_downdate", "_values_rows"],
         "lines": r"width|ok\[|upper|lower|up\b|low\b|horizon|best|p0|z0|pred|jg|mg|qg|acc|"
                  r"mjl",

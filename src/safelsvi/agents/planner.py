@@ -160,6 +160,9 @@ class Planner:
         self.w: list[np.ndarray] = [np.zeros(dim) for _ in range(horizon)]
         self.q_inverse: list[np.ndarray] = [np.eye(dim) / lam for _ in range(horizon)]
         self.planned_logdet = [-math.inf] * horizon
+        #: (stored next state, candidate, draw) triples evaluated by the kernel so far:
+        #: what ``kernels.kernel_for`` decides this run's kernel from
+        self.pairs_evaluated = 0
 
     @property
     def with_safe_set(self) -> bool:
@@ -219,13 +222,22 @@ class Planner:
             for lo in range(start, stop, sync.chunk):
                 sl = slice(lo, min(stop, lo + sync.chunk))
                 phi, valid = data.next_chunk(lo, sl.stop)
+                use = self._kernel(phi, p.w)
                 out[sl] = self._over_draws(
                     p.w, terms, sync.none,
-                    lambda w, t, phi=phi, valid=valid, sl=sl: kernels.next_state_values(
+                    lambda w, t, phi=phi, valid=valid, sl=sl, use=use: kernels.next_state_values(
                         phi, valid, upper[sl], lower[sl], qq[sl], qg[sl], w, p.gamma, *t,
-                        beta_1, p.beta_2, self.nu_at(upper[sl], lower[sl]), self.H, safe))
+                        beta_1, p.beta_2, self.nu_at(upper[sl], lower[sl]), self.H, safe,
+                        kernel=use))
         data.end_sync(step, sync)
         return out
+
+    def _kernel(self, phi: np.ndarray, w: np.ndarray) -> str:
+        """The kernel of the next chunk of ``phi`` ((k, d, n)), by :func:`kernels.kernel_for`
+        of this run's work so far, which then counts the chunk's pairs (times the draws)."""
+        use = kernels.kernel_for(self.pairs_evaluated)
+        self.pairs_evaluated += phi.shape[0] * phi.shape[2] * (1 if w.ndim == 1 else len(w))
+        return use
 
     @staticmethod
     def _over_draws(w: np.ndarray, terms: tuple, none: tuple,
@@ -256,12 +268,14 @@ class Planner:
             qg = (kernels.exact_quadratic_forms(phi, step.g_reg.inverse, centred=True)
                   if safe else np.zeros_like(qq))
             none = (none_v, none_m, none_v, none_m)
+            use = self._kernel(phi, p.w)
             out[sl] = self._over_draws(
                 p.w, none, none,
-                lambda w, t, phi=phi, valid=valid, sl=sl, qq=qq, qg=qg:
+                lambda w, t, phi=phi, valid=valid, sl=sl, qq=qq, qg=qg, use=use:
                 kernels.next_state_values(phi, valid, upper[sl], lower[sl], qq, qg, w,
                                           p.gamma, *t, beta_1, p.beta_2,
-                                          self.nu_at(upper[sl], lower[sl]), self.H, safe))
+                                          self.nu_at(upper[sl], lower[sl]), self.H, safe,
+                                          kernel=use))
         return out
 
     def exact_next_values(self, h: int, beta_1: float) -> np.ndarray:
@@ -280,7 +294,9 @@ class Planner:
             lambda w, t: kernels.next_state_values(phi, valid, upper, lower, qq, qg, w,
                                                    p.gamma, *t, beta_1, p.beta_2,
                                                    self.nu_at(upper, lower), self.H,
-                                                   self.with_safe_set))
+                                                   self.with_safe_set,
+                                                   kernel=kernels.kernel_for(
+                                                       self.pairs_evaluated)))
 
     def q_and_admissible(self, phi: np.ndarray, upper: np.ndarray, lower: np.ndarray,
                          h: int, beta_1: float, nu: Any) -> tuple[np.ndarray, np.ndarray]:
