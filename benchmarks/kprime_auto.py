@@ -50,7 +50,8 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     env = make(task["env"], **task["env_kwargs"])
     env_seed, rng = spawn_streams(task["seed"])
     hyper = {**RADII, "k_prime": task["k_prime"], **({"k_prime_cap": task["cap"]}
-                                                      if task["k_prime"] == "auto" else {})}
+                                                      if task["k_prime"] == "auto" else
+                                                      {"record_certificate": True})}
     cap = task["cap"] if task["k_prime"] == "auto" else task["k_prime"]
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a GuaranteeWarning would void the study

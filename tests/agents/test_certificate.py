@@ -140,7 +140,8 @@ def test_certificate_equals_the_hand_computed_value_on_a_closed_form_gram_matrix
     env = _Disc(eps=0.15, axis="alternate")
     env.reset(seed=0)
     lam, delta, sigma, eps = 0.05, 0.05, 0.01, 0.15
-    agent = NCSLSVI(env, k_prime=50, episodes=60, sigma=sigma, delta=delta, **FAST)
+    agent = NCSLSVI(env, k_prime=50, episodes=60, sigma=sigma, delta=delta,
+                    record_certificate=True, **FAST)
     rows = [agent.run_episode(env) for _ in range(7)]
     # after k episodes each step explored axis 2 ceil(k/2) times and axis 1 floor(k/2) times;
     # S = sqrt(d) = sqrt(3), the default norm bound
@@ -189,7 +190,8 @@ def test_certificate_bounds_the_exact_maximum_over_every_state(make_env, k_prime
     """At every state, visited or not, and under the radius at the cap (not the current one)."""
     env = make_env()
     env.reset(seed=3)
-    agent = NCSLSVI(env, k_prime=k_prime, episodes=20, rng=np.random.default_rng(1), **FAST)
+    agent = NCSLSVI(env, k_prime=k_prime, episodes=20, rng=np.random.default_rng(1),
+                    record_certificate=True, **FAST)
     visited: list[list] = [[] for _ in range(agent.H)]
     ratios = []
     for _ in range(k_prime):  # the certificate is computed in phase 1
@@ -289,16 +291,22 @@ def test_cap_is_respected_reported_and_equals_the_fixed_run():
     assert np.all(np.any(rec["certificate"][:40] > rec.config["certificate_threshold"], axis=1))
     fixed = train(_Disc(axis="uniform"), "ncs-lsvi", episodes=60, seed=0, k_prime=40,
                   iota=0.25, gamma_norm_bound=math.sqrt(1.25), update_schedule="doubling",
-                  **FAST)
+                  record_certificate=True, **FAST)
     assert fixed.config["phase1_end"] == 40 and fixed.config["phase1_end_reason"] == "fixed"
     assert np.array_equal(fixed["regret"], rec["regret"])
     assert np.array_equal(fixed["certificate"], rec["certificate"], equal_nan=True)
 
 
 def test_fixed_k_prime_records_the_certificate_for_diagnosis():
-    rec = train(MergeEnv(grid_step=0.5), "ncs-lsvi", episodes=6, seed=0, k_prime=3, **FAST)
+    rec = train(MergeEnv(grid_step=0.5), "ncs-lsvi", episodes=6, seed=0, k_prime=3,
+                record_certificate=True, **FAST)
     assert rec["certificate"].shape == (6, 3) and np.all(np.isfinite(rec["certificate"][:3]))
     assert np.all(np.isnan(rec["certificate"][3:]))  # phase 2: nothing stops on it
+    # off (the default), the diagnosis is skipped and nothing the agent learns changes
+    quiet = train(MergeEnv(grid_step=0.5), "ncs-lsvi", episodes=6, seed=0, k_prime=3, **FAST)
+    assert np.all(np.isnan(quiet["certificate"]))
+    for column in ("regret", "return", "safe_set_size"):
+        assert np.array_equal(quiet[column], rec[column])
     assert rec.config["phase1_end"] == 3 and rec.config["phase1_end_reason"] == "fixed"
     assert rec.config["iota"] == pytest.approx(rec.config["tau"] / 10)
     slucb = train(MergeEnv(grid_step=0.5, collav=False), "slucb-qvi", episodes=2, seed=0, **FAST)
@@ -391,7 +399,8 @@ class _Unvisited(_Disc):
 def test_an_unvisited_state_breaks_the_visited_bound_and_not_the_certificate():
     env = _Unvisited(axis="uniform")
     env.reset(seed=0)
-    agent = NCSLSVI(env, k_prime=20, episodes=40, rng=np.random.default_rng(0), **FAST)
+    agent = NCSLSVI(env, k_prime=20, episodes=40, rng=np.random.default_rng(0),
+                    record_certificate=True, **FAST)
     visited_only = safelsvi.agents.certificate.SafeSetCertificate(agent.H, agent.d)
     for _ in range(20):
         row = agent.run_episode(env)

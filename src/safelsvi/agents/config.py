@@ -297,6 +297,12 @@ class NCSLSVIConfig(Hyperparameters):
         "confidence bound within the bounds) has a larger Q than every admitted action, play "
         "the admitted action that most shrinks its width (planner.choose) instead of the "
         "argmax. The action stays in A^k_h(s) ∪ {a0}: safety is untouched", default=False)
+    record_certificate: bool = _help(
+        "with a fixed K', compute the safe-set certificate (theory.safe_set_certificate) "
+        "after every phase-1 episode and record it (the record's certificate column, the "
+        "diagnosis of benchmarks.kprime_auto); off, those rows hold NaN and phase 1 skips an "
+        "eigendecomposition per step and episode. k_prime='auto' always computes it: its "
+        "phase 1 ends on it", default=False)
 
     def validate(self) -> None:
         if self.k_prime != "auto":
@@ -320,9 +326,10 @@ class NCSLSVIConfig(Hyperparameters):
         _choice("exploration", self.exploration, EXPLORATIONS)
         _integer("phe_samples", self.phe_samples, 1)
         _positive("phe_scale", self.phe_scale, allow_zero=True)
-        if not isinstance(self.safe_set_expansion, bool):
-            raise HyperparameterError(f"safe_set_expansion must be true or false, got "
-                                      f"{self.safe_set_expansion!r}")
+        for flag in ("safe_set_expansion", "record_certificate"):
+            if not isinstance(getattr(self, flag), bool):
+                raise HyperparameterError(f"{flag} must be true or false, got "
+                                          f"{getattr(self, flag)!r}")
         if self.beta_2_form is not None:
             _choice("beta_2_form", self.beta_2_form, BETA_2_FORMS)
 

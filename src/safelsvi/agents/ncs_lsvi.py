@@ -187,9 +187,9 @@ class NCSLSVI(OptimisticLSVI):
         to episode K (:meth:`_beta_2_cap`); ends an auto phase 1 once <= iota/4 at every h
         (the safe-set lemma's hypothesis, Appendix C).
 
-        Phase 1 only, where it decides (auto K') or diagnoses (fixed K') the end of the
-        exploration: nothing stops on it in phase 2, whose rows hold NaN."""
-        if phase == 2:
+        Phase 1 only, where it decides (auto K') or, with ``record_certificate``, diagnoses
+        (fixed K') the end of the exploration; the other rows hold NaN."""
+        if phase == 2 or (self.config.k_prime != "auto" and not self.config.record_certificate):
             return np.full(self.H, np.nan)
         if not self.certificate.covers_every_state:
             for h, cands in enumerate(visited):

@@ -48,8 +48,9 @@ STEP_COLUMNS = {
                    "(record.config['certificate_scope']: declared, every state, or the "
                    "visited states) with beta_2 at its largest value up to episode K "
                    "(theory.safe_set_certificate); the safe-set lemma holds once <= iota/4 "
-                   "(record.config['certificate_threshold']); phase 1 only (NaN in phase 2, where "
-                   "nothing stops on it, and for LSVI-UCB)",
+                   "(record.config['certificate_threshold']); phase 1 of k_prime='auto', or of a "
+                   "fixed K' with record_certificate=True (NaN elsewhere: in phase 2 nothing "
+                   "stops on it; and for LSVI-UCB)",
 }
 
 
