@@ -81,3 +81,26 @@ def test_theory_constants_clip_v_at_h_and_dwarf_the_rewards():
     assert theory["safety_bonus_median"] > 1.0 > 10 * practical["safety_bonus_median"]
     assert min(theory["clipped_fraction"]) > 0.9
     assert max(practical["clipped_fraction"]) < 0.1
+
+
+def test_evaluation_split_decomposition_rows_and_page_agree_with_the_direct_call():
+    """``--family evaluation``: the rows are regret_decomposition's numbers, and the page's
+    shares are their means over checkpoints and seeds divided by V*."""
+    from safelsvi.envs.linear_mdp import LinearMDPEnv
+    from safelsvi.studies import diagnostics as dg
+
+    kwargs = {"geometry": "local-point", "d": 6, "horizon": 3, "n_actions": 20, "seed": 201}
+    case = ("local-point d=6 H=3 seed=201", kwargs, "ncs-lsvi", "practical",
+            {"k_prime": 10, "update_schedule": "doubling", "preset": "practical"})
+    rows = dg.evaluation_decomposition(seeds=2, workers=1, cases=[case], episodes=50,
+                                       checkpoints=(30, 49))
+    assert [r["seed"] for r in rows] == [9000, 9001]
+    direct = regret_decomposition(LinearMDPEnv(**kwargs), "ncs-lsvi", 50, (30, 49),
+                                  seed=9001, **case[4])
+    assert np.array_equal(rows[1]["price_of_safe_set"], direct["price_of_safe_set"])
+    v_star = LinearMDPEnv(**kwargs).optimal_value()
+    want = 100 * np.mean([np.mean(r["price_of_safe_set"]) for r in rows]) / v_star
+    page = "\n".join(dg._evaluation_page(rows, "cmd"))
+    assert "| practical | local-point, ncs-lsvi | 6 | 1 | " in page
+    assert f"| {want:.2f} |" in page
+    assert "at episodes 30, 49 of 50" in page

@@ -24,15 +24,23 @@ configurations (``DIR/learning.md`` and ``DIR/decomposition.png``); with ``--fam
 linear``, for the *tuning* instances of :mod:`~safelsvi.studies.linear_benchmark`
 (instance seed 101, d in {6, 10}, H = 3; never the evaluation instances) under the
 practical preset and under the second exploration study's pick (nu_scale = 0.1), with
-K' = 100 (``DIR/learning_linear.md``, ``DIR/decomposition_linear.png``).
+K' = 100 (``DIR/learning_linear.md``, ``DIR/decomposition_linear.png``); with
+``--family evaluation``, at the tail of the run (episodes 4500, 4750 and 4999 of 5000, the
+window of the benchmark's tail) on every *evaluation* instance of the whole split, under
+the default preset and the ``linear`` one (``DIR/learning_evaluation.md`` and
+``DIR/decomposition_evaluation.json``): what limits each tail, measured where the
+benchmark's frontier was measured.  A measurement, not a selection: nothing is chosen
+from it.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import warnings
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -137,6 +145,97 @@ def _linear_cases() -> list[tuple[str, Any, str, dict[str, Any], int]]:
     return out
 
 
+#: the tail window of the benchmark (the last 10% of 5000 episodes), where the split is read
+EVALUATION_EPISODES = 5000
+EVALUATION_CHECKPOINTS = (4500, 4750, 4999)
+EVALUATION_PRESETS = ("practical", "linear")
+
+
+def _evaluation_cases() -> list[tuple[str, dict[str, Any], str, str, dict[str, Any]]]:
+    """(instance label, env kwargs, algorithm, preset, hyperparameters) over the whole
+    evaluation split, both presets (the benchmark's algorithms, K' and schedule)."""
+    out = []
+    for preset in EVALUATION_PRESETS:
+        for inst in lb.instances("evaluation"):
+            for algorithm, base in lb._algorithms(inst.geometry):
+                out.append((inst.name, inst.env_kwargs, algorithm, preset,
+                            {**base, "preset": preset}))
+    return out
+
+
+def _evaluation_run(task: tuple[Any, ...]) -> dict[str, Any]:
+    """One (case, seed, episodes, checkpoints): the decomposition at the checkpoints, as
+    plain numbers."""
+    (label, kwargs, algorithm, preset, hyper), seed, episodes, checkpoints = task
+    env = make("LinearMDP-v0", **kwargs)
+    r = regret_decomposition(env, algorithm, episodes, checkpoints, seed=seed, **hyper)
+    return {"instance": label, "algorithm": algorithm, "preset": preset, "seed": seed,
+            "episodes": episodes, "v_star": float(env.unwrapped.optimal_value()),
+            **{k: [float(x) for x in r[k]] for k in ("episode", "regret",
+                                                      "price_of_safe_set",
+                                                      "cost_of_learning")}}
+
+
+def evaluation_decomposition(seeds: int = 2, workers: int = 2,
+                             cases: Sequence[tuple[Any, ...]] | None = None,
+                             episodes: int = EVALUATION_EPISODES,
+                             checkpoints: Sequence[int] = EVALUATION_CHECKPOINTS
+                             ) -> list[dict[str, Any]]:
+    """:func:`regret_decomposition` at the tail of every evaluation instance and preset
+    (or of ``cases``), seeds 9000, 9001, ... (apart from tuning and evaluation seeds), on
+    ``workers`` processes; one row per (case, seed)."""
+    cases = _evaluation_cases() if cases is None else cases
+    tasks = [(case, 9000 + s, episodes, tuple(checkpoints)) for case in cases
+             for s in range(seeds)]
+    if workers <= 1:
+        return [_evaluation_run(t) for t in tasks]
+    with ProcessPoolExecutor(workers) as pool:
+        return list(pool.map(_evaluation_run, tasks))
+
+
+def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
+    """The tail split per instance and its means per (geometry, algorithm, d), in % of V*."""
+    cases: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        cases.setdefault((r["preset"], r["instance"], r["algorithm"]), []).append(r)
+
+    def share(rs: list[dict[str, Any]], key: str) -> float:
+        return 100.0 * float(np.mean([np.mean(r[key]) / r["v_star"] for r in rs]))
+
+    lines = ["# What limits the tails on the evaluation split", "",
+             f"`{command}`", "",
+             "The exact split of the greedy policy's regret V* - V^{pi_k} into the price of "
+             "the safe set (V* - V*_{A^k}) and the cost of learning Q (V*_{A^k} - V^{pi_k}), "
+             f"at episodes {', '.join(str(int(e)) for e in rows[0]['episode'])} of "
+             f"{rows[0]['episodes']} (the benchmark's tail window), averaged over them and "
+             "over the seeds 9000+ (apart from tuning and evaluation seeds), in % of V*. "
+             "Every evaluation instance; the benchmark's algorithms, K' and schedule; the "
+             "default preset (practical) and the linear one. A measurement: nothing is "
+             "selected from it.", ""]
+    groups: dict[tuple[str, str, str, int], list[tuple[float, float, float]]] = {}
+    for (preset, label, algorithm), rs in cases.items():
+        geometry, d = label.split()[0], int(label.split()[1].removeprefix("d="))
+        groups.setdefault((preset, geometry, algorithm, d), []).append(
+            (share(rs, "regret"), share(rs, "price_of_safe_set"),
+             share(rs, "cost_of_learning")))
+    lines += ["| preset | geometry, algorithm | d | problems | regret | price of the safe "
+              "set | cost of learning Q | price / regret |",
+              "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for (preset, geometry, algorithm, d), vals in sorted(groups.items()):
+        reg, price, cost = (float(np.mean(v)) for v in zip(*vals, strict=True))
+        ratio = price / reg if reg > 0 else math.nan
+        lines.append(f"| {preset} | {geometry}, {algorithm} | {d} | {len(vals)} | {reg:.2f} | "
+                     f"{price:.2f} | {cost:.2f} | {_pct(ratio)} |")
+    lines += ["", "Per instance:", "",
+              "| preset | instance | algorithm | V* | regret | price of the safe set | "
+              "cost of learning Q |", "|---|---|---|---:|---:|---:|---:|"]
+    for (preset, label, algorithm), rs in sorted(cases.items()):
+        lines.append(f"| {preset} | {label} | {algorithm} | {rs[0]['v_star']:.3f} | "
+                     f"{share(rs, 'regret'):.2f} | {share(rs, 'price_of_safe_set'):.2f} | "
+                     f"{share(rs, 'cost_of_learning'):.2f} |")
+    return lines
+
+
 def _pct(x: float) -> str:
     return "—" if not math.isfinite(x) else f"{x:.0%}"
 
@@ -154,12 +253,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True)
     parser.add_argument("--seeds", type=int, default=2)
-    parser.add_argument("--family", choices=("paper", "linear"), default="paper",
-                        help="the paper's Merge configurations, or the linear benchmark's "
-                             "tuning instances")
+    parser.add_argument("--family", choices=("paper", "linear", "evaluation"),
+                        default="paper",
+                        help="the paper's Merge configurations, the linear benchmark's "
+                             "tuning instances, or the tail of its whole evaluation split")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="processes for --family evaluation (default 2)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.family == "evaluation":
+        rows = evaluation_decomposition(args.seeds, args.workers)
+        (out / "decomposition_evaluation.json").write_text(json.dumps(rows, indent=1) + "\n")
+        command = (f"python -m safelsvi.studies.diagnostics --out {args.out} --seeds "
+                   f"{args.seeds} --family evaluation")
+        (out / "learning_evaluation.md").write_text(
+            "\n".join(_evaluation_page(rows, command)) + "\n")
+        return 0
     linear = args.family == "linear"
     results: dict[str, dict[str, np.ndarray]] = {}
     starts: dict[str, int] = {}  # phase-2 start of each case
