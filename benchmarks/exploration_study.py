@@ -25,6 +25,12 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
   - ``expansion`` (the third, declared after the second): ``safe_set_expansion=True``
     (line 13 steered toward the best plausibly safe candidate, ``planner.choose``) at
     beta_1_scale 1e-4 and nu_scale in ``EXPANSION_NU``;
+  - ``nu`` (the fourth, declared after the whole evaluation split's results and their
+    decomposition, ``safelsvi.studies.diagnostics --family evaluation``, had been seen: the
+    tails there grow with d and are nearly all price of the safe set, which the weight nu
+    of the safety bonus acts on, and the earlier studies tuned it at d <= 10 only): without
+    ``--quick``, the whole tuning split (d in {6, 10, 16}, H in {3, 5}, instance seeds
+    101, 102), beta_1_scale 1e-4 and nu_scale in ``GRID4_NU``;
 * objective: per (instance, algorithm), the mean regret per episode over the last 10% of
   the run divided by V*; a setting's score is the mean of the objective over the
   (instance, algorithm) pairs; the tail's class (statistics.classify_tail) is reported;
@@ -64,7 +70,11 @@ GRID2_BETA_1 = (1e-4, 1e-2, 3e-2)
 GRID2_NU = (PRESETS["practical"].values["nu_scale"], 0.1, 0.3, 1.0)
 #: the third study: safe_set_expansion at the preset's nu and at the second study's pick
 EXPANSION_NU = (PRESETS["practical"].values["nu_scale"], 0.1)
-GRIDS = ("beta_1", "beta_1-nu", "expansion")
+#: the fourth study, on the whole tuning split (d up to 16, H up to 5): nu_scale at the
+#: second study's beta_1_scale, the practical preset's, the second study's pick (0.1) and
+#: up past the theory's nu (1)
+GRID4_NU = (PRESETS["practical"].values["nu_scale"], 0.1, 0.3, 1.0, 3.0)
+GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
 AUTO = "K'=auto"
 #: problems of another shape than the family's (other d, number of actions and H), as a
@@ -95,6 +105,9 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
         return [(f"ucb beta_1_scale={1e-4:g} nu_scale={n:.3g} expansion",
                  {"beta_1_scale": 1e-4, "nu_scale": n, "safe_set_expansion": True})
                 for n in EXPANSION_NU]
+    if grid == "nu":
+        return [(f"ucb beta_1_scale={1e-4:g} nu_scale={n:.3g}",
+                 {"beta_1_scale": 1e-4, "nu_scale": n}) for n in GRID4_NU]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 
