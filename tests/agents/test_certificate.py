@@ -461,3 +461,9 @@ def test_log_det_ratio_bound_closed_form_and_upper_bound():
     assert np.linalg.slogdet(final)[1] - d * math.log(lam) <= bound
     with pytest.raises(ValueError, match="remaining must be an integer >= 0"):
         theory.log_det_ratio_bound(1.0, -1, 0.4, lam, d)
+
+
+def test_record_certificate_takes_a_boolean():
+    with pytest.raises(HyperparameterError, match="record_certificate must be true or false, "
+                                                  "got 'yes'"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, record_certificate="yes")

@@ -11,6 +11,7 @@ when it plans.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -138,6 +139,11 @@ class OptimisticLSVI:
     @property
     def _w(self) -> list[np.ndarray]:
         return self.planner.w
+
+    @functools.cached_property
+    def _exact(self) -> bool:
+        """Whether the problem offers the exact oracles (a Protocol check, done once)."""
+        return is_exact(self.problem)
 
     @property
     def optimal_value(self) -> float:
@@ -426,7 +432,7 @@ class OptimisticLSVI:
         arguments of :func:`~.common.episode_row` between ``phase`` and the wall time, and
         a0's constraint values per step (its ``references``).
         """
-        p, exact, H = self.problem, is_exact(self.problem), self.H
+        p, exact, H = self.problem, self._exact, self.H
         # debug mode asserts the safety event of configurations that claim the guarantee
         debug = debug_safety_enabled() and self.safe and not self.guarantee_void
         transitions, step_values, step_rewards, sizes, step_refs = [], [], [], [], []

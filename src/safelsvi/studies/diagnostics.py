@@ -229,7 +229,12 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
     lines += ["", "Per instance:", "",
               "| preset | instance | algorithm | V* | regret | price of the safe set | "
               "cost of learning Q |", "|---|---|---|---:|---:|---:|---:|"]
-    for (preset, label, algorithm), rs in sorted(cases.items()):
+    def order(key: tuple[str, str, str]) -> tuple[Any, ...]:
+        preset, label, algorithm = key  # "geometry d=D H=H seed=S": numbers as numbers
+        geometry, *rest = label.split()
+        return (preset, geometry, *(int(part.split("=")[1]) for part in rest), algorithm)
+
+    for (preset, label, algorithm), rs in sorted(cases.items(), key=lambda kv: order(kv[0])):
         lines.append(f"| {preset} | {label} | {algorithm} | {rs[0]['v_star']:.3f} | "
                      f"{share(rs, 'regret'):.2f} | {share(rs, 'price_of_safe_set'):.2f} | "
                      f"{share(rs, 'cost_of_learning'):.2f} |")
