@@ -540,6 +540,18 @@ def test_linear_preset_keeps_the_safety_side_and_matches_its_study():
     assert float(found.group(1)) == linear["beta_1_scale"]
     assert float(found.group(2)) == linear["nu_scale"]
     assert float(found.group(3)) == pytest.approx(LINEAR_PROVENANCE["selected_score"], abs=5e-4)
+    confirmed = LINEAR_PROVENANCE["confirmed"]
+    page = (Path(__file__).resolve().parents[2] / "benchmarks/results/"
+            "exploration_tuning_full_nu/study.md").read_text()
+    found = re.search(r"\*\*Selected: ucb beta_1_scale=([\d.e-]+) nu_scale=([\d.e-]+)\*\* "
+                      r"\(score ([\d.]+)\)", page)
+    assert found is not None
+    assert confirmed["selected"] == {"beta_1_scale": float(found.group(1)),
+                                     "nu_scale": float(found.group(2))}
+    assert float(found.group(3)) == pytest.approx(confirmed["selected_score"], abs=5e-5)
+    practical_row = re.search(r"\| ucb beta_1_scale=0.0001 nu_scale=0.00562 \| ([\d.]+)%", page)
+    assert float(practical_row.group(1)) / 100 == pytest.approx(confirmed["practical_score"],
+                                                                abs=5e-5)
     rec = train(LinearMDPEnv(n_states=4, seed=0), "ncs-lsvi", episodes=3, seed=0, k_prime=1,
                 preset="linear")
     assert rec.config["preset"] == "linear" and not rec.config["guarantee_void"]

@@ -89,7 +89,8 @@ PRACTICAL_PROVENANCE: dict[str, Any] = {
 
 #: How the linear preset's multipliers were selected: on exact linear MDPs, apart from the
 #: problems they were evaluated on (benchmarks/results/exploration_tuning_nu/ and
-#: exploration_evaluation_nu/; the study's protocol is benchmarks/exploration_study.py).
+#: exploration_evaluation_nu/; the study's protocol is benchmarks/exploration_study.py),
+#: and selected again on the whole tuning split (exploration_tuning_full_nu/).
 LINEAR_PROVENANCE: dict[str, Any] = {
     "study": "benchmarks/exploration_study.py --grid beta_1-nu",
     "command": "python -m benchmarks.exploration_study benchmarks/results/"
@@ -113,6 +114,14 @@ LINEAR_PROVENANCE: dict[str, Any] = {
     "evaluation": {"linear": 0.0194, "practical": 0.0542,
                    "command": "python -m benchmarks.exploration_study benchmarks/results/"
                               "exploration_evaluation_nu --quick --seeds 10 --evaluate ..."},
+    # a fourth declared study, on the whole tuning split (instance seeds 101, 102, d in
+    # {6, 10, 16}, H in {3, 5}; benchmarks/results/exploration_tuning_full_nu/), selected
+    # the same nu_scale among {10^-2.25, 0.1, 0.3, 1, 3} at beta_1_scale 1e-4
+    "confirmed": {"study": "benchmarks/exploration_study.py --grid nu",
+                  "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                             "exploration_tuning_full_nu --grid nu --seeds 3",
+                  "selected": {"beta_1_scale": 1e-4, "nu_scale": 0.1},
+                  "selected_score": 0.0433, "practical_score": 0.0737},
     "why_not_the_default": "on the paper's Merge configurations the larger nu costs regret: "
                            "the 625-trial study behind the practical preset measured a pooled "
                            "objective of 0.202 at nu_scale 10^-2.25 against 0.276 at 10^-1.5 "
