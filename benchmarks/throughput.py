@@ -121,8 +121,11 @@ WARMUP = ("import warnings, safelsvi; warnings.simplefilter('ignore'); "
 
 
 def warm_up(tree: Path) -> None:
-    """Compile (or load) the tree's Numba kernels once, outside every measurement."""
-    env = dict(os.environ, PYTHONPATH=str(tree / "src"))
+    """Compile (or load) the tree's Numba kernels once, outside every measurement.
+
+    The warm-up forces the Numba kernel: under ``auto`` its short runs would stay on NumPy
+    and leave the compilation to the first measurement that passes 10^7 pairs."""
+    env = dict(os.environ, PYTHONPATH=str(tree / "src"), SAFELSVI_KERNEL="numba")
     subprocess.run([sys.executable, "-c", WARMUP], check=True, capture_output=True, env=env,
                    cwd=str(tree))
 

@@ -157,3 +157,14 @@ def test_backends_quick_measures_each_run_inside_the_wall_time():
     assert m["backend"] == "serial" and len(m["seconds"]) == 3
     assert all(_positive(s) for s in m["seconds"])
     assert sum(m["seconds"]) <= m["wall"]
+
+
+def test_batched_seeds_probe_matches_the_one_seed_calls():
+    """benchmarks.batched_seeds: its batched forms equal the library's one-seed calls to
+    1e-12 (the probe asserts it before timing) and every figure is finite and positive."""
+    import numpy as np
+    from benchmarks import batched_seeds
+
+    figures = batched_seeds.probe(3, np.random.default_rng(1))
+    assert set(figures) == {"update_one", "update_batched", "greedy_one", "greedy_batched"}
+    assert all(np.isfinite(v) and v > 0 for v in figures.values())
