@@ -7,15 +7,18 @@ LinearMDP-v0 (d = 6, 20 candidates + a0, 10 states, H = 3, one constraint):
 * ``update``: :meth:`safelsvi.estimators.RidgeRegression.update` (Sherman-Morrison and the
   determinant lemma, two per stored transition), S one-seed calls against the same formulas
   on (S, d, d) arrays;
-* ``greedy``: :func:`safelsvi.agents.planner.evaluate` over every state's candidate set of
-  one step (a finite problem's greedy table, recomputed each episode), S one-seed calls
-  against the same formulas with a leading seed axis.
+* ``greedy``: one step's greedy row of a finite problem as the agent computes it after each
+  stored transition (``OptimisticLSVI._greedy_row``): :func:`safelsvi.agents.planner.evaluate`
+  over every state's candidate set with <phi, w> + b^k_h kept from the last plan
+  (``base=``), then line 13's argmax (:func:`~safelsvi.agents.planner.choose`); S one-seed
+  calls against the same formulas with a leading seed axis.
 
-Each batched form is checked against the one-seed calls to 1e-12 before it is timed.  Then
-the share of a one-seed run that these two operations take is measured with cProfile
-(LinearMDP-v0, NCS-LSVI K' = 100, 2^k schedule, 2000 episodes): the rest is per-seed
-Python (the environment's step, the storage, the episode's record), which a seed axis
-batches only if the environment and the record are vectorised too.
+Each batched form is checked against the one-seed calls to 1e-12 (indices exactly) before
+it is timed.  Then the share of a one-seed run that these two operations take is measured
+with cProfile (LinearMDP-v0, NCS-LSVI K' = 100, 2^k schedule, 2000 episodes: the
+cumulative time of ``RidgeRegression.update`` and of ``_greedy_row``): the rest is
+per-seed Python (the environment's step, the storage, the episode's record), which a seed
+axis batches only if the environment and the record are vectorised too.
 """
 
 from __future__ import annotations
@@ -42,21 +45,19 @@ def _params(rng: np.random.Generator) -> planner.Params:
                           g_inverse=inv.copy(), beta_2=1.5)
 
 
-def _greedy_batched(phi, valid, upper, lower, w, q_inv, gamma, g_inv, beta_2, beta_1, nu, h):
-    """planner.evaluate's arithmetic with a leading seed axis (phi: (S, states, n, d))."""
-    lin = (phi @ w[:, None, :, None])[..., 0]
-    qf = np.einsum("...i,...i->...", phi @ q_inv[:, None], phi)
-    q = lin + beta_1 * np.sqrt(np.maximum(qf, 0.0))
+def _greedy_batched(phi, valid, upper, lower, base, gamma, g_inv, beta_2, nu, h):
+    """planner.evaluate (with ``base``) and choose's argmax, with a leading seed axis
+    (phi: (S, states, n, d), base: (S, states, n))."""
     x = phi - phi[..., :1, :]
     gf = np.einsum("...i,...i->...", x @ g_inv[:, None], x)
     width = beta_2[:, None, None] * np.sqrt(np.maximum(gf, 0.0))
-    q = q + nu * width * h
+    q = base + nu * width * h
     pred = x @ gamma[:, None]
     wd = width[..., None]
     ok = (pred + wd <= upper[..., None, :]) & (pred - wd >= lower[..., None, :])
     adm = valid & np.all(ok, axis=-1)
     adm[..., 0] = True
-    return q, adm
+    return np.argmax(np.where(adm, q, -np.inf), axis=-1), adm
 
 
 def _update_batched(gram, inv, logdet, x):
@@ -83,32 +84,40 @@ def probe(seeds: int, rng: np.random.Generator) -> dict[str, float]:
     for r, x in zip(regs, xs, strict=True):
         r.update(x)
     _update_batched(gram, inv, logdet, xs)
-    assert np.allclose(inv, [r.inverse for r in regs], rtol=0, atol=1e-12)
-    assert np.allclose(logdet, [r.logdet for r in regs], rtol=0, atol=1e-12)
+    if not (np.allclose(inv, [r.inverse for r in regs], rtol=0, atol=1e-12)
+            and np.allclose(logdet, [r.logdet for r in regs], rtol=0, atol=1e-12)):
+        raise AssertionError("the batched update differs from the one-seed updates")
     pairs = list(zip(regs, xs, strict=True))
     out["update_one"] = _best(lambda: [r.update(x) for r, x in pairs], 200) / seeds
     out["update_batched"] = _best(lambda: _update_batched(gram, inv, logdet, xs), 200) / seeds
-    # greedy table of one step
+    # one step's greedy row: every state's candidate set
     phi = rng.normal(size=(seeds, STATES, N, D)) / np.sqrt(D)
     valid = np.ones((seeds, STATES, N), dtype=bool)
     upper = np.full((seeds, STATES, 1), TAU)
     lower = np.full((seeds, STATES, 1), -np.inf)
     ps = [_params(rng) for _ in range(seeds)]
-    args = (1e-3, 0.1, 3)
+    beta_1, nu, h = 1e-3, 0.1, 3
+    bases = [planner.q_base(phi[i], ps[i], beta_1) for i in range(seeds)]  # kept from a plan
 
     def one() -> list:
-        return [planner.evaluate(phi[i], valid[i], upper[i], lower[i], ps[i], *args[:2],
-                                 args[2], True) for i in range(seeds)]
+        rows = []
+        for i in range(seeds):
+            q, adm = planner.evaluate(phi[i], valid[i], upper[i], lower[i], ps[i], beta_1, nu,
+                                      h, True, base=bases[i])
+            rows.append((planner.choose(q, adm, phi[i], valid[i], upper[i], lower[i], ps[i],
+                                        False), adm))
+        return rows
 
-    stacked = [np.stack([getattr(p, k) for p in ps]) for k in ("w", "q_inverse", "gamma",
-                                                                "g_inverse", "beta_2")]
+    stacked = (np.stack(bases), *(np.stack([getattr(p, k) for p in ps])
+                                  for k in ("gamma", "g_inverse", "beta_2")))
 
     def batched() -> tuple:
-        return _greedy_batched(phi, valid, upper, lower, *stacked, *args)
+        return _greedy_batched(phi, valid, upper, lower, *stacked, nu, h)
 
-    q_b, adm_b = batched()
-    for i, (q, adm) in enumerate(one()):
-        assert np.allclose(q, q_b[i], rtol=0, atol=1e-12) and np.array_equal(adm, adm_b[i])
+    best_b, adm_b = batched()
+    for i, (best, adm) in enumerate(one()):
+        if not (np.array_equal(best, best_b[i]) and np.array_equal(adm, adm_b[i])):
+            raise AssertionError(f"the batched greedy row differs from seed {i}'s call")
     out["greedy_one"] = _best(one, 100) / seeds
     out["greedy_batched"] = _best(batched, 100) / seeds
     return {k: v * 1e6 for k, v in out.items()}
@@ -130,7 +139,7 @@ def share(episodes: int = 2000) -> dict[str, float]:
         return sum(v[3] for (f, _, n), v in stats.items() if f.endswith(file_end) and n == name)
 
     return {"update": cum("estimators.py", "update") / total,
-            "greedy": cum("planner.py", "evaluate") / total}
+            "greedy": cum("lsvi.py", "_greedy_row") / total}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -138,7 +147,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 5, 10, 20])
     args = parser.parse_args(argv)
     rng = np.random.default_rng(0)
-    print("seeds | update: one-seed calls, batched (us per seed) | greedy table: one-seed "
+    print("seeds | update: one-seed calls, batched (us per seed) | greedy row: one-seed "
           "calls, batched (us per seed)")
     for s in args.seeds:
         r = probe(s, rng)
@@ -146,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
               f"({r['update_one'] / r['update_batched']:.1f}x) | {r['greedy_one']:7.1f} "
               f"{r['greedy_batched']:7.1f} ({r['greedy_one'] / r['greedy_batched']:.1f}x)")
     sh = share()
-    print(f"share of a one-seed run (cProfile): update {sh['update']:.1%}, greedy table "
+    print(f"share of a one-seed run (cProfile): update {sh['update']:.1%}, greedy row "
           f"{sh['greedy']:.1%}")
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import warnings
 from typing import Any
 
 import numpy as np
@@ -60,24 +61,40 @@ KERNEL = _choose_kernel()
 
 _compiled: Any = None  # safelsvi.kernels_numba once imported
 _threads: int | None = None  # set_num_threads before the import
+_numba_broken: str | None = None  # why numba, installed, failed to import (auto only)
 
 
 def kernel_for(pairs_done: int) -> str:
     """The kernel of a call made after a run has evaluated ``pairs_done`` pairs.
 
     The rule depends on the run's own work only, so a run's results do not depend on what
-    ran before it in the same process."""
+    ran before it in the same process (unless numba, installed, fails to import: then
+    ``auto`` stays on NumPy, with a warning)."""
     if KERNEL != "auto":
         return KERNEL
-    return "numba" if pairs_done >= NUMBA_AFTER_PAIRS else "numpy"
+    return ("numba" if pairs_done >= NUMBA_AFTER_PAIRS and _numba_broken is None
+            else "numpy")
 
 
 def _numba_kernel() -> Any:
-    """:mod:`safelsvi.kernels_numba`, imported at the first call that uses it."""
-    global _compiled
+    """:mod:`safelsvi.kernels_numba`, imported at the first call that uses it; None under
+    ``auto`` when numba is installed but does not import (a warning says why, once)."""
+    global _compiled, _numba_broken
     if _compiled is None:
-        # numba's import and the cached compiled code load only when a run gains from them
-        from safelsvi import kernels_numba
+        if _numba_broken is not None:
+            return None
+        try:
+            # numba's import and the cached compiled code load only when a run gains
+            from safelsvi import kernels_numba
+        except ImportError as exc:
+            if KERNEL == "numba":
+                raise ImportError(f"SAFELSVI_KERNEL=numba but numba does not import: "
+                                  f"{exc}") from exc
+            _numba_broken = str(exc)
+            warnings.warn(f"numba is installed but does not import ({exc}); the NumPy "
+                          "kernel runs instead (SAFELSVI_KERNEL=numpy silences this)",
+                          RuntimeWarning, stacklevel=3)
+            return None
         if _threads is not None:
             kernels_numba.set_num_threads(_threads)
         _compiled = kernels_numba
@@ -159,7 +176,8 @@ def next_state_values(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray,
             (per-state nu(s) = 2/tau(s) of Remark 2.4).
         safe: False for LSVI-UCB (no safe set, no g bonus).
         kernel: "numpy" or "numba"; by default ``KERNEL`` ("numba" under ``auto``: a
-            caller that counts its work passes :func:`kernel_for` of it).
+            caller that counts its work passes :func:`kernel_for` of it).  "numba" runs
+            the NumPy kernel under ``auto`` when numba does not import (with a warning).
 
     Returns:
         (k,) values min(max over A^k_{h+1}(s') ∪ {a0} of Q^k_{h+1}(s', a), H).
@@ -170,5 +188,7 @@ def next_state_values(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray,
     args = (phi, valid, upper, lower, qq, qg, w, gamma, vq, mq, vg, mg, float(beta_1),
             float(beta_2), nu_rows, float(horizon), bool(safe))
     if use == "numba":
-        return _numba_kernel().values(*args)
+        compiled = _numba_kernel()
+        if compiled is not None:
+            return compiled.values(*args)
     return _values_numpy(*args)

@@ -519,9 +519,23 @@ def test_near_singular_gram_matrices_give_no_nan_and_no_loss_of_safety():
     assert not np.any(adm[1:] & ~env.is_safe(obs, cands.actions[1:], 0))
 
 
+def _selected_on_page(name: str) -> tuple[float, float, float]:
+    """beta_1_scale, nu_scale and score of the winner a committed study page reports."""
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[2] / "benchmarks/results" / name /
+            "study.md").read_text()
+    found = re.search(r"\*\*Selected: ucb beta_1_scale=([\d.e-]+) nu_scale=([\d.e-]+)\*\* "
+                      r"\(score ([\d.]+)\)", page)
+    assert found is not None, name
+    return float(found.group(1)), float(found.group(2)), float(found.group(3))
+
+
 def test_linear_preset_keeps_the_safety_side_and_matches_its_study():
     """The linear preset differs from the practical one in the optimism multipliers only, and
-    its provenance names the winner its committed study page reports."""
+    its provenance names the winner its committed study pages report (the study that
+    selected it and the one on the whole tuning split that confirmed it)."""
     import re
     from pathlib import Path
 
@@ -531,24 +545,17 @@ def test_linear_preset_keeps_the_safety_side_and_matches_its_study():
     for key in ("beta_2_form", "lam"):
         assert linear[key] == practical[key]
     assert linear["nu_scale"] != practical["nu_scale"]
-    assert LINEAR_PROVENANCE["selected"] == {k: linear[k] for k in ("beta_1_scale", "nu_scale")}
-    page = (Path(__file__).resolve().parents[2] / "benchmarks/results/exploration_tuning_nu/"
-            "study.md").read_text()
-    found = re.search(r"\*\*Selected: ucb beta_1_scale=([\d.e-]+) nu_scale=([\d.e-]+)\*\* "
-                      r"\(score ([\d.]+)\)", page)
-    assert found is not None
-    assert float(found.group(1)) == linear["beta_1_scale"]
-    assert float(found.group(2)) == linear["nu_scale"]
-    assert float(found.group(3)) == pytest.approx(LINEAR_PROVENANCE["selected_score"], abs=5e-4)
+    chosen = {k: linear[k] for k in ("beta_1_scale", "nu_scale")}
+    assert LINEAR_PROVENANCE["selected"] == chosen
+    beta_1, nu, score = _selected_on_page("exploration_tuning_nu")
+    assert {"beta_1_scale": beta_1, "nu_scale": nu} == chosen
+    assert score == pytest.approx(LINEAR_PROVENANCE["selected_score"], abs=5e-4)
     confirmed = LINEAR_PROVENANCE["confirmed"]
+    beta_1, nu, score = _selected_on_page("exploration_tuning_full_nu")
+    assert confirmed["selected"] == {"beta_1_scale": beta_1, "nu_scale": nu} == chosen
+    assert score == pytest.approx(confirmed["selected_score"], abs=5e-5)
     page = (Path(__file__).resolve().parents[2] / "benchmarks/results/"
             "exploration_tuning_full_nu/study.md").read_text()
-    found = re.search(r"\*\*Selected: ucb beta_1_scale=([\d.e-]+) nu_scale=([\d.e-]+)\*\* "
-                      r"\(score ([\d.]+)\)", page)
-    assert found is not None
-    assert confirmed["selected"] == {"beta_1_scale": float(found.group(1)),
-                                     "nu_scale": float(found.group(2))}
-    assert float(found.group(3)) == pytest.approx(confirmed["selected_score"], abs=5e-5)
     practical_row = re.search(r"\| ucb beta_1_scale=0.0001 nu_scale=0.00562 \| ([\d.]+)%", page)
     assert float(practical_row.group(1)) / 100 == pytest.approx(confirmed["practical_score"],
                                                                 abs=5e-5)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -231,9 +232,48 @@ def test_a_run_that_moves_to_numba_midway_keeps_the_numpy_run_to_1e12(monkeypatc
         pytest.skip("numba is not installed")
     numpy_only, pairs = _regret_curve(monkeypatch, "numpy", 0)
     assert pairs > 0
+    real, calls = kernels._numba_kernel, []
+
+    def spy():
+        calls.append(1)
+        return real()
+
+    monkeypatch.setattr(kernels, "_numba_kernel", spy)
     moved, moved_pairs = _regret_curve(monkeypatch, "auto", pairs // 2)
+    assert calls  # the second half ran on Numba
     assert moved_pairs == pairs  # the same work, half of it on each kernel
     assert np.max(np.abs(moved - numpy_only)) < 1e-12
+
+
+def test_auto_falls_back_to_numpy_with_a_warning_when_numba_does_not_import(monkeypatch):
+    """numba installed but broken (for example built for another NumPy): ``auto`` warns once
+    and stays on NumPy; an explicit SAFELSVI_KERNEL=numba is an error."""
+    import safelsvi
+
+    monkeypatch.setitem(sys.modules, "numba", None)  # ``import numba`` raises ImportError
+    monkeypatch.delitem(sys.modules, "safelsvi.kernels_numba", raising=False)
+    monkeypatch.delattr(safelsvi, "kernels_numba", raising=False)
+    monkeypatch.setattr(kernels, "_compiled", None)
+    monkeypatch.setattr(kernels, "_numba_broken", None)
+    monkeypatch.setattr(kernels, "KERNEL", "auto")
+    monkeypatch.setattr(kernels, "NUMBA_AFTER_PAIRS", 10)
+    rng = np.random.default_rng(4)
+    k, d, n = 5, 4, 6
+    phi = rng.normal(size=(k, d, n))
+    args = (phi, np.ones((k, n), dtype=bool), np.full((k, 1), 0.5), np.full((k, 1), -np.inf),
+            np.abs(rng.normal(size=(k, n))), np.abs(rng.normal(size=(k, n))),
+            rng.normal(size=d), rng.normal(size=(d, 1)), np.zeros((d, 0)), np.zeros((0, 0)),
+            np.zeros((d, 0)), np.zeros((0, 0)), 0.5, 0.7, 0.1, 3.0, True)
+    expected = kernels.next_state_values(*args, kernel="numpy")
+    assert kernels.kernel_for(100) == "numba"
+    with pytest.warns(RuntimeWarning, match="numba is installed but does not import"):
+        got = kernels.next_state_values(*args, kernel="numba")
+    np.testing.assert_array_equal(got, expected)
+    assert kernels.kernel_for(100) == "numpy"  # from then on, without a second warning
+    monkeypatch.setattr(kernels, "_numba_broken", None)
+    monkeypatch.setattr(kernels, "KERNEL", "numba")
+    with pytest.raises(ImportError, match="SAFELSVI_KERNEL=numba but numba does not import"):
+        kernels.next_state_values(*args, kernel="numba")
 
 
 def test_importing_the_package_and_a_short_run_leave_numba_unimported():
@@ -243,6 +283,7 @@ def test_importing_the_package_and_a_short_run_leave_numba_unimported():
             " k_prime=5)\n"
             "assert 'numba' not in sys.modules, 'run'\n")
     env = {k: v for k, v in os.environ.items() if k != "SAFELSVI_KERNEL"}
+    env["PYTHONPATH"] = str(Path(kernels.__file__).resolve().parents[1])  # this tree
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           env=env)
     assert done.returncode == 0, done.stderr[-2000:]

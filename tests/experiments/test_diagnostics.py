@@ -104,3 +104,15 @@ def test_evaluation_split_decomposition_rows_and_page_agree_with_the_direct_call
     assert "| practical | local-point, ncs-lsvi | 6 | 1 | " in page
     assert f"| {want:.2f} |" in page
     assert "at episodes 30, 49 of 50" in page
+
+
+def test_workers_with_another_family_is_a_one_line_error(tmp_path, capsys):
+    """--workers runs --family evaluation's pool; given with another family it would be
+    ignored, so it is refused before any run (nothing is written)."""
+    from safelsvi.studies import diagnostics as dg
+
+    with pytest.raises(SystemExit) as exc:
+        dg.main(["--out", str(tmp_path / "out"), "--family", "linear", "--workers", "3"])
+    assert exc.value.code == 2
+    assert "--workers applies to --family evaluation only, not linear" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

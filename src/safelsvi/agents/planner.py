@@ -289,6 +289,8 @@ class Planner:
         none_v, none_m = np.zeros((self.d, 0)), np.zeros((0, 0))
         upper, lower = data.next_upper.view, data.next_lower.view
         none = (none_v, none_m, none_v, none_m)
+        # a diagnostic pass: its pairs are not counted, so asking for it does not move
+        # the run's switch to the Numba kernel (kernel_for reads the plans' work only)
         return self._over_draws(
             p.w, none, none,
             lambda w, t: kernels.next_state_values(phi, valid, upper, lower, qq, qg, w,

@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from safelsvi import kernels
 from safelsvi.agents import make_agent, spawn_streams
 from safelsvi.analysis.style import new_figure
 from safelsvi.envs import make
@@ -189,8 +190,13 @@ def evaluation_decomposition(seeds: int = 2, workers: int = 2,
              for s in range(seeds)]
     if workers <= 1:
         return [_evaluation_run(t) for t in tasks]
-    with ProcessPoolExecutor(workers) as pool:
+    with ProcessPoolExecutor(workers, initializer=_one_thread) as pool:
         return list(pool.map(_evaluation_run, tasks))
+
+
+def _one_thread() -> None:
+    """Pool initializer: the Numba kernel on one thread, one worker per core."""
+    kernels.set_num_threads(1)
 
 
 def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
@@ -229,6 +235,7 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
     lines += ["", "Per instance:", "",
               "| preset | instance | algorithm | V* | regret | price of the safe set | "
               "cost of learning Q |", "|---|---|---|---:|---:|---:|---:|"]
+
     def order(key: tuple[str, str, str]) -> tuple[Any, ...]:
         preset, label, algorithm = key  # "geometry d=D H=H seed=S": numbers as numbers
         geometry, *rest = label.split()
@@ -262,13 +269,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                         default="paper",
                         help="the paper's Merge configurations, the linear benchmark's "
                              "tuning instances, or the tail of its whole evaluation split")
-    parser.add_argument("--workers", type=int, default=2,
+    parser.add_argument("--workers", type=int, default=None,
                         help="processes for --family evaluation (default 2)")
     args = parser.parse_args(argv)
+    if args.workers is not None and args.family != "evaluation":
+        parser.error(f"--workers applies to --family evaluation only, not {args.family}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.family == "evaluation":
-        rows = evaluation_decomposition(args.seeds, args.workers)
+        rows = evaluation_decomposition(args.seeds, 2 if args.workers is None else args.workers)
         (out / "decomposition_evaluation.json").write_text(json.dumps(rows, indent=1) + "\n")
         command = (f"python -m safelsvi.studies.diagnostics --out {args.out} --seeds "
                    f"{args.seeds} --family evaluation")
