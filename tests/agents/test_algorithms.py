@@ -519,8 +519,9 @@ def test_near_singular_gram_matrices_give_no_nan_and_no_loss_of_safety():
     assert not np.any(adm[1:] & ~env.is_safe(obs, cands.actions[1:], 0))
 
 
-def _selected_on_page(name: str) -> tuple[float, float, float]:
-    """beta_1_scale, nu_scale and score of the winner a committed study page reports."""
+def _selected_on_page(name: str) -> tuple[float, float, float, str]:
+    """beta_1_scale, nu_scale and score of the winner a committed study page reports, and
+    the page."""
     import re
     from pathlib import Path
 
@@ -529,7 +530,7 @@ def _selected_on_page(name: str) -> tuple[float, float, float]:
     found = re.search(r"\*\*Selected: ucb beta_1_scale=([\d.e-]+) nu_scale=([\d.e-]+)\*\* "
                       r"\(score ([\d.]+)\)", page)
     assert found is not None, name
-    return float(found.group(1)), float(found.group(2)), float(found.group(3))
+    return float(found.group(1)), float(found.group(2)), float(found.group(3)), page
 
 
 def test_linear_preset_keeps_the_safety_side_and_matches_its_study():
@@ -537,7 +538,6 @@ def test_linear_preset_keeps_the_safety_side_and_matches_its_study():
     its provenance names the winner its committed study pages report (the study that
     selected it and the one on the whole tuning split that confirmed it)."""
     import re
-    from pathlib import Path
 
     from safelsvi.agents.presets import LINEAR_PROVENANCE, PRESETS
 
@@ -547,15 +547,13 @@ def test_linear_preset_keeps_the_safety_side_and_matches_its_study():
     assert linear["nu_scale"] != practical["nu_scale"]
     chosen = {k: linear[k] for k in ("beta_1_scale", "nu_scale")}
     assert LINEAR_PROVENANCE["selected"] == chosen
-    beta_1, nu, score = _selected_on_page("exploration_tuning_nu")
+    beta_1, nu, score, _ = _selected_on_page("exploration_tuning_nu")
     assert {"beta_1_scale": beta_1, "nu_scale": nu} == chosen
     assert score == pytest.approx(LINEAR_PROVENANCE["selected_score"], abs=5e-4)
     confirmed = LINEAR_PROVENANCE["confirmed"]
-    beta_1, nu, score = _selected_on_page("exploration_tuning_full_nu")
+    beta_1, nu, score, page = _selected_on_page("exploration_tuning_full_nu")
     assert confirmed["selected"] == {"beta_1_scale": beta_1, "nu_scale": nu} == chosen
     assert score == pytest.approx(confirmed["selected_score"], abs=5e-5)
-    page = (Path(__file__).resolve().parents[2] / "benchmarks/results/"
-            "exploration_tuning_full_nu/study.md").read_text()
     practical_row = re.search(r"\| ucb beta_1_scale=0.0001 nu_scale=0.00562 \| ([\d.]+)%", page)
     assert float(practical_row.group(1)) / 100 == pytest.approx(confirmed["practical_score"],
                                                                 abs=5e-5)

@@ -37,8 +37,8 @@ from safelsvi import kernels
 from safelsvi.running.worker import RunFailedError, execute_run, run_status, write_payload
 from safelsvi.validation import suggest
 
-__all__ = ["BACKENDS", "THREAD_ENV", "BackendError", "get_backend", "run_local", "run_ray",
-           "run_serial"]
+__all__ = ["BACKENDS", "THREAD_ENV", "BackendError", "get_backend", "init_worker", "run_local",
+           "run_ray", "run_serial"]
 
 #: Environment of every worker: single-threaded BLAS / OpenMP / Numba (the workers are the
 #: parallelism; the serial backend lets the kernel use every core).
@@ -74,7 +74,7 @@ def run_serial(tasks: Sequence[Mapping[str, Any]], *, workers: int | None = None
 
 
 # ------------------------------------------------------------------------------- local
-def _init_worker() -> None:
+def init_worker() -> None:
     """Pool initializer: single-threaded BLAS for anything loaded from now on, and exit
     when the driver dies (a killed driver leaves no orphaned workers; run files are
     written atomically, so an abandoned run leaves nothing partial)."""
@@ -125,7 +125,7 @@ def _pool_round(tasks: Sequence[Mapping[str, Any]], n: int, progress: Any) -> No
     """The tasks on a fresh pool of n workers; _PoolBroken if a worker dies."""
     context = multiprocessing.get_context("spawn")
     with _thread_env(), concurrent.futures.ProcessPoolExecutor(
-            max_workers=n, mp_context=context, initializer=_init_worker) as pool:
+            max_workers=n, mp_context=context, initializer=init_worker) as pool:
         futures = {pool.submit(execute_run, task): task for task in tasks}
         done: set[Any] = set()
         try:

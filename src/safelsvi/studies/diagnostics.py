@@ -46,10 +46,10 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi import kernels
 from safelsvi.agents import make_agent, spawn_streams
 from safelsvi.analysis.style import new_figure
 from safelsvi.envs import make
+from safelsvi.running.backends import init_worker
 from safelsvi.studies import linear_benchmark as lb
 from safelsvi.studies.paper import CONFIGURATIONS, PHASE2_EPISODES
 
@@ -190,13 +190,9 @@ def evaluation_decomposition(seeds: int = 2, workers: int = 2,
              for s in range(seeds)]
     if workers <= 1:
         return [_evaluation_run(t) for t in tasks]
-    with ProcessPoolExecutor(workers, initializer=_one_thread) as pool:
+    # the local backend's initializer: one thread per worker, exit with the driver
+    with ProcessPoolExecutor(workers, initializer=init_worker) as pool:
         return list(pool.map(_evaluation_run, tasks))
-
-
-def _one_thread() -> None:
-    """Pool initializer: the Numba kernel on one thread, one worker per core."""
-    kernels.set_num_threads(1)
 
 
 def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
