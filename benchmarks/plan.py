@@ -47,7 +47,8 @@ def collect(env_id: str, env_kwargs: dict[str, Any], n_episodes: int, seed: int 
         filler = make_agent(env, "ncs-lsvi", episodes=n_episodes + 1,
                             k_prime=n_episodes + 1, rng=np.random.default_rng(seed))
     log: list[tuple] = []
-    filler._store = lambda *call: log.append(call)  # record instead of storing
+    # record instead of storing: (h, cands, a, r, cost, nxt); phase 1 chooses no index
+    filler._store = lambda *call: log.append(call[:6])
     s1, _ = env.reset(seed=seed)
     for _ in range(n_episodes):
         filler.run_episode(env)

@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from safelsvi.agents import NCSLSVI, SafeBaseline, train
+from safelsvi.agents import NCSLSVI, SafeBaseline, make_agent, train
 from safelsvi.agents.common import translated_thresholds
+from safelsvi.envs.linear_mdp import LinearMDPEnv
 from safelsvi.envs.merge import MergeEnv
 
 FAST = {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.02}
@@ -117,3 +118,72 @@ def test_the_applied_action_is_reported_at_every_step():
     _, _, _, _, info = env.step(a)
     assert np.array_equal(info["applied_action"], a) and not info["collav_override"]
     assert SafeBaseline(env).resolved_config().get("exploration_steps") is None
+
+
+class Recording:
+    """An env wrapper that keeps (state, h, info) of every step."""
+
+    def __init__(self, env):
+        self.env, self.steps, self._state, self._h = env, [], None, 0
+
+    def reset(self, **kw):
+        self._state, info = self.env.reset(**kw)
+        self._h = 0
+        return self._state, info
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.steps.append((self._state, self._h, out[-1]))
+        self._state, self._h = out[0], self._h + 1
+        return out
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+
+class NudgedMerge(MergeEnv):
+    """Merge-v0 whose actuator applies 0.95 of the requested action (not a candidate)."""
+
+    def _applied_action(self, state, action, h):
+        applied, extra = super()._applied_action(state, action, h)
+        return np.asarray(applied) * 0.95, extra
+
+
+class WobblyLinearMDP(LinearMDPEnv):
+    """LinearMDP-v0 whose actuator, every other step, applies the request mixed 10% toward
+    the first vertex: the same candidate is applied as different simplex points."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.calls = 0
+
+    def _applied_action(self, state, action, h):
+        self.calls += 1
+        if self.calls % 2:
+            return action, {}
+        vertex = np.zeros_like(action)
+        vertex[0] = 1.0
+        return 0.9 * action + 0.1 * vertex, {}
+
+
+@pytest.mark.parametrize("make", [LinearMDPEnv, MergeEnv, NudgedMerge, WobblyLinearMDP])
+def test_phase_two_stores_phi_of_the_applied_action_bit_for_bit(make):
+    """Phase 2 takes phi from the candidate set's row when the applied action is that
+    candidate: it must be the feature of the applied action alone, to the bit; where the
+    environment applies something else, phi is computed from what it applied."""
+    env = make()
+    agent = make_agent(env, "ncs-lsvi", rng=np.random.default_rng(0), k_prime=2,
+                       update_schedule="doubling")
+    rec = Recording(env)
+    rec.reset(seed=0)
+    for _ in range(8):
+        agent.run_episode(rec)
+    H = env.horizon
+    for h in range(H):
+        steps = rec.steps[h::H]
+        stored = agent.steps[h].phi.view
+        assert len(steps) == len(stored) == 8
+        for (state, hh, info), phi in zip(steps, stored, strict=True):
+            alone = np.asarray(env.features(state, np.asarray(info["applied_action"])[None],
+                                            hh), dtype=float)[0]
+            assert phi.tobytes() == alone.tobytes()

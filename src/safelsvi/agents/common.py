@@ -15,7 +15,7 @@ from __future__ import annotations
 import copy
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -120,6 +120,9 @@ class Candidates:
     lower: np.ndarray  # (m,) lower - tau0
     #: which candidates (a0 excluded) are truly safe, once an exact problem was asked
     truly_safe: np.ndarray | None = None
+    #: per candidate index, the bits of an action the environment applied for it (not the
+    #: candidate itself, e.g. its projection) and that action's phi
+    applied_phi: dict[int, tuple[bytes, np.ndarray]] = field(default_factory=dict)
 
     @property
     def n_candidates(self) -> int:

@@ -59,6 +59,8 @@ class _Stacked:
     lower: np.ndarray  # (S, m)
     sizes: np.ndarray  # (S,) candidates + a0 per state
     actions: np.ndarray  # (S, N, ...) the actions, padded with copies of a0
+    x: np.ndarray  # (S, N, d) phi(s, a) - phi(s, a0), kept for evaluate
+    one_sided: bool  # every lower bound is -inf
 
     @classmethod
     def of(cls, cands: list[Candidates]) -> _Stacked:
@@ -72,8 +74,9 @@ class _Stacked:
             valid[s, :sizes[s]] = True
             pad = np.repeat(c.actions[:1], n_max - sizes[s], axis=0)
             actions.append(np.concatenate([c.actions, pad], axis=0))
-        return cls(phi, valid, np.stack([c.upper for c in cands]),
-                   np.stack([c.lower for c in cands]), sizes, np.stack(actions))
+        lower = np.stack([c.lower for c in cands])
+        return cls(phi, valid, np.stack([c.upper for c in cands]), lower, sizes,
+                   np.stack(actions), phi - phi[..., :1, :], bool(np.all(lower == -np.inf)))
 
 
 class OptimisticLSVI:
@@ -292,7 +295,7 @@ class OptimisticLSVI:
         base = kept[1]
         q, adm = evaluate(stack.phi, stack.valid, stack.upper, stack.lower, params,
                           self._bonus_beta, self.planner.nu_at(stack.upper, stack.lower), self.H,
-                          self.safe, base=base)
+                          self.safe, base=base, x=stack.x, one_sided=stack.one_sided)
         best = choose(q, adm, stack.phi, stack.valid, stack.upper, stack.lower, params,
                       self._expansion)
         row = self._greedy_rows[h] = (best, adm)
@@ -347,19 +350,26 @@ class OptimisticLSVI:
             return self.act
         return TabularPolicy(self._greedy_table()[1])
 
-    def _greedy_table(self) -> tuple[np.ndarray, np.ndarray]:
-        """The greedy index and action at every (h, s) of a finite state space."""
+    def _greedy_index(self) -> np.ndarray:
+        """The greedy index into the candidate set at every (h, s) of a finite state space."""
         if not self._resolved:
             self._resolve(getattr(self.problem, "start_state", 0))
-        H, n = self.H, self._n_states
-        assert n is not None
-        index = np.empty((H, n), dtype=np.int64)
-        actions = []
-        states = np.arange(n)
-        for h in range(H):
+        assert self._n_states is not None
+        index = np.empty((self.H, self._n_states), dtype=np.int64)
+        for h in range(self.H):
             index[h] = self._greedy_row(h)[0]
-            actions.append(self._stacked_candidates(h).actions[states, index[h]])
-        return index, np.stack(actions)
+        return index
+
+    def _table_actions(self, index: np.ndarray) -> np.ndarray:
+        """The actions of a table of greedy indices, shape (H, S, ...)."""
+        states = np.arange(index.shape[1])
+        return np.stack([self._stacked_candidates(h).actions[states, index[h]]
+                         for h in range(self.H)])
+
+    def _greedy_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """The greedy index and action at every (h, s) of a finite state space."""
+        index = self._greedy_index()
+        return index, self._table_actions(index)
 
     def _policy_value(self) -> float:
         """V^{pi_k}(s1) from the environment's exact oracle, with pi_k as it is now.
@@ -368,10 +378,11 @@ class OptimisticLSVI:
         sets: the value is computed again only when the table changed."""
         if self._n_states is None:
             return float(self.problem.policy_value(self.greedy_policy()))
-        index, actions = self._greedy_table()
-        if self._table_value is not None and np.array_equal(self._table_value[0], index):
-            return self._table_value[1]
-        value = float(self.problem.policy_value(TabularPolicy(actions)))
+        index = self._greedy_index()
+        kept = self._table_value  # the tables have one shape, (H, S)
+        if kept is not None and (kept[0] == index).all():
+            return kept[1]
+        value = float(self.problem.policy_value(TabularPolicy(self._table_actions(index))))
         self._table_value = (index, value)
         return value
 
@@ -441,19 +452,19 @@ class OptimisticLSVI:
         cands = self._candidates(obs, 0)
         for h in range(H):
             if phase == 1:
-                action, admissible = explore(obs, cands, h), None
+                action, admissible, i = explore(obs, cands, h), None, None
             else:
                 i, admissible = self._greedy(cands, h)
                 action = cands.actions[i]
             if admissible is not None:
-                sizes.append(int(admissible[1:].sum()))
+                sizes.append(int(np.count_nonzero(admissible[1:])))
                 if exact:
                     if cands.truly_safe is None:  # kept with a cached candidate set
                         cands.truly_safe = (p.is_safe(obs, cands.actions[1:], h)
                                             if hasattr(p, "is_safe")
                                             else true_safe(p, obs, cands.actions[1:], h))
                     truly = cands.truly_safe
-                    bad = int(np.sum(admissible[1:] & ~truly))
+                    bad = int(np.count_nonzero(admissible[1:] & ~truly))
                     unsafe_in_set += bad
                     if debug and bad:
                         raise SafetyInvariantError(
@@ -475,7 +486,8 @@ class OptimisticLSVI:
             step_refs.append(cands.tau0)
             step_rewards.append(float(info["true_reward"]))
             nxt = self._candidates(next_obs, h + 1) if h + 1 < H else None
-            transitions.append((cands, action, float(reward), info["constraint_value"], nxt))
+            transitions.append((cands, action, float(reward), info["constraint_value"], nxt,
+                                i))
             obs, cands = next_obs, nxt
         # pi_k is evaluated before its own data enters the regressions
         values = np.array(step_values)
@@ -485,19 +497,51 @@ class OptimisticLSVI:
             # the phase-1 estimate; or, where the environment declares deterministic
             # transitions, exactly V^{pi_k}(s1): the episode was pi_k's noise-free rollout
             policy_value = float(np.sum(step_rewards))
-        for h, (c, action, reward, cost, nxt) in enumerate(transitions):
-            self._store(h, c, action, reward, cost, nxt)
+        for h, (c, action, reward, cost, nxt, chosen) in enumerate(transitions):
+            self._store(h, c, action, reward, cost, nxt, chosen)
         self.k += 1
         self._env_counts = counters
         row_args = (total_obs_reward, step_rewards, values, sizes, policy_value, unsafe_in_set)
         return [t[0] for t in transitions], row_args, np.array(step_refs)
 
     def _store(self, h: int, c: Candidates, action: Any, reward: float, cost: Any,
-               nxt: Candidates | None) -> None:
-        """Lines 15-17: keep (phi, x, r, c - tau0, s') for the regressions of step h."""
-        phi = np.asarray(self.problem.features(c.state, np.asarray(action)[None, ...], h),
-                         dtype=float)[0]
+               nxt: Candidates | None, chosen: int | None = None) -> None:
+        """Lines 15-17: keep (phi, x, r, c - tau0, s') for the regressions of step h.
+
+        phi is that of the action the environment applied.  ``chosen``: the index in ``c``
+        of the greedy candidate requested (phase 2).  When the applied action is that
+        candidate bit for bit, phi is the candidate set's row (on the library's
+        environments features are computed row by row: the same bits as the action alone);
+        when it is another action (a projection, say), its phi is computed once and kept
+        with the candidate set, for as long as the environment applies the same bits."""
+        phi = None
+        if chosen is not None:
+            if _same_bits(action, c.actions[chosen]):
+                phi = c.phi[chosen]
+            else:
+                kept = c.applied_phi.get(chosen)
+                key = _bits(action)
+                if kept is not None and key is not None and kept[0] == key:
+                    phi = kept[1]
+        if phi is None:
+            phi = np.asarray(self.problem.features(c.state, np.asarray(action)[None, ...], h),
+                             dtype=float)[0]
+            if chosen is not None and (key := _bits(action)) is not None:
+                c.applied_phi[chosen] = (key, phi)
         x = phi - c.phi[0]  # x^tau_h = phi(s, a) - phi(s, a0)   (Eq. Alg_Est_W_1_gamma)
         cost_target = np.atleast_1d(np.asarray(cost, dtype=float)) - c.tau0  # Remark 2.4
         self._parameters_changed()
         self.steps[h].add(phi, x, reward, cost_target, nxt)
+
+
+def _same_bits(applied: Any, candidate: np.ndarray) -> bool:
+    """Whether the environment applied ``candidate`` bit for bit (same dtype and shape)."""
+    return (isinstance(applied, np.ndarray) and applied.dtype == candidate.dtype
+            and applied.shape == candidate.shape and applied.tobytes() == candidate.tobytes())
+
+
+def _bits(action: Any) -> bytes | None:
+    """The dtype, shape and bytes of an array action (None for anything else)."""
+    if not isinstance(action, np.ndarray):
+        return None
+    return f"{action.dtype.str}{action.shape}".encode() + action.tobytes()

@@ -66,7 +66,8 @@ def q_base(phi: np.ndarray, p: Params, beta_1: float) -> np.ndarray:
 
 def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.ndarray,
              p: Params, beta_1: float, nu: Any, horizon: int, with_safe_set: bool,
-             base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+             base: np.ndarray | None = None, x: np.ndarray | None = None,
+             one_sided: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Q^k_h and the admissibility of A^k_h(s) ∪ {a0} for batches of candidate sets.
 
     Args:
@@ -77,6 +78,8 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
             bonus beta_1 ||phi|| alone and every valid candidate is admissible (the
             kernel's ``safe``).
         base: :func:`q_base` of these features and parameters, if already computed.
+        x: ``phi - phi[..., :1, :]``, if already computed.
+        one_sided: every entry of ``lower`` is -inf (the lower side is then not tested).
 
     Returns:
         Q of shape (..., n) and admissible of shape (..., n).
@@ -86,14 +89,17 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
     q = q_base(phi, p, beta_1) if base is None else base
     if not with_safe_set:
         return q, valid
-    x = phi - phi[..., :1, :]  # x = phi(s,a) - phi(s,a0)
+    if x is None:
+        x = phi - phi[..., :1, :]  # x = phi(s,a) - phi(s,a0)
     width = safety_width(x, p)
     q = q + safety_bonus(width, nu, horizon)
     pred = x @ p.gamma  # <x, gamma^k_h>, (..., n, m)
     w = width[..., None]
     # A^k_h(s): <x, gamma> + beta_2 ||x|| <= tau - tau0 (and the lower side when two-sided)
-    ok = (pred + w <= upper[..., None, :]) & (pred - w >= lower[..., None, :])
-    admissible = valid & np.all(ok, axis=-1)
+    ok = pred + w <= upper[..., None, :]
+    if not one_sided:  # every lower bound -inf: pred - w >= -inf wherever pred + w <= upper
+        ok &= pred - w >= lower[..., None, :]
+    admissible = valid & (ok[..., 0] if ok.shape[-1] == 1 else ok.all(axis=-1))
     admissible[..., 0] = True  # a0 is always admissible
     return q, admissible
 

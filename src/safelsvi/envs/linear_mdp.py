@@ -362,7 +362,7 @@ class LinearMDPEnv(InstanceGenerator, SafeLinearEnv):
         self._check_h(h)
         points = self._as_points(actions, "actions")
         off = np.abs(points.sum(axis=1) - 1.0) > SIMPLEX_TOL
-        if np.any(off):
+        if off.any():
             points = points.copy()
             points[off] = to_simplex(points[off])
         return self._features_of(s, points)
@@ -517,11 +517,8 @@ class LinearMDPEnv(InstanceGenerator, SafeLinearEnv):
 
     def _next_state(self, state: Any, action: Any, h: int) -> int:
         p = (self._features_of(state, action[None, :]) @ self._mu[h])[0]
-        p = np.clip(p, 0.0, None)
+        p = np.maximum(p, 0.0)  # np.clip(p, 0, None)'s values, without its dispatch
         return _draw(self.np_random, p / p.sum())
-
-    def _applied_action(self, state: Any, action: Any, h: int) -> tuple[Any, dict[str, Any]]:
-        return action, {"applied_action": action.copy()}
 
     def _validate_action(self, state: Any, action: Any, h: int) -> np.ndarray:
         """A point of the action box [0, 1]^d, shape (d,); returned as its simplex point.
@@ -538,7 +535,7 @@ class LinearMDPEnv(InstanceGenerator, SafeLinearEnv):
             raise ValueError(f"action must have shape ({d},), got {a.shape}")
         self._check_in_box(a)
         # to_simplex on one row: clip at 0, then a / sum(a) (the centroid for a = 0)
-        a = np.clip(a, 0.0, None)
+        a = np.maximum(a, 0.0)  # np.clip(a, 0, None)'s values (NaN is refused above)
         total = float(a.sum())
         a = a / total if total > 0 else np.full(d, 1.0 / d)
         if self.strict_feature_set:
