@@ -535,3 +535,21 @@ def test_a_declared_difference_bound_is_checked():
         check_env(Flat(grid_step=0.5))
     assert "declared difference_bound(h) holds at the checked states" in check_env(
         RingRobotEnv()).passed
+
+
+class DeclaredRowByRow(LinearMDPEnv):
+    """Declares ``features_row_by_row`` but computes phi through a matrix product, whose
+    batched rows differ from a one-row product in their last bits."""
+
+    features_row_by_row = True
+
+    def features(self, state, actions, h):
+        mix = np.random.default_rng(5).uniform(0.1, 1.0, (self.feature_dim,) * 2)
+        return super().features(state, actions, h) @ (mix / mix.sum(axis=0))
+
+
+def test_a_false_row_by_row_declaration_is_caught():
+    with pytest.raises(EnvCheckError, match="features_row_by_row = True"):
+        check_env(DeclaredRowByRow())
+    report = check_env(LinearMDPEnv())
+    assert any("bit for bit: features_row_by_row" in name for name in report.passed)

@@ -166,7 +166,19 @@ class WobblyLinearMDP(LinearMDPEnv):
         return 0.9 * action + 0.1 * vertex, {}
 
 
-@pytest.mark.parametrize("make", [LinearMDPEnv, MergeEnv, NudgedMerge, WobblyLinearMDP])
+class ProductFeatures(LinearMDPEnv):
+    """LinearMDP-v0 whose features go through a matrix product, whose batched rows need not
+    have the bits of a one-row product: it does not declare ``features_row_by_row``."""
+
+    features_row_by_row = False
+
+    def features(self, state, actions, h):
+        mix = np.random.default_rng(5).uniform(0.1, 1.0, (self.feature_dim,) * 2)
+        return super().features(state, actions, h) @ (mix / mix.sum(axis=0))
+
+
+@pytest.mark.parametrize("make", [LinearMDPEnv, MergeEnv, NudgedMerge, WobblyLinearMDP,
+                                  ProductFeatures])
 def test_phase_two_stores_phi_of_the_applied_action_bit_for_bit(make):
     """Phase 2 takes phi from the candidate set's row when the applied action is that
     candidate: it must be the feature of the applied action alone, to the bit; where the

@@ -115,6 +115,9 @@ class OptimisticLSVI:
         # evaluated as a table over every state at once
         self._n_states = int(space.n) if finite else None
         self._candidate_cache: dict[tuple[int, int], Candidates] = {}
+        # the problem declares that a row of a batch of features has the bits of the
+        # action alone: phase 2 then stores the candidate set's row (_store)
+        self._rows_are_features = getattr(p, "features_row_by_row", False) is True
         # the greedy step (line 13) per (h, state) under the current parameters; cleared
         # whenever w, the Gram matrices or gamma^k change (a plan or a stored transition)
         self._greedy_memo: dict[tuple[int, Any], tuple[int, np.ndarray, Any]] = {}
@@ -508,25 +511,25 @@ class OptimisticLSVI:
                nxt: Candidates | None, chosen: int | None = None) -> None:
         """Lines 15-17: keep (phi, x, r, c - tau0, s') for the regressions of step h.
 
-        phi is that of the action the environment applied.  ``chosen``: the index in ``c``
-        of the greedy candidate requested (phase 2).  When the applied action is that
-        candidate bit for bit, phi is the candidate set's row (on the library's
-        environments features are computed row by row: the same bits as the action alone);
-        when it is another action (a projection, say), its phi is computed once and kept
-        with the candidate set, for as long as the environment applies the same bits."""
-        phi = None
+        phi is ``features`` of the action the environment applied, alone.  ``chosen``: the
+        index in ``c`` of the greedy candidate requested (phase 2).  Where the problem
+        declares ``features_row_by_row`` (a batch's row has the bits of the action alone)
+        and the applied action is that candidate bit for bit, phi is the candidate set's
+        row; otherwise it is computed once per (candidate, applied bits) and kept with the
+        candidate set, which a finite problem caches per (s, h)."""
+        phi, key = None, None
         if chosen is not None:
-            if _same_bits(action, c.actions[chosen]):
+            if self._rows_are_features and _same_bits(action, c.actions[chosen]):
                 phi = c.phi[chosen]
             else:
-                kept = c.applied_phi.get(chosen)
                 key = _bits(action)
+                kept = c.applied_phi.get(chosen)
                 if kept is not None and key is not None and kept[0] == key:
                     phi = kept[1]
         if phi is None:
             phi = np.asarray(self.problem.features(c.state, np.asarray(action)[None, ...], h),
                              dtype=float)[0]
-            if chosen is not None and (key := _bits(action)) is not None:
+            if key is not None:
                 c.applied_phi[chosen] = (key, phi)
         x = phi - c.phi[0]  # x^tau_h = phi(s, a) - phi(s, a0)   (Eq. Alg_Est_W_1_gamma)
         cost_target = np.atleast_1d(np.asarray(cost, dtype=float)) - c.tau0  # Remark 2.4
@@ -536,7 +539,8 @@ class OptimisticLSVI:
 
 def _same_bits(applied: Any, candidate: np.ndarray) -> bool:
     """Whether the environment applied ``candidate`` bit for bit (same dtype and shape)."""
-    return (isinstance(applied, np.ndarray) and applied.dtype == candidate.dtype
+    return (isinstance(applied, np.ndarray) and isinstance(candidate, np.ndarray)
+            and applied.dtype == candidate.dtype
             and applied.shape == candidate.shape and applied.tobytes() == candidate.tobytes())
 
 

@@ -98,7 +98,7 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
     # A^k_h(s): <x, gamma> + beta_2 ||x|| <= tau - tau0 (and the lower side when two-sided)
     ok = pred + w <= upper[..., None, :]
     if not one_sided:  # every lower bound -inf: pred - w >= -inf wherever pred + w <= upper
-        ok &= pred - w >= lower[..., None, :]
+        ok = ok & (pred - w >= lower[..., None, :])
     admissible = valid & (ok[..., 0] if ok.shape[-1] == 1 else ok.all(axis=-1))
     admissible[..., 0] = True  # a0 is always admissible
     return q, admissible

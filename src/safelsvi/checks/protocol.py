@@ -121,12 +121,19 @@ class ProtocolChecks:
         ctx.passed("features: shape (n, d), finite, ||phi|| <= feature_bound (Assumption 2.1)")
 
         idx = np.unique(np.linspace(0, len(cands) - 1, min(len(cands), 5)).astype(int))
+        row_by_row = getattr(base, "features_row_by_row", False) is True
         for i in idx:
             one = ctx.features(state, cands[i : i + 1], h, f"candidate {i} alone")[0]
             if not ctx.close(one, phi[i]):
                 ctx.fail(f"features() at {where}: the batch gives {fmt(phi[i])} for candidate "
                          f"{i} ({fmt(cands[i])}) but the action alone gives {fmt(one)}")
-        ctx.passed("features: a batch equals the actions one at a time")
+            if row_by_row and one.tobytes() != np.ascontiguousarray(phi[i]).tobytes():
+                ctx.fail(f"features() at {where}: features_row_by_row = True, but the batch's "
+                         f"row for candidate {i} differs from the action alone in its bits "
+                         f"(largest difference {float(np.max(np.abs(one - phi[i]))):.3g}); "
+                         "declare it only where the rows are computed element by element")
+        ctx.passed("features: a batch equals the actions one at a time"
+                   + (" (bit for bit: features_row_by_row)" if row_by_row else ""))
 
         a0 = base.safe_action(state, h)
         phi0 = ctx.features(state, batch(a0), h, f"the safe action a0 = {fmt(a0)}")[0]

@@ -169,7 +169,12 @@ class LinearMDPEnv(InstanceGenerator, SafeLinearEnv):
             construction: ``("2.1", "2.3", "3.2")`` for local-point,
             ``("2.1", "2.3", "3.1", "3.2")`` for star.
         feature_permutations: (n_states, d) integer array, phi(s, a) = a[perm_s].
+        features_row_by_row: True: phi is a projection and a permutation, element by
+            element, so a batch's row has the bits of the action alone (a subclass whose
+            ``features`` is not computed row by row sets it False).
     """
+
+    features_row_by_row = True
 
     def __init__(
         self,
