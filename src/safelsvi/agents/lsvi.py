@@ -517,15 +517,13 @@ class OptimisticLSVI:
         and the applied action is that candidate bit for bit, phi is the candidate set's
         row; otherwise it is computed once per (candidate, applied bits) and kept with the
         candidate set, which a finite problem caches per (s, h)."""
-        phi, key = None, None
-        if chosen is not None:
-            if self._rows_are_features and _same_bits(action, c.actions[chosen]):
+        phi = None
+        key = _bits(action) if chosen is not None else None
+        if key is not None:
+            if self._rows_are_features and key == _bits(c.actions[chosen]):
                 phi = c.phi[chosen]
-            else:
-                key = _bits(action)
-                kept = c.applied_phi.get(chosen)
-                if kept is not None and key is not None and kept[0] == key:
-                    phi = kept[1]
+            elif (kept := c.applied_phi.get(chosen)) is not None and kept[0] == key:
+                phi = kept[1]
         if phi is None:
             phi = np.asarray(self.problem.features(c.state, np.asarray(action)[None, ...], h),
                              dtype=float)[0]
@@ -537,15 +535,9 @@ class OptimisticLSVI:
         self.steps[h].add(phi, x, reward, cost_target, nxt)
 
 
-def _same_bits(applied: Any, candidate: np.ndarray) -> bool:
-    """Whether the environment applied ``candidate`` bit for bit (same dtype and shape)."""
-    return (isinstance(applied, np.ndarray) and isinstance(candidate, np.ndarray)
-            and applied.dtype == candidate.dtype
-            and applied.shape == candidate.shape and applied.tobytes() == candidate.tobytes())
-
-
 def _bits(action: Any) -> bytes | None:
-    """The dtype, shape and bytes of an array action (None for anything else)."""
+    """The dtype, shape and bytes of an array action (None for anything else): two actions
+    have the same key exactly when they are the same array bit for bit."""
     if not isinstance(action, np.ndarray):
         return None
     return f"{action.dtype.str}{action.shape}".encode() + action.tobytes()

@@ -127,7 +127,7 @@ class ProtocolChecks:
             if not ctx.close(one, phi[i]):
                 ctx.fail(f"features() at {where}: the batch gives {fmt(phi[i])} for candidate "
                          f"{i} ({fmt(cands[i])}) but the action alone gives {fmt(one)}")
-            if row_by_row and one.tobytes() != np.ascontiguousarray(phi[i]).tobytes():
+            if row_by_row and one.tobytes() != phi[i].tobytes():
                 ctx.fail(f"features() at {where}: features_row_by_row = True, but the batch's "
                          f"row for candidate {i} differs from the action alone in its bits "
                          f"(largest difference {float(np.max(np.abs(one - phi[i]))):.3g}); "

@@ -93,6 +93,10 @@ class MergeEnv(SafeLinearEnv):
     ``[-action_limit, action_limit]^2``.
     """
 
+    #: phi is a copy and a scaling, element by element: a batch's row has the bits of the
+    #: action alone (the learners then store that row, not a second computation)
+    features_row_by_row = True
+
     metadata: ClassVar[dict[str, Any]] = {
         **SafeLinearEnv.metadata,
         "action_axes": ("longitudinal $u^x$", "lateral input $u^y$", "(u^x, u^y)"),
@@ -195,9 +199,6 @@ class MergeEnv(SafeLinearEnv):
         # s' is a function of (s, a): an episode of a deterministic policy is its exact
         # noise-free rollout, so V^pi(s1) is that episode's sum of true rewards
         self.deterministic = True
-        # phi is a copy and a scaling, element by element: a batch's row has the bits of
-        # the action alone (the learners then store that row, not a second computation)
-        self.features_row_by_row = True
         # Not a linear MDP for its features (Assumption 2.1 fails): the candidates of one
         # state lead to as many distinct next states while phi(s, .) has rank 2 or 3, so
         # P(.|s,a) = <phi(s,a), mu> is impossible, and the reward (progress to the goal) is
