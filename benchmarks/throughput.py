@@ -120,20 +120,29 @@ WARMUP = ("import warnings, safelsvi; warnings.simplefilter('ignore'); "
           "update_schedule='doubling'); safelsvi.train('Merge-v0', 'ncs-lsvi', 20, k_prime=5)")
 
 
+def _user_env(tree: Path) -> dict[str, str]:
+    """The environment of a measured process: ``tree``'s sources first, no debug mode, and
+    the bytecode cache allowed, as in an installed package (the warm-up writes it), so that
+    no round pays for compiling the sources."""
+    env = dict(os.environ, PYTHONPATH=str(tree / "src"))
+    for name in ("SAFELSVI_DEBUG_SAFETY", "PYTHONDONTWRITEBYTECODE"):
+        env.pop(name, None)
+    return env
+
+
 def warm_up(tree: Path) -> None:
     """Compile (or load) the tree's Numba kernels once, outside every measurement.
 
     The warm-up forces the Numba kernel: under ``auto`` its short runs would stay on NumPy
     and leave the compilation to the first measurement that passes 10^7 pairs."""
-    env = dict(os.environ, PYTHONPATH=str(tree / "src"), SAFELSVI_KERNEL="numba")
+    env = dict(_user_env(tree), SAFELSVI_KERNEL="numba")
     subprocess.run([sys.executable, "-c", WARMUP], check=True, capture_output=True, env=env,
                    cwd=str(tree))
 
 
 def measure(case: str, tree: Path) -> dict[str, Any]:
     """One fresh process on ``tree``'s sources."""
-    env = dict(os.environ, PYTHONPATH=str(tree / "src"))
-    env.pop("SAFELSVI_DEBUG_SAFETY", None)
+    env = _user_env(tree)
     out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", case],
                          check=True, capture_output=True, text=True, env=env, cwd=str(tree))
     return json.loads(out.stdout.strip().splitlines()[-1])

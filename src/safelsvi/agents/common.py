@@ -30,7 +30,8 @@ from safelsvi.problem import (
     true_margins,
 )
 
-__all__ = ["DEBUG_ENV_VAR", "Candidates", "RadiusShrinks", "SafetyInvariantError", "as_problem",
+__all__ = ["DEBUG_ENV_VAR", "Candidates", "RadiusShrinks", "SafetyInvariantError", "action_key",
+           "as_problem",
            "candidate_set", "configure", "count_info", "debug_safety_enabled",
            "env_counters", "episode_row",
            "explore_action", "translated_thresholds", "true_safe"]
@@ -123,10 +124,27 @@ class Candidates:
     #: per candidate index, the bits of an action the environment applied for it (not the
     #: candidate itself, e.g. its projection) and that action's phi
     applied_phi: dict[int, tuple[bytes, np.ndarray]] = field(default_factory=dict)
+    #: per candidate index, the candidate's dtype, shape and bytes (see :meth:`key_of`)
+    keys: dict[int, bytes | None] = field(default_factory=dict)
 
     @property
     def n_candidates(self) -> int:
         return self.phi.shape[0] - 1
+
+    def key_of(self, i: int) -> bytes | None:
+        """:func:`action_key` of candidate ``i``, kept with the candidate set."""
+        key = self.keys.get(i)
+        if key is None:
+            key = self.keys[i] = action_key(self.actions[i])
+        return key
+
+
+def action_key(action: Any) -> bytes | None:
+    """The dtype, shape and bytes of an array action (None for anything else): two actions
+    have the same key exactly when they are the same array bit for bit."""
+    if not isinstance(action, np.ndarray):
+        return None
+    return f"{action.dtype.str}{action.shape}".encode() + action.tobytes()
 
 
 def candidate_set(problem: Any, state: Any, h: int, d: int) -> Candidates:

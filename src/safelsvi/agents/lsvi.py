@@ -25,6 +25,7 @@ from safelsvi.agents.common import (
     Candidates,
     RadiusShrinks,
     SafetyInvariantError,
+    action_key,
     as_problem,
     candidate_set,
     configure,
@@ -518,9 +519,9 @@ class OptimisticLSVI:
         row; otherwise it is computed once per (candidate, applied bits) and kept with the
         candidate set, which a finite problem caches per (s, h)."""
         phi = None
-        key = _bits(action) if chosen is not None else None
+        key = action_key(action) if chosen is not None else None
         if key is not None:
-            if self._rows_are_features and key == _bits(c.actions[chosen]):
+            if self._rows_are_features and key == c.key_of(chosen):
                 phi = c.phi[chosen]
             elif (kept := c.applied_phi.get(chosen)) is not None and kept[0] == key:
                 phi = kept[1]
@@ -534,10 +535,3 @@ class OptimisticLSVI:
         self._parameters_changed()
         self.steps[h].add(phi, x, reward, cost_target, nxt)
 
-
-def _bits(action: Any) -> bytes | None:
-    """The dtype, shape and bytes of an array action (None for anything else): two actions
-    have the same key exactly when they are the same array bit for bit."""
-    if not isinstance(action, np.ndarray):
-        return None
-    return f"{action.dtype.str}{action.shape}".encode() + action.tobytes()

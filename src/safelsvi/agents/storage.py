@@ -36,6 +36,14 @@ import numpy as np
 from safelsvi import kernels
 from safelsvi.estimators import RidgeRegression
 
+try:  # np.einsum without optimize calls this, after its own Python-level argument handling
+    from numpy._core.multiarray import c_einsum as _c_einsum
+except ImportError:  # NumPy < 2
+    try:
+        from numpy.core.multiarray import c_einsum as _c_einsum
+    except ImportError:
+        _c_einsum = np.einsum
+
 __all__ = ["CHUNK_PAIRS", "EXACT_EVERY", "Grow", "NormCache", "NormSync", "SharedCandidates",
            "StepData", "quad", "woodbury_terms"]
 
@@ -83,7 +91,7 @@ def woodbury_terms(inverse: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.n
 
 def quad(x: np.ndarray, a: np.ndarray) -> np.ndarray:
     """Row-wise x^T A x over the last axis, clipped at 0 (rounding)."""
-    return np.maximum(np.einsum("...i,...i->...", x @ a, x), 0.0)
+    return np.maximum(_c_einsum("...i,...i->...", x @ a, x), 0.0)
 
 
 class SharedCandidates:

@@ -514,14 +514,25 @@ class LinearMDPEnv(InstanceGenerator, SafeLinearEnv):
 
     # the model hooks of ``step`` get a state and an action it has validated (the action
     # is its simplex point), so they take phi(s, a) = a[perm_s] directly
+    def _step_features(self, state: Any, action: np.ndarray) -> np.ndarray:
+        """phi(s, a) of the applied action as a (1, d) row, computed once per step: the
+        three hooks below get the same array object within one ``step``."""
+        kept = self.__dict__.get("_step_phi")
+        if kept is not None and kept[0] is action and kept[1] == state:
+            return kept[2]
+        phi = self._features_of(state, action[None, :])
+        self._step_phi = (action, state, phi)
+        return phi
+
     def _mean_reward(self, state: Any, action: Any, h: int) -> float:
-        return float((self._features_of(state, action[None, :]) @ self._theta[h])[0])
+        return float((self._step_features(state, action) @ self._theta[h])[0])
 
     def _true_values(self, state: Any, applied: Any, h: int) -> np.ndarray:
-        return self._features_of(state, applied[None, :]) @ self._gamma[h]
+        return self._step_features(state, applied) @ self._gamma[h]
 
     def _next_state(self, state: Any, action: Any, h: int) -> int:
-        p = (self._features_of(state, action[None, :]) @ self._mu[h])[0]
+        p = (self._step_features(state, action) @ self._mu[h])[0]
+        self._step_phi = None  # the step's last hook
         p = np.maximum(p, 0.0)  # np.clip(p, 0, None)'s values, without its dispatch
         return _draw(self.np_random, p / p.sum())
 
@@ -538,7 +549,9 @@ class LinearMDPEnv(InstanceGenerator, SafeLinearEnv):
             raise ValueError(f"action must be a float array of shape ({d},): {exc}") from None
         if a.shape != (d,):
             raise ValueError(f"action must have shape ({d},), got {a.shape}")
-        self._check_in_box(a)
+        for v in a.tolist():  # d numbers: a Python loop is cheaper than a.min(), a.max()
+            if not -SIMPLEX_TOL <= v <= 1.0 + SIMPLEX_TOL:  # NaN fails here too
+                self._check_in_box(a)  # raises, with the message
         # to_simplex on one row: clip at 0, then a / sum(a) (the centroid for a = 0)
         a = np.maximum(a, 0.0)  # np.clip(a, 0, None)'s values (NaN is refused above)
         total = float(a.sum())
