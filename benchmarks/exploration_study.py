@@ -31,6 +31,13 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     of the safety bonus acts on, and the earlier studies tuned it at d <= 10 only): without
     ``--quick``, the whole tuning split (d in {6, 10, 16}, H in {3, 5}, instance seeds
     101, 102), beta_1_scale 1e-4 and nu_scale in ``GRID4_NU``;
+  - ``phase-one`` (the fifth, declared after the fourth and the decomposition, which put
+    the Local Point frontier on the width of the far region at s1, given by phase 1 at
+    eps^2 / (d - 1) per episode along any direction): where phase 1 steps in D^eps(s)
+    (``phase_one``: the paper's uniform draw, or aimed at the widest candidate, or at the
+    widest of those plausibly safe and not yet admitted; ``phase_one_mix`` of the steps,
+    the rest uniform), with K' = 100 and K' = "auto", at the practical preset's optimism
+    (beta_1_scale 1e-4, its nu);
 * objective: per (instance, algorithm), the mean regret per episode over the last 10% of
   the run divided by V*; a setting's score is the mean of the objective over the
   (instance, algorithm) pairs; the tail's class (statistics.classify_tail) is reported;
@@ -74,7 +81,16 @@ EXPANSION_NU = (PRESETS["practical"].values["nu_scale"], 0.1)
 #: second study's beta_1_scale, the practical preset's, the second study's pick (0.1) and
 #: up past the theory's nu (1)
 GRID4_NU = (PRESETS["practical"].values["nu_scale"], 0.1, 0.3, 1.0, 3.0)
-GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu")
+#: the fifth study: where phase 1 steps in D^eps(s) (``phase_one``), at the practical
+#: preset's optimism; (rule, fraction of aimed steps), the paper's uniform draw first
+GRID5_PHASE_ONE = (("uniform", None), ("widest", 0.5), ("widest", 1.0), ("plausible", 0.5),
+                   ("plausible", 1.0))
+#: ... with the family's K' (100) and with K' = "auto" (phase 1 ended by the safe-set
+#: lemma's check, which an aimed phase 1 may reach sooner)
+GRID5_K_PRIME = (lb.K_PRIME, "auto")
+GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one")
+#: hyperparameters of NCS-LSVI's phase 1, which SLUCB-QVI (K' = 0) does not have
+PHASE_ONE_KEYS = ("k_prime", "phase_one", "phase_one_mix")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
 AUTO = "K'=auto"
 #: problems of another shape than the family's (other d, number of actions and H), as a
@@ -108,6 +124,13 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
     if grid == "nu":
         return [(f"ucb beta_1_scale={1e-4:g} nu_scale={n:.3g}",
                  {"beta_1_scale": 1e-4, "nu_scale": n}) for n in GRID4_NU]
+    if grid == "phase-one":
+        return [(("K'=auto + " if k == "auto" else "") + f"phase_one={rule}"
+                 + ("" if mix is None else f" mix={mix:g}"),
+                 {"beta_1_scale": 1e-4, "phase_one": rule,
+                  **({} if mix is None else {"phase_one_mix": mix}),
+                  **({"k_prime": "auto"} if k == "auto" else {})})
+                for k in GRID5_K_PRIME for rule, mix in GRID5_PHASE_ONE]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 
@@ -125,7 +148,10 @@ def _signature(hyper: dict[str, Any]) -> tuple[Any, ...]:
             round(float(hyper.get("beta_1_scale", preset["beta_1_scale"])), 12),
             round(float(hyper.get("nu_scale", preset["nu_scale"])), 12),
             "auto" if hyper.get("k_prime") == "auto" else "fixed",
-            bool(hyper.get("safe_set_expansion", False)))
+            bool(hyper.get("safe_set_expansion", False)),
+            hyper.get("phase_one", "uniform"),
+            None if hyper.get("phase_one", "uniform") == "uniform"
+            else round(float(hyper.get("phase_one_mix", 0.5)), 12))
 
 
 def problems(split: str, quick: bool) -> list[lb.Instance]:
@@ -147,8 +173,8 @@ def spec(quick: bool, episodes: int, split: str = "tuning",
     for inst in problems(split, quick):
         for algorithm, base in lb._algorithms(inst.geometry):
             for hyper in chosen.values():
-                if "k_prime" in hyper and algorithm != "ncs-lsvi":
-                    hyper = {k: v for k, v in hyper.items() if k != "k_prime"}
+                if algorithm != "ncs-lsvi":
+                    hyper = {k: v for k, v in hyper.items() if k not in PHASE_ONE_KEYS}
                 for seed in seeds:
                     run = RunSpec(env="LinearMDP-v0", env_kwargs=_env_kwargs(inst),
                                   algorithm=algorithm, hyperparameters={**base, **hyper},
@@ -176,7 +202,7 @@ def _read(out: Path, chosen: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
                 "violations": int(row["violations"].sum())}
         for name, hyper in chosen.items():
             if row["algorithm"] != "ncs-lsvi":
-                hyper = {k: v for k, v in hyper.items() if k != "k_prime"}
+                hyper = {k: v for k, v in hyper.items() if k not in PHASE_ONE_KEYS}
             if _signature(hyper) == have:
                 rows.append({**row, **base, "setting": name})
     return rows

@@ -305,6 +305,11 @@ class SafeLinearMDP(Protocol):
         """
         ...
 
+    # optional: ``exploration_action_along(state, h, eps, direction)``, the action whose
+    # feature is phi(s, a0) + eps u / ||u|| for a feature direction u (projected onto the
+    # features' affine hull), or None outside the feature set; NCS-LSVI's aimed phase 1
+    # (phase_one='widest' or 'plausible') needs it
+
 
 @runtime_checkable
 class ExactEvaluation(Protocol):

@@ -210,13 +210,16 @@ class RadiusShrinks:
 
 def explore_action(problem: Any, state: Any, h: int, eps: float, norm_bound: float,
                    upper: np.ndarray, lower: np.ndarray, a0: Any,
-                   rng: np.random.Generator, shrinks: RadiusShrinks | None = None) -> Any:
+                   rng: np.random.Generator, shrinks: RadiusShrinks | None = None,
+                   direction: np.ndarray | None = None) -> Any:
     """Lines 3-5 of Algorithm 1: an action drawn uniformly from D^eps(s), else a0.
 
     The radius is min(eps, threshold(s) / S): by Cauchy-Schwarz |<x, gamma*>| <= eps S,
     so D^eps(s) is safe when eps S <= tau - tau0(s) (Section 4, below Eq. D^eps; the
     paper's eps < tau / sqrt(d) with a state-dependent threshold).  ``shrinks`` counts
-    how often the second term binds.
+    how often the second term binds.  With a feature-space ``direction`` the step is the
+    problem's ``exploration_action_along`` it, at the same radius (so the same argument
+    makes it safe), and the uniform draw where that point is outside the feature set.
     """
     slack = float(np.min(np.minimum(upper, -lower)))
     radius = min(eps, slack / norm_bound) if norm_bound > 0 else eps
@@ -224,6 +227,10 @@ def explore_action(problem: Any, state: Any, h: int, eps: float, norm_bound: flo
         shrinks.add(radius, eps)
     if not radius > 0:
         return a0
+    if direction is not None:
+        action = problem.exploration_action_along(state, h, radius, direction)
+        if action is not None:
+            return action
     action = problem.sample_exploration_action(state, h, radius, rng)
     return a0 if action is None else action
 

@@ -19,6 +19,7 @@ from safelsvi.validation import check_int, check_positive, check_probability, is
 
 __all__ = [
     "EXPLORATIONS",
+    "PHASE_ONE_RULES",
     "UPDATE_SCHEDULES",
     "Hyperparameters",
     "LSVIUCBConfig",
@@ -36,6 +37,9 @@ BETA_2_FORMS = ("paper", "logdet")
 NU_FORMS = ("s1", "per-state")
 #: How phase 2 is optimistic in Q (the safe set is the same either way)
 EXPLORATIONS = ("ucb", "phe")
+#: Where phase 1 points its step in D^eps(s) (Algorithm 1, lines 3-5): ``uniform`` is the
+#: paper's draw; the others aim at a candidate's difference (``_phase_one_direction``)
+PHASE_ONE_RULES = ("uniform", "widest", "plausible")
 
 
 def _help(text: str, **kwargs: Any) -> Any:
@@ -297,6 +301,20 @@ class NCSLSVIConfig(Hyperparameters):
         "confidence bound within the bounds) has a larger Q than every admitted action, play "
         "the admitted action that most shrinks its width (planner.choose) instead of the "
         "argmax. The action stays in A^k_h(s) ∪ {a0}: safety is untouched", default=False)
+    phase_one: str = _help(
+        "where phase 1 steps in D^eps(s) (lines 3-5): 'uniform' (the paper: a uniform point "
+        "of the eps-sphere); 'widest' (a G-optimal design: toward the candidate of largest "
+        "width beta_2 ||x||_{(Lambda^gamma_h)^-1}, along (Lambda^gamma_h)^-1 x, the radius's "
+        "direction that most shrinks that width); 'plausible' (the same among the "
+        "candidates plausibly safe but not yet in A^k_h(s), uniform where there are none). "
+        "Every step keeps ||x|| = the radius of D^eps(s), so phase 1's safety argument "
+        "(Cauchy-Schwarz, Section 4) is unchanged; needs the environment's "
+        "exploration_action_along", default="uniform")
+    phase_one_mix: float = _help(
+        "with phase_one other than 'uniform': the fraction of phase-1 steps that are aimed "
+        "(each step decided by one draw); the rest are the paper's uniform draws, so the "
+        "smallest eigenvalue of Lambda^gamma_h grows at (1 - mix) of the paper's rate at "
+        "least", default=0.5)
     record_certificate: bool = _help(
         "with a fixed K', compute the safe-set certificate (theory.safe_set_certificate) "
         "after every phase-1 episode and record it (the record's certificate column, the "
@@ -326,6 +344,10 @@ class NCSLSVIConfig(Hyperparameters):
         _choice("exploration", self.exploration, EXPLORATIONS)
         _integer("phe_samples", self.phe_samples, 1)
         _positive("phe_scale", self.phe_scale, allow_zero=True)
+        _choice("phase_one", self.phase_one, PHASE_ONE_RULES)
+        if not (is_real(self.phase_one_mix) and 0.0 <= float(self.phase_one_mix) <= 1.0):
+            raise HyperparameterError(f"phase_one_mix must be a number in [0, 1], got "
+                                      f"{self.phase_one_mix!r}")
         for flag in ("safe_set_expansion", "record_certificate"):
             if not isinstance(getattr(self, flag), bool):
                 raise HyperparameterError(f"{flag} must be true or false, got "

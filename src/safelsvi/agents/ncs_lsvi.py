@@ -120,6 +120,12 @@ class NCSLSVI(OptimisticLSVI):
         s1 = getattr(self.problem, "start_state", None)
         if getattr(self.config, "iota", None) is not None and s1 is not None:
             self._check_iota(translated_thresholds(self.problem, s1, 0))  # bad iota fails early
+        rule = getattr(self.config, "phase_one", "uniform")
+        if (rule != "uniform" and self.config.k_prime != 0
+                and not callable(getattr(self.problem, "exploration_action_along", None))):
+            raise HyperparameterError(
+                f"phase_one={rule!r} needs the environment's exploration_action_along(state, "
+                f"h, eps, direction); {type(self.problem).__name__} has none (use 'uniform')")
 
     # ---------------------------------------------------------------- Algorithm 1
     def run_episode(self, env: Any) -> dict[str, Any]:
@@ -152,9 +158,42 @@ class NCSLSVI(OptimisticLSVI):
         return self.phase1_end is None
 
     def _explore(self, state: Any, cands: Candidates, h: int) -> Any:
-        """Lines 3-5: an action drawn uniformly from D^eps(s) (see :func:`explore_action`)."""
+        """Lines 3-5: an action drawn uniformly from D^eps(s) (see :func:`explore_action`),
+        or, with ``phase_one`` aimed, the point of D^eps(s) along
+        :meth:`_phase_one_direction`."""
         return explore_action(self.problem, state, h, self.epsilon, self.S, cands.upper,
-                              cands.lower, cands.actions[0], self.rng, self._shrinks())
+                              cands.lower, cands.actions[0], self.rng, self._shrinks(),
+                              direction=self._phase_one_direction(cands, h))
+
+    def _phase_one_direction(self, cands: Candidates, h: int) -> np.ndarray | None:
+        """Where an aimed phase-1 step points (``phase_one``), None for a uniform draw.
+
+        The target t is the candidate of largest width beta_2 ||x_t||_{(Lambda^gamma_h)^-1}
+        at (s, h) ('widest': the largest term of the safe-set certificate at s, so these
+        steps are a G-optimal design over the candidates' differences); with 'plausible'
+        only among those still undecided, plausibly safe (<x, gamma^k_h> - beta_2 ||x||
+        within the bounds) but not in A^k_h(s).  The direction is (Lambda^gamma_h)^-1 x_t:
+        among the steps x of one small norm, the one that most shrinks ||x_t|| (the
+        Sherman-Morrison reduction (x^T Lambda^-1 x_t)^2 / (1 + x^T Lambda^-1 x)).  Only
+        where the step lies in D^eps(s) does it matter which way it points: the safety of
+        phase 1 rests on its radius alone."""
+        rule, mix = self.config.phase_one, float(self.config.phase_one_mix)
+        if rule == "uniform" or cands.n_candidates == 0:
+            return None
+        if mix < 1.0 and not self.rng.random() < mix:  # this step is the paper's draw
+            return None
+        reg = self.steps[h].g_reg
+        x = cands.phi[1:] - cands.phi[:1]
+        xg = x @ reg.inverse
+        width = self._beta_2(h) * np.sqrt(np.maximum(np.sum(xg * x, axis=-1), 0.0))
+        if rule == "plausible":
+            pred = x @ reg.estimate()  # <x, gamma^k_h>, (n, m)
+            w = width[:, None]
+            plausible = np.all((pred - w <= cands.upper) & (pred + w >= cands.lower), axis=-1)
+            admitted = np.all((pred + w <= cands.upper) & (pred - w >= cands.lower), axis=-1)
+            width = np.where(plausible & ~admitted, width, -np.inf)
+        t = int(np.argmax(width))
+        return xg[t] if width[t] > 0.0 else None
 
     # lines 11-12: what the estimated safe set gives the planner
     def _beta_2(self, h: int) -> float:

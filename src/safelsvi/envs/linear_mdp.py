@@ -410,6 +410,28 @@ class LinearMDPEnv(InstanceGenerator, SafeLinearEnv):
                 return self._to_actions(s, x)[0]
         return None
 
+    def exploration_action_along(self, state: Any, h: int, eps: float,
+                                 direction: np.ndarray) -> np.ndarray | None:
+        """The point phi(s, a0) + eps u / ||u|| of the eps-sphere of D^eps(s), u the feature
+        ``direction`` with the ones direction projected out (the sphere lies in the simplex's
+        hyperplane, as :meth:`sample_exploration_action`'s draws do); ``None`` where that
+        point is outside F_s or the direction has no component in the hyperplane."""
+        s = self._check_state(state)
+        self._check_h(h)
+        eps = check_real("eps", eps, 0.0, low_open=True)
+        u = np.asarray(direction, dtype=float)
+        if u.shape != (self.feature_dim,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"direction must be a finite array of shape ({self.feature_dim},),"
+                             f" got shape {u.shape}")
+        u = u - u.mean()
+        norm = float(np.linalg.norm(u))
+        if not norm > 0.0:
+            return None
+        x = self._f0[s] + (eps / norm) * u
+        if not self.in_feature_set(s, x[None, :], h)[0]:
+            return None
+        return self._to_actions(s, x[None, :])[0]
+
     # ------------------------------------------------------------------ exact oracles
     def true_constraint_values(self, state: Any, actions: np.ndarray, h: int) -> np.ndarray:
         """Noise-free <phi(s, a), gamma*_h>, shape (n, 1)."""
