@@ -178,8 +178,8 @@ class NCSLSVI(OptimisticLSVI):
         where the step lies in D^eps(s) does it matter which way it points: the safety of
         phase 1 rests on its radius alone."""
         rule, mix = self.config.phase_one, float(self.config.phase_one_mix)
-        if rule == "uniform" or cands.n_candidates == 0:
-            return None
+        if rule == "uniform" or mix <= 0.0 or cands.n_candidates == 0:
+            return None  # the paper's draw, from the same stream
         if mix < 1.0 and not self.rng.random() < mix:  # this step is the paper's draw
             return None
         reg = self.steps[h].g_reg
