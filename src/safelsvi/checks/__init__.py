@@ -157,6 +157,7 @@ def check_env(
     ctx.report.states_checked = len(pairs)
     protocol.check_seeding()
     protocol.check_sampler(radius)
+    protocol.check_aimed_sampler(radius)
     assumptions.check_assumptions(radius)
     assumptions.check_gamma_norm()
     assumptions.check_difference_bound()

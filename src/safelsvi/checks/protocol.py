@@ -396,10 +396,11 @@ class ProtocolChecks:
             ctx.passed("seeding: different seeds give different noise")
 
     # ------------------------------------------------------------- exploration sampler
-    def check_draws(self, v: Visit, acts: np.ndarray, eps: float) -> None:
+    def check_draws(self, v: Visit, acts: np.ndarray, eps: float,
+                    what: str | None = None) -> None:
         """Draws of the sampler lie on the eps-sphere, are accepted by step and are safe."""
         ctx = self.ctx
-        what = f"sample_exploration_action(eps={eps})"
+        what = what or f"sample_exploration_action(eps={eps})"
         phi = ctx.features(v.state, acts, v.h, what)
         dist = np.linalg.norm(phi - v.phi0, axis=1)
         bad = np.abs(dist - eps) > ctx.tol * max(1.0, eps)
@@ -436,4 +437,37 @@ class ProtocolChecks:
         if drawn == 0:
             ctx.fail(f"sample_exploration_action(eps={eps}) returned None at every visited "
                      f"state: D^eps(s) is never sampled")
+        ctx.passed(name)
+
+    def check_aimed_sampler(self, eps: float | None) -> None:
+        """The optional ``exploration_action_along(s, h, eps, u)`` (NCS-LSVI's aimed phase
+        1): its points are on the same sphere, accepted and safe, and point along u."""
+        ctx = self.ctx
+        along = getattr(ctx.base, "exploration_action_along", None)
+        name = ("aimed exploration: exploration_action_along on the eps-sphere D^eps(s), "
+                "accepted, safe, along its direction")
+        if not callable(along):  # optional: NCS-LSVI then refuses an aimed phase_one
+            return
+        if eps is None:
+            ctx.skipped(name, "no eps given and env.exploration_radius is None")
+            return
+        what = f"exploration_action_along(eps={eps})"
+        returned = 0
+        for v in ctx.visits:
+            for _ in range(ctx.rng_draws):
+                u = ctx.rng.normal(size=ctx.d)
+                a = along(v.state, v.h, eps, u)
+                if a is None:
+                    continue
+                returned += 1
+                acts = np.asarray(a)[None, ...]
+                self.check_draws(v, acts, eps, what)
+                step = ctx.features(v.state, acts, v.h, what)[0] - v.phi0
+                if not float(step @ u) > 0.0:
+                    ctx.fail(f"{what} at {ctx.where(v.state, v.h)}: the step "
+                             f"phi(s,a) - phi(s,a0) = {fmt(step)} does not point along the "
+                             f"direction {fmt(u)} (inner product {float(step @ u):.3g})")
+        if returned == 0:
+            ctx.fail(f"{what} returned None for every direction at every visited state: "
+                     f"phase_one='widest' or 'plausible' would never aim")
         ctx.passed(name)
