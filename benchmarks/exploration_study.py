@@ -179,8 +179,10 @@ def spec(quick: bool, episodes: int, split: str = "tuning",
                     run = RunSpec(env="LinearMDP-v0", env_kwargs=_env_kwargs(inst),
                                   algorithm=algorithm, hyperparameters={**base, **hyper},
                                   seed=seed, episodes=episodes)
-                    runs.setdefault(json.dumps([inst.name, algorithm, sorted(
-                        {**base, **hyper}.items()), seed]), run)
+                    # one run per setting that tells runs apart (a value equal to the
+                    # preset's is the same run)
+                    runs.setdefault(json.dumps([inst.name, algorithm,
+                                                _signature({**base, **hyper}), seed]), run)
     return ExperimentSpec(name=f"exploration-study-{split}", runs=list(runs.values()),
                           root_seed=0)
 
