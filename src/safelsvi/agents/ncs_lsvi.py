@@ -8,8 +8,9 @@ lines          what                                                where
 =============  ==================================================  ======================
 1-2, 7-8       phase 1 while k <= K' (``k_prime="auto"``: until    ``_in_phase_one``
                the safe-set lemma's hypothesis holds, or the cap)
-3-5            a^k_h drawn uniformly from D^eps(s), the radius     ``_explore``
-               capped by Cauchy-Schwarz
+3-5            a^k_h drawn uniformly from D^eps(s), the radius     ``_explore``,
+               capped by Cauchy-Schwarz (or aimed on the same      ``_phase_one_direction``
+               sphere: ``phase_one``)
 9-12           backward over h = H..1: w^k_h, gamma^k_h, the       ``_plan`` (the shared
                estimated safe set A^k_h(s) (its radius beta_2 and  :class:`~.planner.
                the weight nu of the safety bonus) and Q^k_h        Planner`), ``_beta_2``,
@@ -174,9 +175,9 @@ class NCSLSVI(OptimisticLSVI):
         only among those still undecided, plausibly safe (<x, gamma^k_h> - beta_2 ||x||
         within the bounds) but not in A^k_h(s).  The direction is (Lambda^gamma_h)^-1 x_t:
         among the steps x of one small norm, the one that most shrinks ||x_t|| (the
-        Sherman-Morrison reduction (x^T Lambda^-1 x_t)^2 / (1 + x^T Lambda^-1 x)).  Only
-        where the step lies in D^eps(s) does it matter which way it points: the safety of
-        phase 1 rests on its radius alone."""
+        Sherman-Morrison reduction (x^T Lambda^-1 x_t)^2 / (1 + x^T Lambda^-1 x)).  Which
+        way the step points does not matter to safety: that of phase 1 rests on the step's
+        norm alone (Cauchy-Schwarz, Section 4)."""
         rule, mix = self.config.phase_one, float(self.config.phase_one_mix)
         if rule == "uniform" or mix <= 0.0 or cands.n_candidates == 0:
             return None  # the paper's draw, from the same stream
