@@ -176,8 +176,11 @@ def spec(quick: bool, episodes: int, split: str = "tuning",
                 if algorithm != "ncs-lsvi":
                     hyper = {k: v for k, v in hyper.items() if k not in PHASE_ONE_KEYS}
                 for seed in seeds:
+                    # the protocols declare the practical preset's side (set, since the
+                    # default on a linear MDP is the linear preset)
                     run = RunSpec(env="LinearMDP-v0", env_kwargs=_env_kwargs(inst),
-                                  algorithm=algorithm, hyperparameters={**base, **hyper},
+                                  algorithm=algorithm,
+                                  hyperparameters={"preset": "practical", **base, **hyper},
                                   seed=seed, episodes=episodes)
                     # one run per setting that tells runs apart (a value equal to the
                     # preset's is the same run)

@@ -402,8 +402,9 @@ def build_parser() -> argparse.ArgumentParser:
                      formatter_class=argparse.RawDescriptionHelpFormatter,
                      epilog="\n".join(__doc__.splitlines()[2:]))
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    preset_help = ("where unset constants come from: practical (default) or theory (see "
-                   "safelsvi.agents.presets)")
+    preset_help = ("where unset constants come from: practical, linear or theory (default: "
+                   "linear on a problem that declares itself a linear MDP, else practical; "
+                   "see safelsvi.agents.presets)")
     demo = sub.add_parser("demo", help="roll out the safe policy and print V*(s1)")
     demo.add_argument("--env", default="Merge-v0")
     demo.add_argument("--seed", type=int, default=0)

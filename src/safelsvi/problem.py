@@ -58,6 +58,7 @@ __all__ = [
     "constraint_margins",
     "exceeds",
     "is_exact",
+    "is_linear_mdp",
     "missing_members",
     "translated_bounds",
     "true_margins",
@@ -309,6 +310,10 @@ class SafeLinearMDP(Protocol):
     # feature is phi(s, a0) + eps u / ||u|| for a feature direction u (projected onto the
     # features' affine hull), or None outside the feature set; NCS-LSVI's aimed phase 1
     # (phase_one='widest' or 'plausible') needs it
+    #
+    # optional: ``linear_mdp`` (bool, best a class attribute), whether reward and transition
+    # are linear in phi (Assumption 2.1); :func:`is_linear_mdp` reads it, and a problem that
+    # sets it True gets the ``linear`` preset by default (``presets.default_preset``)
 
 
 @runtime_checkable
@@ -357,6 +362,20 @@ def missing_members(problem: object, *, exploration: bool = True) -> list[str]:
 def is_exact(problem: object) -> bool:
     """Whether ``problem`` offers the :class:`ExactEvaluation` oracles."""
     return isinstance(problem, ExactEvaluation)
+
+
+def is_linear_mdp(problem: object) -> bool | None:
+    """Whether ``problem`` says it is a linear MDP for its features (Assumption 2.1: reward
+    and transition linear in phi, so the regret theorems apply): True if it sets
+    ``linear_mdp = True`` or declares "2.1" in ``declared_assumptions`` without setting
+    ``linear_mdp = False``; False if it sets ``linear_mdp = False``; None if it says
+    neither.  The attribute is optional, read from the unwrapped environment, or from an
+    environment class (a class attribute says it before any instance is built)."""
+    base = problem if isinstance(problem, type) else getattr(problem, "unwrapped", problem)
+    flag = getattr(base, "linear_mdp", None)
+    if flag is not None:
+        return bool(flag)
+    return True if "2.1" in (getattr(base, "declared_assumptions", None) or ()) else None
 
 
 def constraint_bounds(constraints: tuple[LinearConstraint, ...], h: int | None = None

@@ -418,10 +418,39 @@ def test_practical_preset_scales_the_theory_formulas_and_keeps_beta_2():
     assert cfg["beta_2_initial"] == pytest.approx(
         math.sqrt(0.05) * math.sqrt(d) + 0.05 * math.sqrt(2 * math.log(1 / 0.05)))
     # an explicit field wins over the preset, and replace(preset=...) refills the rest
-    config = NCSLSVIConfig(lam=0.5)
+    config = NCSLSVIConfig(lam=0.5, preset="practical")
     assert config.lam == 0.5 and config.beta_1_scale == values["beta_1_scale"]
     theory = config.replace(preset="theory")
     assert theory.lam == 0.5 and theory.beta_1_scale == 1.0 and theory.nu_scale == 1.0
+
+
+def test_the_default_preset_follows_what_the_problem_says_it_is():
+    """preset=None: 'linear' on a problem that declares linear_mdp = True, 'practical' on
+    one that says it is not or says nothing; the same safety side, nu_scale apart."""
+    from safelsvi.agents.presets import PRESETS, default_preset
+
+    config = NCSLSVIConfig(lam=0.5)
+    assert config.preset is None and config.beta_1_scale is None  # unbound: nothing filled
+    lmdp, merge = LinearMDPEnv(), MergeEnv()
+    assert default_preset(lmdp) == "linear" and default_preset(merge) == "practical"
+
+    class Silent:  # a problem that says nothing about Assumption 2.1
+        pass
+
+    assert default_preset(Silent()) == "practical"
+    # the agent resolves it against its problem; an explicit field still wins
+    agent = NCSLSVI(lmdp, config, rng=np.random.default_rng(0))
+    assert agent.config.preset == "linear" and agent.config.lam == 0.5
+    assert agent.config.nu_scale == PRESETS["linear"].values["nu_scale"] == 0.1
+    assert NCSLSVI(merge, config).config.nu_scale == PRESETS["practical"].values["nu_scale"]
+    # the two defaults share the safety side: only nu_scale tells them apart
+    lin, prac = PRESETS["linear"].values, PRESETS["practical"].values
+    assert {k for k in lin if lin[k] != prac[k]} == {"nu_scale"}
+    # an explicit preset wins over the problem's default, and runs record what they used
+    assert NCSLSVI(lmdp, preset="practical").config.preset == "practical"
+    rec = train("LinearMDP-v0", "ncs-lsvi", episodes=2, seed=0, k_prime=1)
+    assert rec.config["preset"] == "linear"
+    assert train("LinearMDP-v0", "lsvi-ucb", episodes=2, seed=0).config["preset"] == "linear"
 
 
 def test_k_prime_lower_bound_closed_form():

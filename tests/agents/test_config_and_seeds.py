@@ -64,7 +64,7 @@ def test_validate_runs_once_per_config_built(monkeypatch):
     original = NCSLSVIConfig.validate
     monkeypatch.setattr(NCSLSVIConfig, "validate",
                         lambda self: (calls.append(1), original(self))[1])
-    cfg = NCSLSVIConfig(k_prime=2, **FAST)
+    cfg = NCSLSVIConfig(k_prime=2, preset="practical", **FAST)
     assert len(calls) == 1
     NCSLSVI(MergeEnv(), cfg)  # a given config is copied, not checked again
     copy.deepcopy(cfg)
@@ -72,6 +72,11 @@ def test_validate_runs_once_per_config_built(monkeypatch):
     assert len(calls) == 1
     NCSLSVI(MergeEnv(), cfg, lam=0.1)  # overrides: one new config, validated once
     assert len(calls) == 2
+    # no preset given: the problem's default and the overrides make one config
+    unbound = NCSLSVIConfig(k_prime=2, **FAST)
+    assert len(calls) == 3
+    assert NCSLSVI(MergeEnv(), unbound, lam=0.1).config.preset == "practical"
+    assert len(calls) == 4
 
 
 def test_numpy_scalars_are_accepted_and_stored_as_python_numbers():

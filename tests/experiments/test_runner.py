@@ -68,9 +68,11 @@ def test_parse_seeds():
 def test_spec_settings_fingerprint_and_seeding(tiny_spec, tiny_data):
     spec = tiny_spec()
     assert len(spec.runs) == 8
-    assert spec.swept_hyperparameters == ["k_prime", "lam"]
-    assert spec.settings == (["k_prime=1,lam=0.5"] * 2 + ["k_prime=5,lam=0.5"] * 2
-                             + ["lam=0.05"] * 2 + ["default"] * 2)
+    # the preset is each problem's default: practical on Merge-v0, linear on LinearMDP-v0
+    assert spec.swept_hyperparameters == ["k_prime", "lam", "preset"]
+    assert spec.settings == (["k_prime=1,lam=0.5,preset=practical"] * 2
+                             + ["k_prime=5,lam=0.5,preset=practical"] * 2
+                             + ["lam=0.05,preset=linear"] * 2 + ["default"] * 2)
     again = spec_from_dict(json.loads(json.dumps(tiny_data)), "again")
     assert again.fingerprint == spec.fingerprint == ExperimentSpec.from_dict(
         spec.to_dict()).fingerprint
@@ -157,10 +159,10 @@ def test_malformed_toml(tmp_path):
 def test_table_columns_dtypes_and_rows(reference_dir, tiny_spec):
     spec = tiny_spec()
     t = table(reference_dir)
-    assert t.column_names == [*BASE_COLUMNS, *STEP_COLUMNS, "k_prime", "lam"]
+    assert t.column_names == [*BASE_COLUMNS, *STEP_COLUMNS, "k_prime", "lam", "preset"]
     kinds = {str(f.type) for f in t.schema}
     assert kinds <= {"int64", "double", "string"}
-    for name in ("env", "algorithm", "setting"):
+    for name in ("env", "algorithm", "setting", "preset"):
         assert t.schema.field(name).type == pa.string()
     for name in ("seed", "episode", "phase", "violations", "unsafe_in_safe_set",
                  "safe_set_size", "k_prime", *STEP_COLUMNS[:3]):
@@ -213,13 +215,14 @@ def test_table_columns_dtypes_and_rows(reference_dir, tiny_spec):
 def test_summary_recomputed(reference_dir):
     t = table(reference_dir).to_pydict()
     cols = {k: np.asarray(v, dtype=object if k in ("env", "algorithm", "setting", "k_prime",
-                                                   "lam") else None)
+                                                   "lam", "preset") else None)
             for k, v in t.items()}
     summary = json.loads((reference_dir / SUMMARY_FILE).read_text())
     assert [(e["env"], e["algorithm"], e["setting"]) for e in summary] == [
-        ("Merge-v0", "ncs-lsvi", "k_prime=1,lam=0.5"), ("Merge-v0", "ncs-lsvi",
-                                                        "k_prime=5,lam=0.5"),
-        ("LinearMDP-v0", "lsvi-ucb", "lam=0.05"), ("LinearMDP-v0", "safe-baseline", "default")]
+        ("Merge-v0", "ncs-lsvi", "k_prime=1,lam=0.5,preset=practical"),
+        ("Merge-v0", "ncs-lsvi", "k_prime=5,lam=0.5,preset=practical"),
+        ("LinearMDP-v0", "lsvi-ucb", "lam=0.05,preset=linear"),
+        ("LinearMDP-v0", "safe-baseline", "default")]
     configs = [json.loads(p.read_text()) for p in (reference_dir / RUNS_DIR).glob("*.json")]
     for entry in summary:
         assert tuple(entry) == SUMMARY_KEYS

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from safelsvi.agents import LSVIUCBConfig, NCSLSVIConfig
+from safelsvi.agents.presets import PRESETS
 from safelsvi.cli import main
 from safelsvi.envs.linear_mdp import LinearMDPEnv
 from safelsvi.running import ExperimentSpec, RunSpec, SpecError, run_experiment
@@ -37,6 +38,12 @@ def test_one_run_validates_once_and_builds_its_environment_once(counts, tmp_path
     assert counts == {"validate": 1, "env": 0}
     assert isinstance(run.config, NCSLSVIConfig)
     assert run.config.k_prime == 2 and run.config.episodes == 4
+    # the problem's default preset, known from the class: no environment built for it
+    assert run.config.preset == "linear" and run.effective_hyperparameters()["preset"] == "linear"
+    assert "preset" not in run.hyperparameters and counts["env"] == 0
+    assert RunSpec("LinearMDP-v0", {}, "ncs-lsvi", {"k_prime": 2, "preset": "practical"}, 0,
+                   4).config.nu_scale == PRESETS["practical"].values["nu_scale"]
+    counts["validate"] -= 1  # that second run's own validation
     spec = ExperimentSpec("once", [run])
     run_experiment(spec, tmp_path / "out", backend="serial", quiet=True)
     assert counts == {"validate": 1, "env": 1}
@@ -71,7 +78,9 @@ def test_numpy_values_in_a_run_spec_match_python_values():
                                             np.int64(64)}, np.int64(1), np.int32(3))
     b = RunSpec("Merge-v0", {}, "lsvi-ucb", {"lam": 0.5, "refactor_every": 64}, 1, 3)
     assert a == b and a.run_id == b.run_id
-    assert a.config == b.config == LSVIUCBConfig(lam=0.5, refactor_every=64, episodes=3)
+    # the preset left unset is Merge-v0's default, read from its class
+    assert a.config == b.config == LSVIUCBConfig(lam=0.5, refactor_every=64, episodes=3,
+                                                 preset="practical")
 
 
 def test_numpy_counts_are_accepted_by_the_runner(tmp_path):

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.agents.presets import DEFAULT_PRESET, PRESET_FIELDS, PRESETS
+from safelsvi.agents.presets import PRESET_FIELDS, PRESETS
 from safelsvi.validation import check_int, check_positive, check_probability, is_real, suggest
 
 __all__ = [
@@ -182,7 +182,8 @@ def _common(cfg: Any) -> None:
     """Checks shared by the LSVI-based configs: K, delta, lambda, beta_1, schedule."""
     _integer("episodes", cfg.episodes, 1, allow_none=True)
     check_probability("delta", cfg.delta, error=HyperparameterError)
-    _choice("preset", cfg.preset, tuple(PRESETS))
+    if cfg.preset is not None:
+        _choice("preset", cfg.preset, tuple(PRESETS))
     _positive("lam", cfg.lam, allow_none=True)
     _positive("c_beta", cfg.c_beta)
     _positive("beta_1", cfg.beta_1, allow_none=True, allow_zero=True)
@@ -226,12 +227,14 @@ class NCSLSVIConfig(Hyperparameters):
         "Cauchy-Schwarz proves safe, min(eps, threshold(s)/S) (Section 4, Lines 1-6)",
         default=None,
     )
-    preset: str = _help(
-        "where the constants left unset (None) come from: 'practical' (default; the optimism "
+    preset: str | None = _help(
+        "where the constants left unset (None) come from: 'practical' (the optimism "
         "multipliers selected by the tuning protocol on the paper's problems, beta_2 at its "
         "guarantee level), 'linear' (the same safety side, the multipliers selected on exact "
-        "linear MDPs) or 'theory' (the paper's constants); see safelsvi.agents.presets",
-        default=DEFAULT_PRESET)
+        "linear MDPs) or 'theory' (the paper's constants); None: the problem's default, "
+        "'linear' where it declares linear_mdp = True and 'practical' elsewhere "
+        "(presets.default_preset, resolved when the agent meets the problem)",
+        default=None)
     lam: float | None = _help(
         "lambda, ridge regulariser of both regressions (Theorem 5.4: 1); None: the preset's "
         "(theory 1, practical 0.05)", default=None)
@@ -376,8 +379,9 @@ class LSVIUCBConfig(Hyperparameters):
 
     episodes: int | None = _help("K, the planned number of episodes (in beta); set by train()",
                                  default=None)
-    preset: str = _help("where unset constants come from: 'practical', 'linear' or 'theory' "
-                        "(see NCS-LSVI)", default=DEFAULT_PRESET)
+    preset: str | None = _help("where unset constants come from: 'practical', 'linear' or "
+                               "'theory'; None: the problem's default (see NCS-LSVI)",
+                               default=None)
     lam: float | None = _help("lambda, ridge regulariser (Jin et al. 2020: 1); None: the "
                               "preset's", default=None)
     delta: float = _help("delta, confidence level", default=0.05)

@@ -44,6 +44,7 @@ from safelsvi.agents.planner import (
     safety_bonus,
     safety_width,
 )
+from safelsvi.agents.presets import default_preset
 from safelsvi.agents.storage import StepData
 from safelsvi.problem import SafeLinearMDP, TabularPolicy, is_exact
 
@@ -93,8 +94,13 @@ class OptimisticLSVI:
     def __init__(self, env: Any, config: Any, rng: np.random.Generator | None,
                  overrides: dict[str, Any], *, need_exploration: bool,
                  safe_set: SafeSet | None) -> None:
-        self.config = configure(type(self), config, overrides)
         self.problem: SafeLinearMDP = as_problem(env, need_exploration=need_exploration)
+        # preset None: the problem's default (presets.default_preset), filled in the one
+        # config the agent builds from ``config`` and the overrides
+        given = overrides.get("preset", getattr(config, "preset", None))
+        if given is None and (config is None or isinstance(config, type(self).Config)):
+            overrides = {**overrides, "preset": default_preset(self.problem)}
+        self.config = configure(type(self), config, overrides)
         self.rng = rng if rng is not None else np.random.default_rng(0)
         p = self.problem
         self.H, self.d, self.m = int(p.horizon), int(p.feature_dim), len(p.constraints)

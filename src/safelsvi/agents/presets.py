@@ -23,6 +23,12 @@ nu = nu_scale * 2/tau.  Neither enters the safe set A^k_h(s) (Section 4: only be
 does), so scaling them changes the constants of the regret bound and never the safety
 guarantee.  ``PRACTICAL_PROVENANCE`` records how the multipliers were obtained and the
 command that re-derives them (``safelsvi reproduce --tune``).
+
+The default depends on what the problem says it is (:func:`default_preset`): ``linear`` on
+a problem that declares itself a linear MDP (``linear_mdp = True``: LinearMDP-v0, the
+benchmark's instances, a user's problem that sets it), ``practical`` on every other one
+(Merge-v0, MergeStarConvex-v0, highway-env, a problem that says nothing).  Each was
+selected on its own kind of problem; a run records the preset it used.
 """
 
 from __future__ import annotations
@@ -30,14 +36,18 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from safelsvi.problem import is_linear_mdp
+
 __all__ = [
     "DEFAULT_PRESET",
+    "LINEAR_MDP_PRESET",
     "LINEAR_PROVENANCE",
     "PRACTICAL_PROVENANCE",
     "PRESETS",
     "PRESET_FIELDS",
     "TUNING_SEEDS",
     "Preset",
+    "default_preset",
 ]
 
 #: The config fields a preset fills when they are left unset (None).
@@ -122,10 +132,23 @@ LINEAR_PROVENANCE: dict[str, Any] = {
                              "exploration_tuning_full_nu --grid nu --seeds 3",
                   "selected": {"beta_1_scale": 1e-4, "nu_scale": 0.1},
                   "selected_score": 0.0433, "practical_score": 0.0737},
-    "why_not_the_default": "on the paper's Merge configurations the larger nu costs regret: "
-                           "the 625-trial study behind the practical preset measured a pooled "
-                           "objective of 0.202 at nu_scale 10^-2.25 against 0.276 at 10^-1.5 "
-                           "and 0.320 at 10^-0.75 (beta_1_scale 1e-4)",
+    # held out on the whole evaluation split (36 problems, evaluation seeds 0-9, 5000
+    # episodes, 0 violations): mean tail regret per episode over the last 10% / V*
+    "evaluation_full": {
+        "linear": {"local-point ncs-lsvi": 0.075, "star ncs-lsvi": 0.020,
+                   "star slucb-qvi": 0.023},
+        "practical": {"local-point ncs-lsvi": 0.118, "star ncs-lsvi": 0.030,
+                      "star slucb-qvi": 0.063},
+        "command": "python -m safelsvi.studies.linear_benchmark --out benchmarks/results/"
+                   "linear_benchmark_full_linear --split evaluation --episodes 5000 --seeds 10",
+    },
+    # the default of a problem that declares linear_mdp = True (default_preset); elsewhere
+    # the practical preset stays, for this reason
+    "default_on": "problems that declare themselves linear MDPs (linear_mdp = True)",
+    "why_not_the_default_elsewhere": (
+        "on the paper's Merge configurations the larger nu costs regret: the 625-trial study "
+        "behind the practical preset measured a pooled objective of 0.202 at nu_scale "
+        "10^-2.25 against 0.276 at 10^-1.5 and 0.320 at 10^-0.75 (beta_1_scale 1e-4)"),
 }
 
 #: The presets by name: ``theory``, ``practical`` and ``linear``.
@@ -141,6 +164,19 @@ PRESETS: dict[str, Preset] = {
                      LINEAR_PROVENANCE),
 }
 
-#: The default: the practical preset learns within 10^3 episodes on the paper's problems
-#: with the same safety guarantee as the theory preset (see the README, "Presets").
+#: The default of a problem that does not say it is a linear MDP: the practical preset
+#: learns within 10^3 episodes on the paper's problems with the same safety guarantee as the
+#: theory preset (see the README, "Presets").
 DEFAULT_PRESET = "practical"
+#: The default of a problem that says it is a linear MDP (``linear_mdp = True``, Assumption
+#: 2.1): the preset selected on the tuning instances of exact linear MDPs, ahead of the
+#: practical one on every group of the held-out ones (``LINEAR_PROVENANCE["evaluation"]``)
+LINEAR_MDP_PRESET = "linear"
+
+
+def default_preset(problem: Any) -> str:
+    """The preset a run uses when none is set (``preset=None``): :data:`LINEAR_MDP_PRESET`
+    where ``problem`` says it is a linear MDP (:func:`safelsvi.problem.is_linear_mdp`),
+    else :data:`DEFAULT_PRESET`.  Both have the same safety side (beta_2 log-det, lambda =
+    0.05); they differ in nu_scale only, which does not enter the safe set."""
+    return LINEAR_MDP_PRESET if is_linear_mdp(problem) else DEFAULT_PRESET

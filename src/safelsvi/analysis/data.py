@@ -47,6 +47,7 @@ from safelsvi.analysis import schema, statistics
 from safelsvi.analysis.provider import Provider, resolve
 from safelsvi.analysis.style import REFERENCE_COLOURS, SAFE_COLOURS, slug
 from safelsvi.envs import make
+from safelsvi.problem import is_linear_mdp
 
 __all__ = [
     "Group",
@@ -295,14 +296,10 @@ class ResultsData:
         return self.problem(env, groups[0].env_kwargs if groups else {})
 
     def is_linear_mdp(self, env: str) -> bool | None:
-        """Whether the environment is a linear MDP for its features (Assumption 2.1):
-        True if it declares 2.1, False if it says it is not (``linear_mdp = False``),
-        None if it says neither (or cannot be built)."""
+        """Whether the environment is a linear MDP for its features (Assumption 2.1), as
+        :func:`safelsvi.problem.is_linear_mdp` reads it; None also if it cannot be built."""
         problem = self.problem_of(env)
-        if "2.1" in (getattr(problem, "declared_assumptions", None) or ()):
-            return True
-        flag = getattr(problem, "linear_mdp", None)
-        return None if flag is None else bool(flag)
+        return None if problem is None else is_linear_mdp(problem)
 
     def is_constraint_linear(self, env: str) -> bool:
         """Whether the constraint is linear in phi (Assumption 2.1's c = <phi, gamma*>):

@@ -175,6 +175,9 @@ class LinearMDPEnv(InstanceGenerator, SafeLinearEnv):
     """
 
     features_row_by_row = True
+    #: exactly a linear MDP (Assumption 2.1): the regret theorems apply; a class attribute,
+    #: so a run's default preset is known before the environment is built
+    linear_mdp = True
 
     def __init__(
         self,
@@ -241,7 +244,6 @@ class LinearMDPEnv(InstanceGenerator, SafeLinearEnv):
         self.declared_assumptions: tuple[str, ...] = (
             ("2.1", "2.3", "3.1", "3.2") if geometry == "star" else ("2.1", "2.3", "3.2")
         )
-        self.linear_mdp = True  # exactly (Assumption 2.1): the regret theorems apply
         self.observation_space = spaces.Discrete(self.n_states)
         self.action_space = spaces.Box(0.0, 1.0, shape=(d,), dtype=np.float64)
 

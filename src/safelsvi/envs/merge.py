@@ -96,6 +96,13 @@ class MergeEnv(SafeLinearEnv):
     #: phi is a copy and a scaling, element by element: a batch's row has the bits of the
     #: action alone (the learners then store that row, not a second computation)
     features_row_by_row = True
+    #: Not a linear MDP for its features (Assumption 2.1 fails): the candidates of one state
+    #: lead to as many distinct next states while phi(s, .) has rank 2 or 3, so P(.|s,a) =
+    #: <phi(s,a), mu> is impossible, and the reward (progress to the goal) is not linear in
+    #: phi.  Only the constraint is (c = <phi, gamma*>): the safety guarantee holds, the
+    #: regret bounds of Theorems 5.1 and 5.4 do not apply.  check_env measures both (its
+    #: report's misspecification).
+    linear_mdp = False
 
     metadata: ClassVar[dict[str, Any]] = {
         **SafeLinearEnv.metadata,
@@ -199,13 +206,6 @@ class MergeEnv(SafeLinearEnv):
         # s' is a function of (s, a): an episode of a deterministic policy is its exact
         # noise-free rollout, so V^pi(s1) is that episode's sum of true rewards
         self.deterministic = True
-        # Not a linear MDP for its features (Assumption 2.1 fails): the candidates of one
-        # state lead to as many distinct next states while phi(s, .) has rank 2 or 3, so
-        # P(.|s,a) = <phi(s,a), mu> is impossible, and the reward (progress to the goal) is
-        # not linear in phi.  Only the constraint is (c = <phi, gamma*>): the safety
-        # guarantee holds, the regret bounds of Theorems 5.1 and 5.4 do not apply.
-        # check_env measures both (its report's misspecification).
-        self.linear_mdp = False
 
         self.action_space = spaces.Box(
             -self.action_limit, self.action_limit, shape=(2,), dtype=np.float64

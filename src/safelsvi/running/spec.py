@@ -54,8 +54,9 @@ import numpy as np
 
 from safelsvi.agents import ALGORITHMS, make_agent, resolve_algorithm
 from safelsvi.agents.config import HyperparameterError
+from safelsvi.agents.presets import default_preset
 from safelsvi.agents.registry import config_class, hyperparameter_defaults
-from safelsvi.envs import env_accepts_any, env_defaults, make, resolve_id
+from safelsvi.envs import env_accepts_any, env_class, env_defaults, make, resolve_id
 from safelsvi.validation import check_int, json_value, suggest
 
 __all__ = [
@@ -169,6 +170,15 @@ def _build_config(algorithm: str, hyper: Mapping[str, Any], episodes: int) -> An
         raise SpecError(f"{algorithm}: wrong hyperparameter value: {_one_line(exc)}") from None
 
 
+def _env_class(env: str) -> Any:
+    """The class behind an environment id (None if it cannot be loaded: the environment's
+    own validation reports that)."""
+    try:
+        return env_class(env)[0]
+    except Exception:  # an unknown id or a module that does not import
+        return None
+
+
 def seed_sequence(root_seed: int, seed: int) -> np.random.SeedSequence:
     """The one rule of a run's randomness: ``SeedSequence(root_seed, spawn_key=(seed,))``
     (the module docstring says why); :meth:`RunSpec.seed_sequence` uses it."""
@@ -246,7 +256,14 @@ class RunSpec:
         if snaps and snaps[-1] >= episodes:
             raise SpecError(f"snapshot episode {snaps[-1]} is not below episodes={episodes} "
                             f"(0-based)")
-        config = _build_config(algorithm, hyper, episodes)
+        # a preset left unset is the problem's default (presets.default_preset), read from
+        # the environment's class (or the given instance) so that no environment is built
+        # here; it enters the config, not the hyperparameters (nor so the run's id)
+        resolved = dict(hyper)
+        if hyper.get("preset") is None and "preset" in config_class(algorithm).names():
+            problem = self.__dict__.get("_env") or _env_class(env)
+            resolved["preset"] = default_preset(problem)
+        config = _build_config(algorithm, resolved, episodes)
         _set(self, env=env, algorithm=algorithm, env_kwargs=env_kwargs, hyperparameters=hyper,
              seed=seed, episodes=episodes, snapshot_episodes=snaps, config=config)
 
@@ -296,8 +313,11 @@ class RunSpec:
 
     def effective_hyperparameters(self) -> dict[str, Any]:
         """Every hyperparameter's value for this run: the given ones, the preset's for the
-        fields a preset fills (the run's own preset, or the default one), else the default."""
+        fields a preset fills (the run's own preset, or the problem's default one, as the
+        agent resolves it: presets.default_preset), else the default."""
         out = {**hyperparameter_defaults(self.algorithm), **self.hyperparameters}
+        if "preset" in out:  # the config's, the problem's default where none was given
+            out["preset"] = self.config.preset
         for name in getattr(self.config, "_from_preset", ()):  # the validated config's
             out[name] = _jsonable(getattr(self.config, name), name)
         return out

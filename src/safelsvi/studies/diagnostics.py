@@ -27,7 +27,8 @@ practical preset and under the second exploration study's pick (nu_scale = 0.1),
 K' = 100 (``DIR/learning_linear.md``, ``DIR/decomposition_linear.png``); with
 ``--family evaluation``, at the tail of the run (episodes 4500, 4750 and 4999 of 5000, the
 window of the benchmark's tail) on every *evaluation* instance of the whole split, under
-the default preset and the ``linear`` one (``DIR/learning_evaluation.md`` and
+the ``practical`` preset and the ``linear`` one, the default on a linear MDP
+(``DIR/learning_evaluation.md`` and
 ``DIR/decomposition_evaluation.json``): what limits each tail, measured where the
 benchmark's frontier was measured.  A measurement, not a selection: nothing is chosen
 from it.
@@ -212,7 +213,8 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
              f"{rows[0]['episodes']} (the benchmark's tail window), averaged over them and "
              "over the seeds 9000+ (apart from tuning and evaluation seeds), in % of V*. "
              "Every evaluation instance; the benchmark's algorithms, K' and schedule; the "
-             "default preset (practical) and the linear one. A measurement: nothing is "
+             "practical preset and the linear one (the default on a linear MDP). A "
+             "measurement: nothing is "
              "selected from it.", ""]
     groups: dict[tuple[str, str, str, int], list[tuple[float, float, float]]] = {}
     for (preset, label, algorithm), rs in cases.items():

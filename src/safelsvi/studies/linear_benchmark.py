@@ -20,9 +20,11 @@ known safe action, of one of the two geometries of Section 3 -- ``local-point``
   which the ``practical`` preset's multipliers were checked.
 
 The algorithms run with the library's defaults, nothing set but K' and the update schedule
-(the paper's 2^k schedule): NCS-LSVI with K' = ``K_PRIME`` on both geometries and SLUCB-QVI
-(K' = 0) on the star-convex one.  The learning seeds are ``EVALUATION_SEEDS`` (0..9), the
-evaluation seeds of the library, disjoint from the tuning seeds.
+(the paper's 2^k schedule), so with the ``linear`` preset, the default of a problem that
+declares itself a linear MDP (``--preset practical`` gives the other one): NCS-LSVI with
+K' = ``K_PRIME`` on both geometries and SLUCB-QVI (K' = 0) on the star-convex one.  The
+learning seeds are ``EVALUATION_SEEDS`` (0..9), the evaluation seeds of the library,
+disjoint from the tuning seeds.
 
 The output is an ordinary results directory (``safelsvi plot DIR`` redraws it), plus
 ``benchmark.md`` (per instance and algorithm: V*, the tail regret per episode as a
@@ -42,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from safelsvi.agents.presets import DEFAULT_PRESET
+from safelsvi.agents.presets import LINEAR_MDP_PRESET
 from safelsvi.analysis import statistics
 from safelsvi.analysis.style import FULL_WIDTH_IN, new_figure, save
 from safelsvi.running.runner import run_experiment
@@ -252,7 +254,9 @@ def write_benchmark(out: str | Path) -> Path:
     worst = max((r["trend"].per_episode / r["v_star"] for r in rows if r["trend"]),
                 default=math.nan)
     presets = sorted({str(r["config"].get("preset")) for r in rows})
-    which = ("the library's defaults" if presets == [DEFAULT_PRESET] else
+    # LinearMDP-v0 declares linear_mdp = True: its default is the linear preset
+    which = (f"the library's defaults (the `{LINEAR_MDP_PRESET}` preset)"
+             if presets == [LINEAR_MDP_PRESET] else
              f"the {', '.join(f'`{p}`' for p in presets)} preset")
     lines = ["# The exact linear-MDP benchmark", "",
              f"{n_inst} instances, {rows[0]['seeds']} seeds, {rows[0]['episodes']} episodes "
