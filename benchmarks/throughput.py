@@ -17,7 +17,8 @@ is what may be compared across commits; absolute seconds depend on the machine's
 
 Cases (``CASES``):
 
-* ``lmdp5000``: LinearMDP-v0, NCS-LSVI K' = 100, 2^k schedule, 5000 episodes, one seed;
+* ``lmdp5000``: LinearMDP-v0, NCS-LSVI K' = 100, 2^k schedule, 5000 episodes, one seed
+  (the practical preset, as in every case on LinearMDP-v0);
 * ``paper``: Merge-v0, NCS-LSVI K' = 2000 then 1000 phase-2 episodes, every-episode
   updates, the theory preset (the paper's largest configuration);
 * ``merge1e5``: Merge-v0, NCS-LSVI K' = 300, 2^k schedule, 10^5 episodes;
@@ -45,10 +46,13 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "throughput.csv"
 WORKTREES = ROOT / "benchmarks" / ".worktrees"
 
-#: case -> (description, train arguments); ``study`` runs the command line instead
+#: case -> (description, train arguments); ``study`` runs the command line instead.  The
+#: LinearMDP-v0 cases set the practical preset, the default of the commits they are compared
+#: with (LinearMDP-v0's default is now the linear preset), so every commit does the same work
 CASES: dict[str, dict[str, Any]] = {
     "lmdp5000": {"env": "LinearMDP-v0", "algorithm": "ncs-lsvi", "episodes": 5000,
-                 "hyperparameters": {"k_prime": 100, "update_schedule": "doubling"}},
+                 "hyperparameters": {"k_prime": 100, "update_schedule": "doubling",
+                                     "preset": "practical"}},
     "paper": {"env": "Merge-v0", "algorithm": "ncs-lsvi", "episodes": 3000,
               "hyperparameters": {"k_prime": 2000, "update_schedule": "every",
                                   "preset": "theory"}},
@@ -56,7 +60,8 @@ CASES: dict[str, dict[str, Any]] = {
                  "hyperparameters": {"k_prime": 300, "update_schedule": "doubling"}},
     "study": {"env": "LinearMDP-v0", "algorithm": "ncs-lsvi", "episodes": 10_000,
               "seeds": "0-19", "workers": 2,
-              "hyperparameters": {"k_prime": 100, "update_schedule": "doubling"}},
+              "hyperparameters": {"k_prime": 100, "update_schedule": "doubling",
+                                  "preset": "practical"}},
 }
 FIELDS = ["date", "commit", "case", "wall_s", "maxrss_mib", "ratio_to", "ratio_wall",
           "ratio_rss", "note"]
