@@ -255,7 +255,7 @@ def write_benchmark(out: str | Path) -> Path:
                 default=math.nan)
     presets = sorted({str(r["config"].get("preset")) for r in rows})
     # LinearMDP-v0 declares linear_mdp = True: its default is the linear preset
-    which = (f"the library's defaults (the `{LINEAR_MDP_PRESET}` preset)"
+    which = (f"the library's defaults, here the `{LINEAR_MDP_PRESET}` preset"
              if presets == [LINEAR_MDP_PRESET] else
              f"the {', '.join(f'`{p}`' for p in presets)} preset")
     lines = ["# The exact linear-MDP benchmark", "",
