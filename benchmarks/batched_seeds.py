@@ -130,7 +130,7 @@ def share(episodes: int = 2000) -> dict[str, float]:
         warnings.simplefilter("ignore")
         prof.enable()
         safelsvi.train("LinearMDP-v0", "ncs-lsvi", episodes, seed=0, k_prime=100,
-                       update_schedule="doubling")
+                       update_schedule="doubling", preset="practical")  # as measured
         prof.disable()
     stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
     total = sum(v[2] for v in stats.values())  # tottime over every function: the run

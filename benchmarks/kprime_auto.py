@@ -36,9 +36,10 @@ import numpy as np
 ENVS = (("Merge-v0", {}), ("MergeStarConvex-v0", {}),
         ("LinearMDP-v0", {"geometry": "local-point"}))
 SETTINGS = ("auto", 1, 300, 2000)
-#: the ``guaranteed`` radii of safelsvi.studies.paper (beta_2 never scaled)
-RADII = {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.01, "beta_2_scale": 1.0,
-         "update_schedule": "doubling"}
+#: the ``guaranteed`` radii of safelsvi.studies.paper (beta_2 never scaled), with the
+#: practical preset's nu (the default of every problem when the table was measured)
+RADII = {"preset": "practical", "beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 0.01,
+         "beta_2_scale": 1.0, "update_schedule": "doubling"}
 
 
 def run_one(task: dict[str, Any]) -> dict[str, Any]:

@@ -373,9 +373,12 @@ def is_linear_mdp(problem: object) -> bool | None:
     environment class (a class attribute says it before any instance is built)."""
     base = problem if isinstance(problem, type) else getattr(problem, "unwrapped", problem)
     flag = getattr(base, "linear_mdp", None)
-    if flag is not None:
+    if isinstance(flag, (bool, np.bool_)):  # a class's property object says nothing yet
         return bool(flag)
-    return True if "2.1" in (getattr(base, "declared_assumptions", None) or ()) else None
+    declared = getattr(base, "declared_assumptions", None)
+    if isinstance(declared, (tuple, list)) and "2.1" in declared:
+        return True
+    return None
 
 
 def constraint_bounds(constraints: tuple[LinearConstraint, ...], h: int | None = None

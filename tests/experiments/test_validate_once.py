@@ -40,7 +40,11 @@ def test_one_run_validates_once_and_builds_its_environment_once(counts, tmp_path
     assert run.config.k_prime == 2 and run.config.episodes == 4
     # the problem's default preset, known from the class: no environment built for it
     assert run.config.preset == "linear" and run.effective_hyperparameters()["preset"] == "linear"
-    assert "preset" not in run.hyperparameters and counts["env"] == 0
+    # a default other than practical is part of the run's identity
+    assert run.hyperparameters["preset"] == "linear" and counts["env"] == 0
+    assert run.run_id == RunSpec("LinearMDP-v0", {}, "ncs-lsvi", {"k_prime": 2,
+                                 "preset": "linear"}, 0, 4).run_id
+    counts["validate"] -= 1  # that run's own validation
     assert RunSpec("LinearMDP-v0", {}, "ncs-lsvi", {"k_prime": 2, "preset": "practical"}, 0,
                    4).config.nu_scale == PRESETS["practical"].values["nu_scale"]
     counts["validate"] -= 1  # that second run's own validation
@@ -89,3 +93,50 @@ def test_numpy_counts_are_accepted_by_the_runner(tmp_path):
     out = run_experiment(spec, tmp_path / "out", backend="serial", workers=np.int64(1),
                          quiet=True)
     assert (out / "episodes.parquet").is_file() and spec.root_seed == 4
+
+
+MODULE = '''
+import gymnasium as gym
+
+from safelsvi.envs.linear_mdp import LinearMDPEnv
+
+
+def linear_factory(**kwargs):  # a factory: what it builds is known once it runs
+    return LinearMDPEnv(**kwargs)
+
+
+class Wrapped(gym.Wrapper):  # a wrapper class: the linear MDP is its unwrapped env
+    def __init__(self, **kwargs):
+        super().__init__(LinearMDPEnv(**kwargs))
+
+
+class SaysItWhenBuilt(LinearMDPEnv):  # the class is silent, its instances say it
+    linear_mdp = property(lambda self: self._linear)
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._linear = True
+
+
+for name, point in (("PresetFactory-v0", linear_factory), ("PresetWrapped-v0", Wrapped),
+                    ("PresetSilentClass-v0", SaysItWhenBuilt)):
+    if name not in gym.registry:
+        gym.register(name, entry_point=point)
+'''
+
+
+def test_a_run_and_train_pick_the_same_default_preset(tmp_path, monkeypatch):
+    """Where the class does not say whether it is a linear MDP (a factory, a wrapper, a
+    property), the run builds the environment to ask it, as the agent does."""
+    from safelsvi import train
+
+    (tmp_path / "presetmod.py").write_text(MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for name in ("PresetFactory-v0", "PresetWrapped-v0", "PresetSilentClass-v0"):
+        env_id = f"presetmod:{name}"
+        run = RunSpec(env_id, {}, "ncs-lsvi", {"k_prime": 1}, 0, 2)
+        record = train(env_id, "ncs-lsvi", episodes=2, seed=0, k_prime=1)
+        assert run.config.preset == record.config["preset"] == "linear", name
+        assert run.config.nu_scale == PRESETS["linear"].values["nu_scale"]
+    merge = RunSpec("Merge-v0", {}, "ncs-lsvi", {"k_prime": 1}, 0, 2)
+    assert merge.config.preset == "practical" and "preset" not in merge.hyperparameters

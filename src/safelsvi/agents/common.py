@@ -52,7 +52,8 @@ def configure(cls: Any, config: Any, overrides: dict[str, Any]) -> Any:
     """The validated config of an agent class from a config instance and keyword overrides.
 
     A config is validated where it is built (``Hyperparameters.__post_init__``): a given
-    one without overrides is copied, not checked again.
+    one without overrides is copied, not checked again (the agent passes the problem's
+    default preset as an override where the config's preset is None).
     """
     base = config if config is not None else cls.Config()
     if not isinstance(base, cls.Config):

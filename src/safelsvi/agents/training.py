@@ -35,8 +35,9 @@ def make_agent(env: Any, algorithm: Any, *, episodes: int | None = None,
     """An agent from a name, a class or a configured instance (then no overrides allowed).
 
     ``config`` is an already validated config of the algorithm (``NCSLSVIConfig`` etc.):
-    it is used as it is (keyword overrides, or ``episodes`` when the config has none, give
-    a validated copy); without it the config is built from ``hyperparameters``.
+    it is used as it is (keyword overrides, ``episodes`` when the config has none, or a
+    ``preset`` of None, which becomes the problem's default, give a validated copy);
+    without it the config is built from ``hyperparameters``.
     """
     if isinstance(algorithm, (OptimisticLSVI, SafeBaseline)):
         if hyperparameters or config is not None:

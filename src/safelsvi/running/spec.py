@@ -54,9 +54,10 @@ import numpy as np
 
 from safelsvi.agents import ALGORITHMS, make_agent, resolve_algorithm
 from safelsvi.agents.config import HyperparameterError
-from safelsvi.agents.presets import default_preset
+from safelsvi.agents.presets import DEFAULT_PRESET, default_preset
 from safelsvi.agents.registry import config_class, hyperparameter_defaults
 from safelsvi.envs import env_accepts_any, env_class, env_defaults, make, resolve_id
+from safelsvi.problem import is_linear_mdp
 from safelsvi.validation import check_int, json_value, suggest
 
 __all__ = [
@@ -171,11 +172,23 @@ def _build_config(algorithm: str, hyper: Mapping[str, Any], episodes: int) -> An
 
 
 def _env_class(env: str) -> Any:
-    """The class behind an environment id (None if it cannot be loaded: the environment's
-    own validation reports that)."""
+    """The class behind an environment id (None if it cannot be loaded, or is a factory
+    rather than a class: the environment's own validation reports a failure)."""
     try:
-        return env_class(env)[0]
+        point = env_class(env)[0]
     except Exception:  # an unknown id or a module that does not import
+        return None
+    return point if isinstance(point, type) else None
+
+
+def _built(run: Any) -> Any:
+    """The run's environment, built once, to ask what it says it is (None if it cannot be
+    built: the experiment's validation reports why)."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return run.environment()
+    except Exception:  # reported by _validate_values with the run's context
         return None
 
 
@@ -256,14 +269,26 @@ class RunSpec:
         if snaps and snaps[-1] >= episodes:
             raise SpecError(f"snapshot episode {snaps[-1]} is not below episodes={episodes} "
                             f"(0-based)")
-        # a preset left unset is the problem's default (presets.default_preset), read from
-        # the environment's class (or the given instance) so that no environment is built
-        # here; it enters the config, not the hyperparameters (nor so the run's id)
-        resolved = dict(hyper)
+        # a preset left unset is the problem's default (presets.default_preset), as the
+        # agent would resolve it: from the given instance, else from the environment's class
+        # where the class says (no environment built), else from the environment built once.
+        # A default other than DEFAULT_PRESET enters the hyperparameters, so the run's id
+        # tells it apart from a run made when every default was DEFAULT_PRESET (a results
+        # directory of those is then another experiment, not one to resume)
         if hyper.get("preset") is None and "preset" in config_class(algorithm).names():
-            problem = self.__dict__.get("_env") or _env_class(env)
-            resolved["preset"] = default_preset(problem)
-        config = _build_config(algorithm, resolved, episodes)
+            hyper.pop("preset", None)
+            problem = self.__dict__.get("_env")
+            if problem is None:
+                problem = _env_class(env)
+                if problem is None or is_linear_mdp(problem) is None:
+                    _set(self, env=env, env_kwargs=env_kwargs)
+                    problem = _built(self)
+            preset = default_preset(problem) if problem is not None else DEFAULT_PRESET
+            if preset != DEFAULT_PRESET:
+                hyper["preset"] = preset
+        config = _build_config(algorithm, {"preset": DEFAULT_PRESET, **hyper}
+                               if "preset" in config_class(algorithm).names() else hyper,
+                               episodes)
         _set(self, env=env, algorithm=algorithm, env_kwargs=env_kwargs, hyperparameters=hyper,
              seed=seed, episodes=episodes, snapshot_episodes=snaps, config=config)
 

@@ -140,7 +140,9 @@ def _linear_cases() -> list[tuple[str, Any, str, dict[str, Any], int]]:
     out = []
     for inst in lb.instances("tuning", quick=True):
         for algorithm, base in lb._algorithms(inst.geometry):
-            for label, extra in (("practical", {}), ("nu_scale=0.1", LINEAR_PICK)):
+            # the practical preset set (LinearMDP-v0's default is the linear preset)
+            for label, extra in (("practical", {"preset": "practical"}),
+                                 ("nu_scale=0.1", {"preset": "practical", **LINEAR_PICK})):
                 out.append((f"{algorithm} {inst.geometry} d={inst.d}, {label}",
                             ("LinearMDP-v0", inst.env_kwargs), algorithm,
                             {**base, **extra}, LINEAR_EPISODES))
