@@ -275,20 +275,19 @@ class RunSpec:
         # A default other than DEFAULT_PRESET enters the hyperparameters, so the run's id
         # tells it apart from a run made when every default was DEFAULT_PRESET (a results
         # directory of those is then another experiment, not one to resume)
-        if hyper.get("preset") is None and "preset" in config_class(algorithm).names():
+        has_preset = "preset" in config_class(algorithm).names()
+        if has_preset and hyper.get("preset") is None:
             hyper.pop("preset", None)
             problem = self.__dict__.get("_env")
             if problem is None:
                 problem = _env_class(env)
-                if problem is None or is_linear_mdp(problem) is None:
+                if is_linear_mdp(problem) is None:  # the class does not say (or is unknown)
                     _set(self, env=env, env_kwargs=env_kwargs)
                     problem = _built(self)
-            preset = default_preset(problem) if problem is not None else DEFAULT_PRESET
-            if preset != DEFAULT_PRESET:
+            if (preset := default_preset(problem)) != DEFAULT_PRESET:
                 hyper["preset"] = preset
-        config = _build_config(algorithm, {"preset": DEFAULT_PRESET, **hyper}
-                               if "preset" in config_class(algorithm).names() else hyper,
-                               episodes)
+        config = _build_config(algorithm, {"preset": DEFAULT_PRESET, **hyper} if has_preset
+                               else hyper, episodes)
         _set(self, env=env, algorithm=algorithm, env_kwargs=env_kwargs, hyperparameters=hyper,
              seed=seed, episodes=episodes, snapshot_episodes=snaps, config=config)
 
