@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import pickle
 
 import numpy as np
@@ -24,6 +25,7 @@ def counts(monkeypatch):
         seen["validate"] += 1
         return validate(self)
 
+    @functools.wraps(init)  # keeps the signature that env_defaults reads (and caches)
     def counting_init(self, *args, **kwargs):
         seen["env"] += 1
         return init(self, *args, **kwargs)
