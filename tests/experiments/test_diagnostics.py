@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
+from safelsvi.agents import make_agent
 from safelsvi.envs.merge import MergeEnv
-from safelsvi.studies.diagnostics import optimism_profile, regret_decomposition
+from safelsvi.studies.diagnostics import optimism_profile, possible_sets, regret_decomposition
 
 
 def test_restricted_optimum_spans_safe_baseline_to_v_star():
@@ -116,3 +119,109 @@ def test_workers_with_another_family_is_a_one_line_error(tmp_path, capsys):
     assert exc.value.code == 2
     assert "--workers applies to --family evaluation only, not linear" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------ the information floor
+def _need_k(x_norm, slack, beta, lam, radius):
+    """Closed form for one lone candidate: K radius^2 ||x||^2 >= beta^2 ||x||^4 / slack^2
+    - lam ||x||^2, i.e. K >= (beta^2 ||x||^2 / slack^2 - lam) / radius^2."""
+    return (beta**2 * x_norm**2 / slack**2 - lam) / radius**2
+
+
+def test_a_lone_candidate_becomes_possible_at_the_closed_form_episode():
+    x = np.array([[0.3, -0.4, 0.0]])  # ||x|| = 0.5
+    beta, lam, radius, slack = 0.8, 0.05, 0.05, np.array([0.2])
+    k_star = _need_k(0.5, 0.2, beta, lam, radius)  # (0.64*0.25/0.04 - 0.05)/0.0025 = 1580
+    assert k_star == pytest.approx(1580.0)
+    assert not possible_sets(x, slack, beta, lam, radius, 1579)[0]
+    assert possible_sets(x, slack, beta, lam, radius, 1580)[0]
+    # no phase 1 (radius 0) and no other row: never, however long the run
+    assert not possible_sets(x, slack, beta, lam, 0.0, 10**12)[0]
+    # a truly unsafe candidate (or one on the boundary) is never possible
+    for bad in (0.0, -0.1):
+        assert not possible_sets(x, np.array([bad]), beta, lam, radius, 10**12)[0]
+
+
+def test_a_far_candidate_is_possible_only_through_a_nearer_one_along_it():
+    # x1: short, roomy (possible from the eps-sphere); x2 along x1 but long and tight:
+    # from the sphere alone it needs 66,540 episodes, with x1's rows about a thousand:
+    # x1 from the sphere at K >= 147; then <x2, x1>^2 = 0.325^2 carries x2 at K >= 1023
+    x = np.array([[0.4, 0.05], [0.8, 0.1]])
+    beta, lam, radius = 0.8, 0.05, 0.05
+    k_alone = _need_k(np.linalg.norm(x[1]), 0.05, beta, lam, radius)
+    assert k_alone == pytest.approx(66540.0)
+    k2 = (beta**2 * 0.65**2 / 0.05**2 - lam * 0.65) / 0.325**2
+    assert possible_sets(x, np.array([0.5, 0.05]), beta, lam, radius,
+                         int(np.ceil(k2))).tolist() == [True, True]
+    assert possible_sets(x, np.array([0.5, 0.05]), beta, lam, radius,
+                         int(np.floor(k2))).tolist() == [True, False]
+    assert possible_sets(x, np.array([0.5, 0.05]), beta, lam, radius,
+                         146).tolist() == [False, False]
+    # once x1 cannot be admitted (no slack), x2 needs the sphere alone: not by 2000
+    only = possible_sets(x, np.array([0.0, 0.05]), beta, lam, radius, 2000)
+    assert only.tolist() == [False, False]
+    assert possible_sets(x, np.array([0.0, 0.05]), beta, lam, radius,
+                         int(np.ceil(k_alone)))[1]
+
+
+def test_no_run_admits_a_candidate_outside_the_possible_sets():
+    # cost noise 0: gamma^k_h errs only by the ridge bias, |<x, bias>| <= sqrt(lam)
+    # ||gamma*|| ||x||_{Lambda^-1}, so with that taken off beta_2 (floor_inputs' bias) the
+    # bound holds for every run
+    from safelsvi.envs.linear_mdp import LinearMDPEnv
+    from safelsvi.studies.diagnostics import floor_inputs
+    env = LinearMDPEnv(n_states=3, d=4, horizon=2, n_actions=8, cost_noise=0.0,
+                       reward_noise=0.05, seed=5)
+    hyper = {"k_prime": 10, "update_schedule": "every", "sigma": 0.05}
+    inputs = floor_inputs(env, "ncs-lsvi", 300, **hyper)
+    beta = inputs["beta_2"] - inputs["bias"]
+    assert inputs["bias"] >= math.sqrt(inputs["lam"]) * max(
+        np.linalg.norm(env.gamma(h) - env.gamma(h).mean()) for h in range(2))
+    assert beta > 0.25 * inputs["beta_2"]
+    assert inputs["beta_2_effective"] == pytest.approx(beta - 3.0 * 0.05)
+    agent = make_agent(env, "ncs-lsvi", episodes=300, rng=np.random.default_rng(1), **hyper)
+    env.reset(seed=2)
+    escaped, admitted_far, strict = 0, 0, 0
+    for k in range(300):
+        agent.run_episode(env)
+        if k + 1 not in (1, 2, 3, 5, 10, 20, 40, 80, 160, 300):
+            continue
+        for h in range(2):
+            xs, slacks, cands = [], [], []
+            for s in range(3):
+                c = env.candidate_actions(s, h)
+                xs.append(env.features(s, c, h) - env.features(s, env.safe_action(s, h)[None], h))
+                slacks.append(env.tau - env.true_constraint_values(s, c, h)[:, 0])
+                cands.append(c)
+            ok = possible_sets(np.concatenate(xs), np.concatenate(slacks), beta,
+                               inputs["lam"], inputs["radius"], k + 1)
+            for s in range(3):
+                got = agent.estimated_safe_set(s, h, cands[s])
+                escaped += int(np.sum(got & ~ok[8 * s:8 * s + 8]))
+                admitted_far += int(np.sum(got & (np.linalg.norm(xs[s], axis=1)
+                                                  > inputs["radius"])))
+            strict += int(np.sum(~ok & (np.concatenate(slacks) > 0)))
+    assert escaped == 0
+    assert admitted_far > 0  # the run did admit candidates beyond the eps-sphere
+    assert strict > 0  # and the possible sets left out truly safe ones: not vacuous
+
+
+def test_the_floor_falls_with_k_from_the_safe_action_to_zero():
+    from safelsvi.envs.linear_mdp import LinearMDPEnv
+    from safelsvi.studies.diagnostics import information_floor
+    env = LinearMDPEnv(n_states=3, d=4, horizon=2, n_actions=8, seed=5)
+    v_star = env.optimal_value()
+    a0 = env.policy_value(env.safe_policy())
+    # a radius so large that no data certify anything: the floor is the price of a0 alone
+    r = information_floor(env, [0, 10, 10**3, 10**6, 10**12], beta_2=50.0, lam=0.05,
+                          radius=0.05)
+    assert r["v_star"] == pytest.approx(v_star)
+    assert r["floor"][0] == pytest.approx(v_star - a0, abs=1e-12) and v_star - a0 > 0
+    assert all(a >= b - 1e-12 for a, b in zip(r["floor"], r["floor"][1:]))
+    assert r["possible"] == sorted(r["possible"])
+    # with the radius of a run, every truly safe candidate of positive slack is possible
+    # eventually: the floor reaches 0 (V* plays only such candidates here)
+    r = information_floor(env, [10**12], beta_2=0.7, lam=0.05, radius=0.05)
+    assert r["floor"][0] == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="no n_states"):
+        information_floor(object(), [1], beta_2=1.0, lam=1.0, radius=0.1)

@@ -54,7 +54,7 @@ from safelsvi.running.backends import init_worker
 from safelsvi.studies import linear_benchmark as lb
 from safelsvi.studies.paper import CONFIGURATIONS, PHASE2_EPISODES
 
-__all__ = ["optimism_profile", "regret_decomposition"]
+__all__ = ["information_floor", "optimism_profile", "possible_sets", "regret_decomposition"]
 
 
 def optimism_profile(agent: Any) -> dict[str, Any]:
@@ -114,6 +114,128 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
             rows["safety_bonus_median"].append(prof.get("safety_bonus_median", math.nan))
         agent.run_episode(env)
     return {k: np.asarray(v, dtype=float) for k, v in rows.items()}
+
+
+def possible_sets(x: np.ndarray, slack: np.ndarray, beta_2: float, lam: float,
+                  radius: float, episodes: int) -> np.ndarray:
+    """Which differences x (rows, every state's candidates at one step h) data of
+    ``episodes`` episodes could let the safe-set test admit, if gamma^k_h were exact.
+
+    Admission of x needs beta_2^2 ||x||^2_{Lambda^-1} <= slack^2 (line 11 with the exact
+    estimate), and ||x||^2_{Lambda^-1} >= ||x||^4 / (lambda ||x||^2 + K M(x)), where M(x)
+    bounds <x, y>^2 over the rows y Lambda^gamma_h can hold: phase-1 draws (||y|| <=
+    ``radius``, so <x, y>^2 <= radius^2 ||x||^2), a0 (y = 0) and candidates already
+    possible.  The least fixed point from the eps-sphere alone holds every candidate that
+    can be admitted within K episodes: before the first one outside it, every row is in it.
+    ``radius`` is eps for NCS-LSVI and 0 without a phase 1; ``slack`` <= 0 (truly unsafe,
+    or on the boundary) is never possible.
+    """
+    x = np.asarray(x, dtype=float)
+    slack = np.asarray(slack, dtype=float)
+    nx2 = np.einsum("nd,nd->n", x, x)
+    with np.errstate(divide="ignore"):
+        need = np.where(slack > 0.0, beta_2**2 * nx2**2 / np.where(slack > 0, slack, 1.0)**2
+                        - lam * nx2, np.inf)  # K M(x) must reach it
+    overlap = (x @ x.T) ** 2  # <x, y>^2 for y another candidate's row
+    possible = np.zeros(len(x), dtype=bool)
+    while True:
+        m = radius**2 * nx2
+        if possible.any():
+            m = np.maximum(m, overlap[:, possible].max(axis=1))
+        grown = possible | (episodes * m >= need)
+        if np.array_equal(grown, possible):
+            return possible
+        possible = grown
+
+
+def information_floor(env: Any, episodes: Sequence[int], *, beta_2: float, lam: float,
+                      radius: float) -> dict[str, Any]:
+    """The price of the safe set no run of K episodes can go below, if gamma* were
+    estimated exactly: V* - V*_{P_K} for each K of ``episodes`` (:func:`possible_sets` at
+    every step, over every state's candidates).
+
+    ``beta_2`` is the smallest radius the run uses (the log-determinant form grows with
+    the data; an agent's ``resolved_config()["beta_2_initial"]``), ``lam`` its lambda and
+    ``radius`` its phase-1 radius (eps, or 0 without a phase 1).  The bound leaves out
+    the estimate's error: an estimate whose error lowers the predicted cost can admit a
+    candidate earlier, so a measured price a little under the floor is possible.
+    """
+    env = make(env) if isinstance(env, str) else env
+    p = env.unwrapped if hasattr(env, "unwrapped") else env
+    for need in ("n_states", "candidate_actions", "true_constraint_values",
+                 "restricted_optimal_value"):
+        if not hasattr(p, need):
+            raise ValueError(f"{type(p).__name__} has no {need}: the information floor "
+                             f"needs a finite exact environment")
+    states, horizon = range(int(p.n_states)), int(p.horizon)
+    rows: list[tuple[np.ndarray, np.ndarray, list[int]]] = []
+    for h in range(horizon):
+        bounds = np.array([c.bounds(h) for c in p.constraints], dtype=float)  # (m, 2)
+        relative = np.array([c.relative for c in p.constraints])
+        xs, slacks, sizes = [], [], []
+        for s in states:
+            cands, a0 = p.candidate_actions(s, h), p.safe_action(s, h)[None, :]
+            xs.append(p.features(s, cands, h) - p.features(s, a0, h))
+            c = p.true_constraint_values(s, cands, h)  # (n, m)
+            c = np.where(relative, c - p.true_constraint_values(s, a0, h), c)
+            slacks.append(np.min(np.minimum(bounds[:, 1] - c, c - bounds[:, 0]), axis=1))
+            sizes.append(len(cands))
+        rows.append((np.concatenate(xs), np.concatenate(slacks), sizes))
+    v_star = float(p.optimal_value())
+    floors, sizes_out = [], []
+    for k in episodes:
+        masks: dict[tuple[int, int], np.ndarray] = {}
+        total = 0
+        for h, (x, slack, sizes) in enumerate(rows):
+            ok = possible_sets(x, slack, beta_2, lam, radius, int(k))
+            total += int(ok.sum())
+            for s, part in zip(states, np.split(ok, np.cumsum(sizes)[:-1]), strict=True):
+                masks[s, h] = part
+        v = float(p.restricted_optimal_value(lambda s, h, _c, m=masks: m[s, h]))
+        floors.append(v_star - v)
+        sizes_out.append(total)
+    return {"episodes": [int(k) for k in episodes], "v_star": v_star,
+            "floor": [float(f) for f in floors], "possible": sizes_out,
+            "candidates": int(sum(sum(r[2]) for r in rows))}
+
+
+#: the estimate's noise allowed for, in units of sigma ||x||_{Lambda^-1} (per check)
+NOISE_ALLOWANCE = 3.0
+
+
+def floor_inputs(env: Any, algorithm: str, episodes: int, **hyperparameters: Any
+                 ) -> dict[str, float]:
+    """The radius, lambda and phase-1 radius of a run, as :func:`information_floor` takes
+    them (the agent resolved at s1, nothing played).
+
+    ``beta_2`` is the run's radius at its start (its smallest: the log-determinant form
+    grows with the data).  ``beta_2_effective`` takes off what the estimate's error can
+    give back: the ridge bias, |<x, lambda Lambda^-1 gamma*>| <= sqrt(lambda) ||gamma*||
+    ||x||_{Lambda^-1} (||gamma*|| in the difference space, the constraints' declared
+    ``gamma_norm``; exact when there is no cost noise), and ``NOISE_ALLOWANCE`` sigma
+    ||x||_{Lambda^-1} of noise.  The ridge estimate shrinks <x, gamma^k_h> toward 0, so it
+    admits a costly candidate earlier than the exact estimate would: the floor is taken
+    at ``beta_2_effective``.
+    """
+    env = make(env) if isinstance(env, str) else env
+    p = env.unwrapped if hasattr(env, "unwrapped") else env
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        agent = make_agent(env, algorithm, episodes=episodes, rng=np.random.default_rng(0),
+                           **hyperparameters)
+        env.reset(seed=0)
+        agent.greedy_policy()  # resolves the radii at s1
+    cfg = agent.resolved_config()
+    phase_one = cfg.get("k_prime") not in (0, None)
+    lam, beta_2, sigma = float(cfg["lam"]), float(cfg["beta_2_initial"]), float(cfg["sigma"])
+    declared = [c.gamma_norm for c in p.constraints]
+    gamma_norm = (max(max(np.atleast_1d(g)) for g in declared)
+                  if all(g is not None for g in declared) else float(cfg["gamma_norm_bound"]))
+    bias = math.sqrt(lam) * gamma_norm
+    return {"beta_2": beta_2, "lam": lam,
+            "radius": float(cfg["epsilon"]) if phase_one else 0.0,
+            "beta_2_effective": max(beta_2 - bias - NOISE_ALLOWANCE * sigma, 0.0),
+            "bias": bias, "sigma": sigma}
 
 
 # ----------------------------------------------------------------------------- the page
@@ -248,6 +370,69 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
     return lines
 
 
+#: the K of the floor's page: 1000, the benchmark's 5000 and its 10^4 episodes
+FLOOR_EPISODES = (1000, 5000, 10_000)
+
+
+def evaluation_floor(episodes: Sequence[int] = FLOOR_EPISODES) -> list[dict[str, Any]]:
+    """:func:`information_floor` of every evaluation instance and benchmark algorithm (its
+    K' and radii; the presets share them), at ``beta_2_effective`` and, for comparison,
+    at beta_2 itself (``floor_exact``: the estimate taken as exact), one row each."""
+    rows = []
+    for inst in lb.instances("evaluation"):
+        for algorithm, base in lb._algorithms(inst.geometry):
+            env = make("LinearMDP-v0", **inst.env_kwargs)
+            inputs = floor_inputs(env, algorithm, lb.EPISODES, **base)
+            common = {"lam": inputs["lam"], "radius": inputs["radius"]}
+            r = information_floor(env, episodes, beta_2=inputs["beta_2_effective"], **common)
+            exact = information_floor(env, episodes, beta_2=inputs["beta_2"], **common)
+            rows.append({"instance": inst.name, "algorithm": algorithm, **inputs, **r,
+                         "floor_exact": exact["floor"], "possible_exact": exact["possible"]})
+    return rows
+
+
+def _floor_page(rows: list[dict[str, Any]], measured: list[dict[str, Any]],
+                command: str) -> list[str]:
+    """The floor per instance beside the price measured at the tail (if given)."""
+    price: dict[tuple[str, str, str], list[float]] = {}
+    for r in measured:
+        price.setdefault((r["instance"], r["algorithm"], r["preset"]), []).append(
+            100.0 * float(np.mean(r["price_of_safe_set"])) / r["v_star"])
+    presets = sorted({k[2] for k in price})
+    ks = rows[0]["episodes"]
+    at = ks.index(5000) if 5000 in ks else len(ks) - 1
+    lines = ["# The information floor of the price of the safe set", "", f"`{command}`", "",
+             *FLOOR_READING.strip().splitlines(), "",
+             "| instance | algorithm | beta_2 | effective | "
+             + " | ".join(f"floor, K = {k}" for k in ks)
+             + f" | exact-estimate floor, K = {ks[at]}"
+             + "".join(f" | measured price, `{p}`" for p in presets) + " |",
+             "|---|---|---:|---:|" + "---:|" * (len(ks) + 1 + len(presets))]
+    for r in rows:
+        cells = [f"{100.0 * f / r['v_star']:.2f}" for f in r["floor"]]
+        cells.append(f"{100.0 * r['floor_exact'][at] / r['v_star']:.2f}")
+        got = [price.get((r["instance"], r["algorithm"], p)) for p in presets]
+        cells += ["—" if g is None else f"{np.mean(g):.2f}" for g in got]
+        lines.append(f"| {r['instance']} | {r['algorithm']} | {r['beta_2']:.3g} | "
+                     f"{r['beta_2_effective']:.3g} | " + " | ".join(cells) + " |")
+    return lines
+
+
+FLOOR_READING = """
+Every number is % of V*. The floor at K is V* - V*_{P_K}: P_K holds every candidate that
+data of K episodes could let the safe-set test admit (`information_floor`; no run is
+made). It is taken at the effective radius: beta_2 at its smallest, less the ridge bias
+sqrt(lambda) ||gamma*|| and 3 sigma of noise (in units of ||x||_{Lambda^-1}), because the
+estimate's error can admit a candidate earlier than an exact estimate would; the
+exact-estimate floor (beta_2 itself) is shown beside it. The measured price is
+V* - V*_{A^k} of `--family evaluation` in this directory, averaged over the tail of 5000
+episodes: compare it with the floor at K = 5000. A price at the floor is what the safety
+radius costs: no exploration rule that keeps the safe set goes below it. The floor is a
+lower bound that lets every candidate use the best row the data could hold, K times, so
+a price above it does not say that some rule would reach it.
+"""
+
+
 def _pct(x: float) -> str:
     return "—" if not math.isfinite(x) else f"{x:.0%}"
 
@@ -265,10 +450,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True)
     parser.add_argument("--seeds", type=int, default=2)
-    parser.add_argument("--family", choices=("paper", "linear", "evaluation"),
+    parser.add_argument("--family", choices=("paper", "linear", "evaluation", "floor"),
                         default="paper",
                         help="the paper's Merge configurations, the linear benchmark's "
-                             "tuning instances, or the tail of its whole evaluation split")
+                             "tuning instances, the tail of its whole evaluation split, or "
+                             "the information floor of that split (no runs)")
     parser.add_argument("--workers", type=int, default=None,
                         help="processes for --family evaluation (default 2)")
     args = parser.parse_args(argv)
@@ -276,6 +462,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--workers applies to --family evaluation only, not {args.family}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.family == "floor":
+        rows = evaluation_floor()
+        (out / "information_floor.json").write_text(json.dumps(rows, indent=1) + "\n")
+        measured_path = out / "decomposition_evaluation.json"
+        measured = json.loads(measured_path.read_text()) if measured_path.exists() else []
+        command = f"python -m safelsvi.studies.diagnostics --out {args.out} --family floor"
+        (out / "information_floor.md").write_text(
+            "\n".join(_floor_page(rows, measured, command)) + "\n")
+        return 0
     if args.family == "evaluation":
         rows = evaluation_decomposition(args.seeds, 2 if args.workers is None else args.workers)
         (out / "decomposition_evaluation.json").write_text(json.dumps(rows, indent=1) + "\n")
