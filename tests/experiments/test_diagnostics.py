@@ -217,7 +217,7 @@ def test_the_floor_falls_with_k_from_the_safe_action_to_zero():
                           radius=0.05)
     assert r["v_star"] == pytest.approx(v_star)
     assert r["floor"][0] == pytest.approx(v_star - a0, abs=1e-12) and v_star - a0 > 0
-    assert all(a >= b - 1e-12 for a, b in zip(r["floor"], r["floor"][1:]))
+    assert all(a >= b - 1e-12 for a, b in zip(r["floor"][:-1], r["floor"][1:], strict=True))
     assert r["possible"] == sorted(r["possible"])
     # with the radius of a run, every truly safe candidate of positive slack is possible
     # eventually: the floor reaches 0 (V* plays only such candidates here)
@@ -225,3 +225,33 @@ def test_the_floor_falls_with_k_from_the_safe_action_to_zero():
     assert r["floor"][0] == pytest.approx(0.0, abs=1e-12)
     with pytest.raises(ValueError, match="no n_states"):
         information_floor(object(), [1], beta_2=1.0, lam=1.0, radius=0.1)
+
+
+def test_the_design_bounds_bracket_a_brute_force_optimum():
+    from safelsvi.studies.diagnostics import design_lower_bound
+    rows = np.array([[0.6, 0.1], [-0.2, 0.5]])
+    targets = np.array([[0.5, 0.4], [0.1, -0.7], [0.9, 0.0]])
+    radius, lam, k = 0.1, 0.05, 40
+    lower, upper = design_lower_bound(targets, rows, radius, lam, k, iterations=3000)
+    # brute force: weights on the two rows and the sphere, whose part is any S >= 0 with
+    # tr S = radius^2 times its weight: S = w r^2 [[a, b], [b, 1 - a]], b^2 <= a (1 - a)
+    best = np.full(len(targets), np.inf)
+    grid = np.linspace(0.0, 1.0, 26)
+    for w1 in grid:
+        for w2 in grid[grid <= 1.0 - w1 + 1e-12]:
+            ws = 1.0 - w1 - w2
+            for a in np.linspace(0.0, 1.0, 11):
+                for b in np.linspace(-1.0, 1.0, 11) * np.sqrt(a * (1.0 - a)):
+                    m = (w1 * np.outer(rows[0], rows[0]) + w2 * np.outer(rows[1], rows[1])
+                         + ws * radius**2 * np.array([[a, b], [b, 1.0 - a]]))
+                    inv = np.linalg.inv(lam * np.eye(2) + k * m)
+                    best = np.minimum(best, np.einsum("nd,de,ne->n", targets, inv, targets))
+    assert np.all(lower <= best + 1e-9)  # certified: never above the true minimum
+    assert np.all(upper >= lower - 1e-12)
+    assert np.all(best <= upper * 1.02 + 1e-9)  # the grid is as good as Frank-Wolfe's
+    assert np.all(upper - lower <= 0.02 * upper)  # and the bracket is tight
+    # one row alone and no sphere: ||c||^2 over lambda I + K y y^T, in closed form
+    c, y = targets[:1], rows[:1]
+    lo, up = design_lower_bound(c, y, 0.0, lam, k, iterations=50)
+    exact = c[0] @ np.linalg.inv(lam * np.eye(2) + k * np.outer(y[0], y[0])) @ c[0]
+    assert lo[0] == pytest.approx(exact, rel=1e-9) and up[0] == pytest.approx(exact, rel=1e-9)

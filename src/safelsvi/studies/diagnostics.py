@@ -32,6 +32,21 @@ the ``practical`` preset and the ``linear`` one, the default on a linear MDP
 ``DIR/decomposition_evaluation.json``): what limits each tail, measured where the
 benchmark's frontier was measured.  A measurement, not a selection: nothing is chosen
 from it.
+
+:func:`information_floor` bounds the price of the safe set from below, with no run: the
+price V* - V*_{P_K} of the largest sets P_K that any data of K episodes could let the
+safe-set test admit.  Line 11 admits a at (s, h) only if beta_2 ||x||_{(Lambda^gamma_h)^-1}
+<= tau - tau0(s) - <x, gamma*_h>, the slack of x = phi(s, a) - phi(s, a0).  Each episode
+adds one row y to Lambda^gamma_h, and y is a phase-1 draw (norm <= eps), a0 (y = 0) or an
+admitted candidate, so Lambda^gamma_h = lambda I + K M with M a mixture of such rows;
+||x||^2_{Lambda^-1} is bounded below by Cauchy-Schwarz and by the best such design
+(:func:`design_lower_bound`, Frank-Wolfe with its duality gap).  P_K is the fixed point of
+that test grown from the eps-sphere.  The radius is beta_2 at its smallest, less the ridge
+bias and 3 sigma of noise (:func:`floor_inputs`).  With ``--family floor``
+(``DIR/information_floor.md``, ``DIR/information_floor.json``) it is computed on every
+evaluation instance at K = 1000, 5000 and 10^4 and set beside the price measured by
+``--family evaluation`` in the same directory: a price at the floor is beta_2's (no
+exploration rule that keeps the safe set removes it); a price above it is not.
 """
 
 from __future__ import annotations
@@ -54,7 +69,8 @@ from safelsvi.running.backends import init_worker
 from safelsvi.studies import linear_benchmark as lb
 from safelsvi.studies.paper import CONFIGURATIONS, PHASE2_EPISODES
 
-__all__ = ["information_floor", "optimism_profile", "possible_sets", "regret_decomposition"]
+__all__ = ["design_lower_bound", "information_floor", "optimism_profile", "possible_sets",
+           "regret_decomposition"]
 
 
 def optimism_profile(agent: Any) -> dict[str, Any]:
@@ -116,36 +132,101 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
     return {k: np.asarray(v, dtype=float) for k, v in rows.items()}
 
 
+def design_lower_bound(targets: np.ndarray, rows: np.ndarray, radius: float, lam: float,
+                       episodes: int, iterations: int = 200,
+                       threshold: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds on min over designs of ||x||^2_{(lambda I + K M)^-1}, per target x.
+
+    M is any mixture of the rows y y^T (``rows``, (m, d)) and of the phase-1 sphere, whose
+    matrices y y^T with ||y|| = ``radius`` have as hull the S >= 0 with tr S = radius^2:
+    every Lambda^gamma_h that K episodes of such rows can build is lambda I + K M.  The
+    objective is convex in M, so Frank-Wolfe (the linear step picks the row, or the sphere
+    direction, of largest <y, u>^2 with u = (lambda I + K M)^-1 x) gives at every iterate
+    a value f >= the minimum and a certified lower bound f - gap <= it, gap = K (max_y
+    <y, u>^2 - u^T M u).  Returns (lower, upper), shape (n,).  With ``threshold``, a
+    target stops once decided: its upper bound at or under the threshold, or its lower
+    bound above it.
+    """
+    c = np.asarray(targets, dtype=float)
+    y = np.asarray(rows, dtype=float).reshape(-1, c.shape[1])
+    n, d = c.shape
+    lower, upper = np.zeros(n), np.full(n, np.inf)
+    active = np.ones(n, dtype=bool)
+    m = np.zeros((n, d, d))
+    eye = np.eye(d)
+    for t in range(iterations):
+        idx = np.flatnonzero(active)
+        if not idx.size:
+            break
+        ci, mi = c[idx], m[idx]
+        u = np.linalg.solve(lam * eye + episodes * mi, ci[..., None])[..., 0]
+        f = np.einsum("nd,nd->n", ci, u)
+        sphere = radius**2 * np.einsum("nd,nd->n", u, u)
+        gain, vertex = sphere, None
+        if len(y):
+            proj = (u @ y.T) ** 2
+            j = np.argmax(proj, axis=1)
+            row_gain = proj[np.arange(idx.size), j]
+            vertex = row_gain > sphere
+            gain = np.maximum(sphere, row_gain)
+        gap = episodes * (gain - np.einsum("nd,nde,ne->n", u, mi, u))
+        upper[idx] = np.minimum(upper[idx], f)
+        lower[idx] = np.maximum(lower[idx], f - gap)
+        if threshold is not None:
+            active[idx] = (upper[idx] > threshold[idx]) & (lower[idx] <= threshold[idx])
+        unit = u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+        v = radius**2 * unit[:, :, None] * unit[:, None, :]
+        if vertex is not None and vertex.any():
+            yj = y[j[vertex]]
+            v[vertex] = yj[:, :, None] * yj[:, None, :]
+        step = 2.0 / (t + 2.0)
+        m[idx] = (1.0 - step) * mi + step * v
+    return np.maximum(lower, 0.0), upper
+
+
 def possible_sets(x: np.ndarray, slack: np.ndarray, beta_2: float, lam: float,
-                  radius: float, episodes: int) -> np.ndarray:
+                  radius: float, episodes: int, rows_from: np.ndarray | None = None,
+                  design_iterations: int = 200) -> np.ndarray:
     """Which differences x (rows, every state's candidates at one step h) data of
     ``episodes`` episodes could let the safe-set test admit, if gamma^k_h were exact.
 
     Admission of x needs beta_2^2 ||x||^2_{Lambda^-1} <= slack^2 (line 11 with the exact
-    estimate), and ||x||^2_{Lambda^-1} >= ||x||^4 / (lambda ||x||^2 + K M(x)), where M(x)
-    bounds <x, y>^2 over the rows y Lambda^gamma_h can hold: phase-1 draws (||y|| <=
-    ``radius``, so <x, y>^2 <= radius^2 ||x||^2), a0 (y = 0) and candidates already
-    possible.  The least fixed point from the eps-sphere alone holds every candidate that
-    can be admitted within K episodes: before the first one outside it, every row is in it.
+    estimate).  Lambda^gamma_h = lambda I + the rows of at most K episodes, and each row y
+    is a phase-1 draw (||y|| <= ``radius``), a0 (y = 0) or a candidate admitted before.
+    Two bounds on ||x||^2_{Lambda^-1} from below, both necessary for admission: by
+    Cauchy-Schwarz ||x||^4 / (lambda ||x||^2 + K max_y <x, y>^2), and the best design of
+    K such rows (:func:`design_lower_bound`, ``design_iterations`` > 0).  Grown from the
+    sphere alone to its fixed point, the set holds every candidate that can be admitted
+    within K episodes: before the first one outside it, every row was inside it.
     ``radius`` is eps for NCS-LSVI and 0 without a phase 1; ``slack`` <= 0 (truly unsafe,
-    or on the boundary) is never possible.
+    or on the boundary) is never possible.  ``rows_from`` (default: all) marks the
+    candidates that can be played at this step, the only ones whose rows enter
+    Lambda^gamma_h (a state no policy reaches at h adds none).
     """
     x = np.asarray(x, dtype=float)
     slack = np.asarray(slack, dtype=float)
     nx2 = np.einsum("nd,nd->n", x, x)
-    with np.errstate(divide="ignore"):
-        need = np.where(slack > 0.0, beta_2**2 * nx2**2 / np.where(slack > 0, slack, 1.0)**2
-                        - lam * nx2, np.inf)  # K M(x) must reach it
+    safe = slack > 0.0
+    room = np.where(safe, slack, 0.0) ** 2 / beta_2**2  # ||x||^2_{Lambda^-1} must reach it
+    need = np.where(safe, nx2**2 / np.where(safe, room, 1.0) - lam * nx2, np.inf)
     overlap = (x @ x.T) ** 2  # <x, y>^2 for y another candidate's row
+    playable = (np.ones(len(x), dtype=bool) if rows_from is None
+                else np.asarray(rows_from, dtype=bool))
     possible = np.zeros(len(x), dtype=bool)
     while True:
+        rows = possible & playable
         m = radius**2 * nx2
-        if possible.any():
-            m = np.maximum(m, overlap[:, possible].max(axis=1))
-        grown = possible | (episodes * m >= need)
-        if np.array_equal(grown, possible):
+        if rows.any():
+            m = np.maximum(m, overlap[:, rows].max(axis=1))
+        new = ~possible & (episodes * m >= need)
+        if new.any() and design_iterations > 0:
+            idx = np.flatnonzero(new)
+            lower, _ = design_lower_bound(x[idx], x[rows], radius, lam, episodes,
+                                          design_iterations, threshold=room[idx])
+            new[idx] = lower <= room[idx]
+        if not new.any():
             return possible
-        possible = grown
+        possible = possible | new
 
 
 def information_floor(env: Any, episodes: Sequence[int], *, beta_2: float, lam: float,
@@ -168,7 +249,19 @@ def information_floor(env: Any, episodes: Sequence[int], *, beta_2: float, lam: 
             raise ValueError(f"{type(p).__name__} has no {need}: the information floor "
                              f"needs a finite exact environment")
     states, horizon = range(int(p.n_states)), int(p.horizon)
-    rows: list[tuple[np.ndarray, np.ndarray, list[int]]] = []
+    # rows of Lambda^gamma_h come only from states reachable at step h (any actions)
+    reach = [np.zeros(len(states), dtype=bool) for _ in range(horizon)]
+    reach[0][int(getattr(p, "start_state", 0))] = True
+    if hasattr(p, "transition_probabilities"):
+        for h in range(1, horizon):
+            for s in np.flatnonzero(reach[h - 1]):
+                acts = np.vstack([p.candidate_actions(s, h - 1),
+                                  p.safe_action(s, h - 1)[None, :]])
+                reach[h] |= np.any(p.transition_probabilities(s, acts, h - 1) > 0, axis=0)
+    else:
+        for h in range(1, horizon):
+            reach[h][:] = True
+    rows: list[tuple[np.ndarray, np.ndarray, list[int], np.ndarray]] = []
     for h in range(horizon):
         bounds = np.array([c.bounds(h) for c in p.constraints], dtype=float)  # (m, 2)
         relative = np.array([c.relative for c in p.constraints])
@@ -180,14 +273,15 @@ def information_floor(env: Any, episodes: Sequence[int], *, beta_2: float, lam: 
             c = np.where(relative, c - p.true_constraint_values(s, a0, h), c)
             slacks.append(np.min(np.minimum(bounds[:, 1] - c, c - bounds[:, 0]), axis=1))
             sizes.append(len(cands))
-        rows.append((np.concatenate(xs), np.concatenate(slacks), sizes))
+        rows.append((np.concatenate(xs), np.concatenate(slacks), sizes,
+                     np.repeat(reach[h], sizes)))
     v_star = float(p.optimal_value())
     floors, sizes_out = [], []
     for k in episodes:
         masks: dict[tuple[int, int], np.ndarray] = {}
         total = 0
-        for h, (x, slack, sizes) in enumerate(rows):
-            ok = possible_sets(x, slack, beta_2, lam, radius, int(k))
+        for h, (x, slack, sizes, playable) in enumerate(rows):
+            ok = possible_sets(x, slack, beta_2, lam, radius, int(k), playable)
             total += int(ok.sum())
             for s, part in zip(states, np.split(ok, np.cumsum(sizes)[:-1]), strict=True):
                 masks[s, h] = part
@@ -427,9 +521,9 @@ estimate's error can admit a candidate earlier than an exact estimate would; the
 exact-estimate floor (beta_2 itself) is shown beside it. The measured price is
 V* - V*_{A^k} of `--family evaluation` in this directory, averaged over the tail of 5000
 episodes: compare it with the floor at K = 5000. A price at the floor is what the safety
-radius costs: no exploration rule that keeps the safe set goes below it. The floor is a
-lower bound that lets every candidate use the best row the data could hold, K times, so
-a price above it does not say that some rule would reach it.
+radius costs: no exploration rule that keeps the safe set goes below it. The floor lets
+every candidate have the design of K rows best for it alone, so a price above it does not
+say that some rule would reach it.
 """
 
 
