@@ -38,6 +38,14 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     widest of those plausibly safe and not yet admitted; ``phase_one_mix`` of the steps,
     the rest uniform), with K' = 100 and K' = "auto", at the practical preset's optimism
     (beta_1_scale 1e-4, its nu);
+  - ``expansion-step`` (the sixth, declared after the information floor of
+    ``safelsvi.studies.diagnostics --family floor`` had shown the safety radius alone
+    forcing no price above 1% at 5000 episodes on the evaluation split, and a single
+    aimed probe there): without ``--quick``, the whole tuning split, at the linear
+    preset's optimism (beta_1_scale 1e-4, nu_scale 0.1: the default on a linear MDP),
+    no expansion, ``safe_set_expansion=True`` through admitted candidates, and
+    ``expansion_step="sphere"`` (expansion may step on D^eps(s) instead,
+    ``planner.sphere_probe``);
 * objective: per (instance, algorithm), the mean regret per episode over the last 10% of
   the run divided by V*; a setting's score is the mean of the objective over the
   (instance, algorithm) pairs; the tail's class (statistics.classify_tail) is reported;
@@ -88,7 +96,11 @@ GRID5_PHASE_ONE = (("uniform", None), ("widest", 0.5), ("widest", 1.0), ("plausi
 #: ... with the family's K' (100) and with K' = "auto" (phase 1 ended by the safe-set
 #: lemma's check, which an aimed phase 1 may reach sooner)
 GRID5_K_PRIME = (lb.K_PRIME, "auto")
-GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one")
+#: the sixth study: at the linear preset's optimism (beta_1_scale 1e-4, nu_scale 0.1, the
+#: default on a linear MDP), no expansion, expansion through admitted candidates, and
+#: expansion that may step on D^eps(s) instead (``expansion_step="sphere"``)
+GRID6_EXPANSION = ((False, None), (True, "admitted"), (True, "sphere"))
+GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one", "expansion-step")
 #: hyperparameters of NCS-LSVI's phase 1, which SLUCB-QVI (K' = 0) does not have
 PHASE_ONE_KEYS = ("k_prime", "phase_one", "phase_one_mix")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
@@ -131,6 +143,13 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
                   **({} if mix is None else {"phase_one_mix": mix}),
                   **({"k_prime": "auto"} if k == "auto" else {})})
                 for k in GRID5_K_PRIME for rule, mix in GRID5_PHASE_ONE]
+    if grid == "expansion-step":
+        base = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
+        return [(f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g}"
+                 + ("" if not on else " expansion" + (" sphere" if step == "sphere" else "")),
+                 {**base, **({"safe_set_expansion": True, "expansion_step": step} if on
+                             else {})})
+                for on, step in GRID6_EXPANSION]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 
@@ -149,6 +168,8 @@ def _signature(hyper: dict[str, Any]) -> tuple[Any, ...]:
             round(float(hyper.get("nu_scale", preset["nu_scale"])), 12),
             "auto" if hyper.get("k_prime") == "auto" else "fixed",
             bool(hyper.get("safe_set_expansion", False)),
+            hyper.get("expansion_step", "admitted") if hyper.get("safe_set_expansion")
+            else None,
             hyper.get("phase_one", "uniform"),
             None if hyper.get("phase_one", "uniform") == "uniform"
             else round(float(hyper.get("phase_one_mix", 0.5)), 12))

@@ -88,3 +88,103 @@ def test_bad_value_is_one_line():
     with pytest.raises(HyperparameterError, match="safe_set_expansion must be true or false, "
                                                   "got 'yes'"):
         NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion="yes")
+
+
+# ------------------------------------------------ expansion_step="sphere": D^eps(s) steps
+def _slow_probe(q, adm, phi, valid, upper, lower, p, radius):
+    """sphere_probe for one state, written out: the target of choose, every admitted
+    candidate's Sherman-Morrison reduction of its width, and the reduction of the point of
+    norm ``radius`` along Lambda^-1 x_t."""
+    n, g = len(q), p.g_inverse
+    x = [phi[i] - phi[0] for i in range(n)]
+    best_q = max(q[i] for i in range(n) if adm[i])
+    target, q_target = None, -np.inf
+    for i in range(n):
+        w = p.beta_2 * np.sqrt(x[i] @ g @ x[i])
+        pred = x[i] @ p.gamma
+        plausible = all(pred[j] - w <= upper[j] and pred[j] + w >= lower[j]
+                        for j in range(len(upper)))
+        if valid[i] and not adm[i] and plausible and q[i] > q_target:
+            target, q_target = i, q[i]
+    if target is None or q_target <= best_q:
+        return False, None, None
+    xt = x[target]
+    helper = max(float(x[i] @ g @ xt) ** 2 / (1.0 + float(x[i] @ g @ x[i]))
+                 for i in range(n) if adm[i])
+    u = np.linalg.inv(np.linalg.inv(g) + radius**2 * np.eye(len(xt))) @ xt
+    y = radius * u / np.linalg.norm(u)
+    sphere = float(y @ g @ xt) ** 2 / (1.0 + float(y @ g @ y))
+    return bool(radius > 0 and sphere > helper), u, xt
+
+
+def test_sphere_probe_matches_the_per_state_loop_and_its_direction_is_the_best():
+    from safelsvi.agents.planner import sphere_probe
+    rng = np.random.default_rng(3)
+    d, n, m, states = 4, 9, 1, 150
+    fired = 0
+    for _ in range(4):
+        a = rng.normal(size=(d, d))
+        p = Params(w=rng.normal(size=d), q_inverse=np.eye(d) * 0.5,
+                   gamma=rng.normal(size=(d, m)) * 0.3, g_inverse=a @ a.T * 0.2, beta_2=0.4)
+        phi = rng.normal(size=(states, n, d))
+        valid = np.ones((states, n), dtype=bool)
+        upper = np.full((states, m), 0.5) + rng.random((states, m))
+        lower = np.full((states, m), -np.inf)
+        radius = rng.uniform(0.0, 2.0, size=states)
+        q, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True)
+        probe, direction = sphere_probe(q, adm, phi, valid, upper, lower, p, radius)
+        for s in range(states):
+            want, u, xt = _slow_probe(q[s], adm[s], phi[s], valid[s], upper[s], lower[s],
+                                      p, radius[s])
+            assert probe[s] == want
+            if want:
+                assert np.allclose(direction[s], u)
+                # no point of the same norm shrinks the target's width more
+                g = p.g_inverse
+
+                def red(y, g=g, xt=xt):
+                    return float(y @ g @ xt) ** 2 / (1.0 + float(y @ g @ y))
+                y = radius[s] * u / np.linalg.norm(u)
+                for v in rng.normal(size=(50, d)):
+                    assert red(y) >= red(radius[s] * v / np.linalg.norm(v)) - 1e-12
+        fired += int(probe.sum())
+    assert fired > 20  # the rule does step on the sphere on these batches
+
+
+def test_sphere_steps_keep_every_run_safe_and_the_regret_is_the_played_policy(monkeypatch):
+    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
+    from safelsvi.agents import make_agent
+    env = LinearMDPEnv(n_states=5, seed=2)
+    agent = make_agent(env, "ncs-lsvi", episodes=400, rng=np.random.default_rng(1),
+                       k_prime=30, safe_set_expansion=True, expansion_step="sphere",
+                       update_schedule="doubling", **FAST)
+    env.reset(seed=4)
+    probes = 0
+    for _ in range(400):
+        played = None
+        if agent.k >= 30:  # pi_k as episode k plays it, and its exact value
+            agent.plan_if_due()
+            table = agent._greedy_table()[1]
+            played = env.policy_value(agent.greedy_policy())
+            # the table played: candidates, or points of D^eps(s) (norm <= eps from a0)
+            for h in range(env.horizon):
+                for s in range(env.n_states):
+                    a = table[h, s]
+                    if not np.any(np.all(np.isclose(env.candidate_actions(s, h), a), axis=1)):
+                        probes += 1
+                        x = env.features(s, a[None], h) - env.features(
+                            s, env.safe_action(s, h)[None], h)
+                        assert np.linalg.norm(x) <= agent.epsilon + 1e-12
+        row = agent.run_episode(env)
+        assert row["violations"] == 0 and row["unsafe_in_safe_set"] == 0
+        if played is not None:  # the regret recorded is V* - V of the table played
+            assert row["policy_value"] == pytest.approx(played, abs=1e-12)
+    assert probes > 0
+
+
+def test_sphere_steps_need_a_finite_state_space():
+    with pytest.raises(HyperparameterError, match="expansion_step='sphere' needs a finite"):
+        NCSLSVI(MergeEnv(grid_step=0.5), k_prime=1, safe_set_expansion=True,
+                expansion_step="sphere")
+    with pytest.raises(HyperparameterError, match="expansion_step must be one of"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, expansion_step="both")

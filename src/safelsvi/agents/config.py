@@ -18,6 +18,7 @@ from safelsvi.agents.presets import PRESET_FIELDS, PRESETS
 from safelsvi.validation import check_int, check_positive, check_probability, is_real, suggest
 
 __all__ = [
+    "EXPANSION_STEPS",
     "EXPLORATIONS",
     "PHASE_ONE_RULES",
     "UPDATE_SCHEDULES",
@@ -40,6 +41,8 @@ EXPLORATIONS = ("ucb", "phe")
 #: Where phase 1 points its step in D^eps(s) (Algorithm 1, lines 3-5): ``uniform`` is the
 #: paper's draw; the others aim at a candidate's difference (``_phase_one_direction``)
 PHASE_ONE_RULES = ("uniform", "widest", "plausible")
+#: what safe_set_expansion may play: an admitted candidate, or also a point of D^eps(s)
+EXPANSION_STEPS = ("admitted", "sphere")
 
 
 def _help(text: str, **kwargs: Any) -> Any:
@@ -304,6 +307,13 @@ class NCSLSVIConfig(Hyperparameters):
         "confidence bound within the bounds) has a larger Q than every admitted action, play "
         "the admitted action that most shrinks its width (planner.choose) instead of the "
         "argmax. The action stays in A^k_h(s) ∪ {a0}: safety is untouched", default=False)
+    expansion_step: str = _help(
+        "with safe_set_expansion: 'admitted' (the admitted action above) or 'sphere' (that, "
+        "or the point of D^eps(s) along (Lambda^gamma_h)^-1 x_t, whichever shrinks the "
+        "target's width more: planner.sphere_probe; finite state spaces, and the "
+        "environment's exploration_action_along).  A point of D^eps(s) has ||x|| <= "
+        "min(eps, threshold(s) / S), so it is safe by phase 1's argument; the regret "
+        "recorded is that of the policy played, these steps included", default="admitted")
     phase_one: str = _help(
         "where phase 1 steps in D^eps(s) (lines 3-5): 'uniform' (the paper: a uniform point "
         "of the eps-sphere); 'widest' (a G-optimal design: toward the candidate of largest "
@@ -348,6 +358,7 @@ class NCSLSVIConfig(Hyperparameters):
         _integer("phe_samples", self.phe_samples, 1)
         _positive("phe_scale", self.phe_scale, allow_zero=True)
         _choice("phase_one", self.phase_one, PHASE_ONE_RULES)
+        _choice("expansion_step", self.expansion_step, EXPANSION_STEPS)
         if not (is_real(self.phase_one_mix) and 0.0 <= float(self.phase_one_mix) <= 1.0):
             raise HyperparameterError(f"phase_one_mix must be a number in [0, 1], got "
                                       f"{self.phase_one_mix!r}")

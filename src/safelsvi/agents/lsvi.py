@@ -43,6 +43,7 @@ from safelsvi.agents.planner import (
     q_bonus,
     safety_bonus,
     safety_width,
+    sphere_probe,
 )
 from safelsvi.agents.presets import default_preset
 from safelsvi.agents.storage import StepData
@@ -132,6 +133,9 @@ class OptimisticLSVI:
         self._stacks: dict[int, _Stacked] = {}  # per h: every state's candidates, padded
         # finite states, per h: the greedy index and admissible mask of every state
         self._greedy_rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # finite states, per h, with expansion_step="sphere": where pi_k steps on D^eps(s)
+        # instead, and that action (mask (S,), actions (S, ...)); kept as _greedy_rows
+        self._probes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # finite states, per h: <phi, w> + b^k_h of every candidate, fixed between plans
         # (kept with the w it was computed from: a plan replaces w^k_h)
         self._q_base: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -191,6 +195,7 @@ class OptimisticLSVI:
         """w^k, the Gram matrices or gamma^k changed: forget the greedy steps computed."""
         self._greedy_memo.clear()
         self._greedy_rows.clear()
+        self._probes.clear()
 
     @staticmethod
     def _state_key(state: Any) -> Any:
@@ -221,6 +226,12 @@ class OptimisticLSVI:
     def _expansion(self) -> bool:
         """Line 13 steers toward the best plausibly safe candidate (:func:`~.planner.choose`)."""
         return bool(getattr(self.config, "safe_set_expansion", False)) and self.safe
+
+    @property
+    def _sphere_steps(self) -> bool:
+        """Expansion may step on D^eps(s) (``expansion_step="sphere"``, finite states)."""
+        return (self._expansion and self._n_states is not None
+                and getattr(self.config, "expansion_step", "admitted") == "sphere")
 
     @property
     def _bonus_beta(self) -> float:
@@ -311,6 +322,38 @@ class OptimisticLSVI:
         row = self._greedy_rows[h] = (best, adm)
         return row
 
+    def _probe_row(self, h: int) -> tuple[np.ndarray, np.ndarray]:
+        """Where pi_k steps on D^eps(s) at step h instead of its candidate, and the action
+        (``expansion_step="sphere"``: :func:`~.planner.sphere_probe`), per state."""
+        row = self._probes.get(h)
+        if row is not None:
+            return row
+        best, adm = self._greedy_row(h)
+        stack = self._stacked_candidates(h)
+        params = self._params(h)
+        base = self._q_base[h][1]
+        q, _ = evaluate(stack.phi, stack.valid, stack.upper, stack.lower, params,
+                        self._bonus_beta, self.planner.nu_at(stack.upper, stack.lower), self.H,
+                        self.safe, base=base, x=stack.x, one_sided=stack.one_sided)
+        # r(s) = min(eps, threshold(s) / S), the radius of D^eps(s) (explore_action's)
+        slack = np.min(np.minimum(stack.upper, -stack.lower), axis=-1)
+        eps = float(getattr(self, "epsilon", math.nan))
+        eps = eps if math.isfinite(eps) else 0.0
+        radius = np.maximum(np.minimum(eps, slack / self.S) if self.S > 0
+                            else np.full(len(slack), eps), 0.0)
+        probe, direction = sphere_probe(q, adm, stack.phi, stack.valid, stack.upper,
+                                        stack.lower, params, radius)
+        actions = stack.actions[np.arange(len(best)), best].copy()
+        for s in np.flatnonzero(probe):
+            action = self.problem.exploration_action_along(int(s), h, float(radius[s]),
+                                                           direction[s])
+            if action is None:  # that point is outside the feature set: no probe here
+                probe[s] = False
+            else:
+                actions[s] = action
+        row = self._probes[h] = (probe, actions)
+        return row
+
     def _stacked_candidates(self, h: int) -> _Stacked:
         """The candidate sets of every state at step h, padded to one (S, N, d) batch."""
         stack = self._stacks.get(h)
@@ -324,6 +367,8 @@ class OptimisticLSVI:
         if not self._resolved:
             self._resolve(state)
         if self._n_states is not None:
+            if self._sphere_steps:
+                return self._probe_row(h)[1][int(state)].copy()
             best, _ = self._greedy_row(h)
             return self._stacked_candidates(h).actions[int(state), best[int(state)]].copy()
         hit = self._greedy_memo.get((h, self._state_key(state)))
@@ -377,9 +422,16 @@ class OptimisticLSVI:
                          for h in range(self.H)])
 
     def _greedy_table(self) -> tuple[np.ndarray, np.ndarray]:
-        """The greedy index and action at every (h, s) of a finite state space."""
+        """The greedy index and action at every (h, s) of a finite state space (with
+        ``expansion_step="sphere"``, the D^eps(s) steps in place of their candidates)."""
         index = self._greedy_index()
-        return index, self._table_actions(index)
+        return index, self._played_actions(index)
+
+    def _played_actions(self, index: np.ndarray) -> np.ndarray:
+        """The actions pi_k plays at every (h, s): the table's, or its D^eps(s) steps."""
+        if not self._sphere_steps:
+            return self._table_actions(index)
+        return np.stack([self._probe_row(h)[1] for h in range(self.H)])
 
     def _policy_value(self) -> float:
         """V^{pi_k}(s1) from the environment's exact oracle, with pi_k as it is now.
@@ -389,6 +441,8 @@ class OptimisticLSVI:
         if self._n_states is None:
             return float(self.problem.policy_value(self.greedy_policy()))
         index = self._greedy_index()
+        if self._sphere_steps:  # the policy played, its D^eps(s) steps included
+            return float(self.problem.policy_value(TabularPolicy(self._played_actions(index))))
         kept = self._table_value  # the tables have one shape, (H, S)
         if kept is not None and (kept[0] == index).all():
             return kept[1]
@@ -466,6 +520,8 @@ class OptimisticLSVI:
             else:
                 i, admissible = self._greedy(cands, h)
                 action = cands.actions[i]
+                if self._sphere_steps and (probe := self._probe_row(h))[0][int(obs)]:
+                    action, i = probe[1][int(obs)], None  # a step on D^eps(s)
             if admissible is not None:
                 sizes.append(int(np.count_nonzero(admissible[1:])))
                 if exact:
@@ -485,7 +541,7 @@ class OptimisticLSVI:
             next_obs, reward, _, _, info = env.step(action)
             # phi and x of the action applied, which the reward and cost observed belong to
             action = info.get("applied_action", action)
-            if debug and phase == 1 and info["violation"]:
+            if debug and (phase == 1 or i is None) and info["violation"]:
                 raise SafetyInvariantError(
                     f"{self.name}: episode {self.k}, step {h}: exploration action violated")
             total_obs_reward += float(reward)

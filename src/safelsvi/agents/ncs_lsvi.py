@@ -121,6 +121,14 @@ class NCSLSVI(OptimisticLSVI):
         s1 = getattr(self.problem, "start_state", None)
         if getattr(self.config, "iota", None) is not None and s1 is not None:
             self._check_iota(translated_thresholds(self.problem, s1, 0))  # bad iota fails early
+        if (self.config.safe_set_expansion and self.config.expansion_step == "sphere"
+                and (self._n_states is None
+                     or not callable(getattr(self.problem, "exploration_action_along", None)))):
+            raise HyperparameterError(
+                "expansion_step='sphere' needs a finite state space and the environment's "
+                f"exploration_action_along; {type(self.problem).__name__} has "
+                + ("no finite state space" if self._n_states is None
+                   else "no exploration_action_along") + " (use 'admitted')")
         rule = getattr(self.config, "phase_one", "uniform")
         if (rule != "uniform" and self.config.k_prime != 0
                 and not callable(getattr(self.problem, "exploration_action_along", None))):

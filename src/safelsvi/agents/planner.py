@@ -26,7 +26,7 @@ from safelsvi import kernels
 from safelsvi.agents.storage import StepData, quad
 
 __all__ = ["Params", "Planner", "SafeSet", "choose", "evaluate", "q_base", "q_bonus",
-           "safety_bonus", "safety_width"]
+           "safety_bonus", "safety_width", "sphere_probe"]
 
 
 @dataclass
@@ -138,6 +138,49 @@ def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.nda
     expander = np.argmax(info, axis=-1)
     useful = np.take_along_axis(info, expander[..., None], axis=-1)[..., 0] > 0.0
     return np.where(gain & useful, expander, best)
+
+
+def sphere_probe(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.ndarray,
+                 upper: np.ndarray, lower: np.ndarray, p: Params,
+                 radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the expansion of :func:`choose` should step on D^eps(s) instead
+    (``expansion_step="sphere"``), and the direction, batched over states.
+
+    The target t is :func:`choose`'s: the plausibly safe candidate outside A^k_h(s) of
+    largest Q, where it beats every admitted one.  Its width shrinks by the
+    Sherman-Morrison reduction (y^T Lambda^-1 x_t)^2 / (1 + y^T Lambda^-1 y) when the row y
+    enters Lambda^gamma_h.  Among the points of D^eps(s), of norm ``radius`` (r(s) =
+    min(eps, threshold(s) / S)), the largest reduction is along u = (Lambda + r^2 I)^-1 x_t
+    (on ||y|| = r the reduction is the Rayleigh quotient (y^T a)^2 / y^T (I / r^2 +
+    Lambda^-1) y with a = Lambda^-1 x_t, largest at y parallel to (I / r^2 +
+    Lambda^-1)^-1 a); the step is taken where it beats the best admitted candidate's.
+    Returns (probe (...,), direction (..., d)).  Every such step has ||x|| <= r(s), so it
+    is safe by phase 1's argument (Cauchy-Schwarz, Section 4), whatever its direction.
+    """
+    x = phi - phi[..., :1, :]
+    w = safety_width(x, p)[..., None]
+    pred = x @ p.gamma
+    plausible = (valid & ~admissible & np.all((pred - w <= upper[..., None, :])
+                                              & (pred + w >= lower[..., None, :]), axis=-1))
+    q_target = np.where(plausible, q, -np.inf)
+    target = np.argmax(q_target, axis=-1)
+    gain = (np.take_along_axis(q_target, target[..., None], axis=-1)[..., 0]
+            > np.max(np.where(admissible, q, -np.inf), axis=-1))
+    x_t = np.take_along_axis(x, target[..., None, None], axis=-2)[..., 0, :]  # (..., d)
+    xg = x @ p.g_inverse
+    info = np.sum(xg * x_t[..., None, :], axis=-1) ** 2 / (1.0 + np.sum(xg * x, axis=-1))
+    helper = np.max(np.where(admissible, info, -np.inf), axis=-1)
+    g = p.g_inverse
+    a = x_t @ g  # Lambda^-1 x_t (symmetric inverse)
+    # u = (Lambda + r^2 I)^-1 x_t = (I + r^2 Lambda^-1)^-1 Lambda^-1 x_t
+    shift = np.eye(g.shape[0]) + radius[..., None, None] ** 2 * g
+    u = np.linalg.solve(shift, a[..., None])[..., 0]
+    norm = np.sqrt(np.sum(u * u, axis=-1))
+    y = radius[..., None] * u / np.where(norm > 0, norm, 1.0)[..., None]
+    yg = y @ g
+    sphere = np.sum(yg * x_t, axis=-1) ** 2 / (1.0 + np.sum(yg * y, axis=-1))
+    probe = gain & (norm > 0) & (radius > 0) & (sphere > helper)
+    return probe, u
 
 
 @dataclass
