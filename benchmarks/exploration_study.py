@@ -38,6 +38,14 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     widest of those plausibly safe and not yet admitted; ``phase_one_mix`` of the steps,
     the rest uniform), with K' = 100 and K' = "auto", at the practical preset's optimism
     (beta_1_scale 1e-4, its nu);
+  - ``expansion-budget`` (the seventh, declared after the sixth's map: the sphere steps
+    cut Local Point's tails at d <= 10 to 0.1-0.6% of V* on 6 of 8 pairs, but where they never
+    certify their target (d = 16) or chase a candidate at the edge (star) they probe every
+    episode and end on plateaus): the sixth's sphere expansion held to
+    ``expansion_budget`` c sqrt(j) of the phase-2 episodes, c in ``GRID7_BUDGET`` (so
+    expansion adds at most H c sqrt(K) of regret), on the sixth's problems and seeds; its
+    winner by the rule is then set beside the sixth's selected setting (the default on a
+    linear MDP, score 4.33%) and is evaluated held out only if its score is below that;
   - ``expansion-step`` (the sixth, declared after the information floor of
     ``safelsvi.studies.diagnostics --family floor`` had shown the safety radius alone
     forcing no price above 1% at 5000 episodes on the evaluation split, and a single
@@ -100,7 +108,11 @@ GRID5_K_PRIME = (lb.K_PRIME, "auto")
 #: default on a linear MDP), no expansion, expansion through admitted candidates, and
 #: expansion that may step on D^eps(s) instead (``expansion_step="sphere"``)
 GRID6_EXPANSION = ((False, None), (True, "admitted"), (True, "sphere"))
-GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one", "expansion-step")
+#: the seventh study: the sixth's sphere expansion held to expansion_budget c sqrt(j) of
+#: the phase-2 episodes (without a budget it is the sixth's own setting)
+GRID7_BUDGET = (1.0, 10.0)
+GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one", "expansion-step",
+         "expansion-budget")
 #: hyperparameters of NCS-LSVI's phase 1, which SLUCB-QVI (K' = 0) does not have
 PHASE_ONE_KEYS = ("k_prime", "phase_one", "phase_one_mix")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
@@ -150,6 +162,11 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
                  {**base, **({"safe_set_expansion": True, "expansion_step": step} if on
                              else {})})
                 for on, step in GRID6_EXPANSION]
+    if grid == "expansion-budget":
+        base = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
+        sphere = {"safe_set_expansion": True, "expansion_step": "sphere"}
+        return [(f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g} expansion sphere budget={c:g}",
+                 {**base, **sphere, "expansion_budget": c}) for c in GRID7_BUDGET]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 
@@ -170,6 +187,8 @@ def _signature(hyper: dict[str, Any]) -> tuple[Any, ...]:
             bool(hyper.get("safe_set_expansion", False)),
             hyper.get("expansion_step", "admitted") if hyper.get("safe_set_expansion")
             else None,
+            None if hyper.get("expansion_budget") is None
+            else round(float(hyper["expansion_budget"]), 12),
             hyper.get("phase_one", "uniform"),
             None if hyper.get("phase_one", "uniform") == "uniform"
             else round(float(hyper.get("phase_one_mix", 0.5)), 12))

@@ -188,3 +188,56 @@ def test_sphere_steps_need_a_finite_state_space():
                 expansion_step="sphere")
     with pytest.raises(HyperparameterError, match="expansion_step must be one of"):
         NCSLSVI(LinearMDPEnv(), k_prime=1, expansion_step="both")
+
+
+# ------------------------------------------------ expansion_budget: c sqrt(j) episodes
+def test_expansion_budget_spends_c_sqrt_j_episodes_and_records_the_played_policy(monkeypatch):
+    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
+    from safelsvi.agents import make_agent
+    c, k_prime, episodes = 2.0, 30, 400
+    env = LinearMDPEnv(n_states=5, seed=2)
+    agent = make_agent(env, "ncs-lsvi", episodes=episodes, rng=np.random.default_rng(1),
+                       k_prime=k_prime, safe_set_expansion=True, expansion_step="sphere",
+                       expansion_budget=c, update_schedule="doubling", **FAST)
+    env.reset(seed=4)
+    spent, probing_episodes, off_probes = 0, 0, 0
+    for _ in range(episodes):
+        played = None
+        if agent.k >= k_prime:
+            j = agent.k - k_prime + 1
+            on = spent < c * np.sqrt(j)  # the rule, written out
+            spent += int(on)
+            agent.plan_if_due()
+            assert agent.expansion_episodes == spent
+            table = agent._greedy_table()[1]
+            played = env.policy_value(agent.greedy_policy())
+            probe = any(not np.any(np.all(np.isclose(env.candidate_actions(s, h),
+                                                     table[h, s]), axis=1))
+                        for h in range(env.horizon) for s in range(env.n_states))
+            probing_episodes += int(probe and on)
+            off_probes += int(probe and not on)
+        row = agent.run_episode(env)
+        assert row["violations"] == 0 and row["unsafe_in_safe_set"] == 0
+        if played is not None:
+            assert row["policy_value"] == pytest.approx(played, abs=1e-12)
+    assert agent.expansion_episodes == spent <= c * np.sqrt(episodes - k_prime) + 1
+    assert probing_episodes > 0 and off_probes == 0  # no D^eps(s) step outside the budget
+
+
+def test_an_unreachable_budget_is_no_budget_and_a_small_one_changes_phase_2_only():
+    kw = dict(k_prime=30, safe_set_expansion=True, update_schedule="doubling", **FAST)
+    env = {"geometry": "local-point", "n_states": 5, "seed": 2}
+    free = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, **kw)
+    large = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, expansion_budget=1e9, **kw)
+    small = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, expansion_budget=0.5, **kw)
+    assert np.array_equal(free["regret"], large["regret"])
+    assert np.array_equal(free["regret"][:30], small["regret"][:30])
+    assert not np.array_equal(free["regret"], small["regret"])
+    assert small.total_violations == 0
+
+
+def test_expansion_budget_bad_values_are_one_line():
+    with pytest.raises(HyperparameterError, match="expansion_budget needs safe_set_expansion"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, expansion_budget=3.0)
+    with pytest.raises(HyperparameterError, match="expansion_budget"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion=True, expansion_budget=-1.0)

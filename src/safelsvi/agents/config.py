@@ -314,6 +314,13 @@ class NCSLSVIConfig(Hyperparameters):
         "environment's exploration_action_along).  A point of D^eps(s) has ||x|| <= "
         "min(eps, threshold(s) / S), so it is safe by phase 1's argument; the regret "
         "recorded is that of the policy played, these steps included", default="admitted")
+    expansion_budget: float | None = _help(
+        "with safe_set_expansion: expansion is played in phase-2 episode j only while the "
+        "episodes it was played in number fewer than expansion_budget * sqrt(j); the other "
+        "episodes play line 13's argmax.  Each expansion episode costs at most H of regret, "
+        "so expansion adds at most H expansion_budget sqrt(K) (the order in K of the "
+        "bounds of Theorems 5.1 and 5.4); the actions played are the same kinds as without a budget, so safety is "
+        "untouched.  None: every episode", default=None)
     phase_one: str = _help(
         "where phase 1 steps in D^eps(s) (lines 3-5): 'uniform' (the paper: a uniform point "
         "of the eps-sphere); 'widest' (a G-optimal design: toward the candidate of largest "
@@ -359,6 +366,10 @@ class NCSLSVIConfig(Hyperparameters):
         _positive("phe_scale", self.phe_scale, allow_zero=True)
         _choice("phase_one", self.phase_one, PHASE_ONE_RULES)
         _choice("expansion_step", self.expansion_step, EXPANSION_STEPS)
+        _positive("expansion_budget", self.expansion_budget, allow_none=True)
+        if self.expansion_budget is not None and self.safe_set_expansion is not True:
+            raise HyperparameterError("expansion_budget needs safe_set_expansion=True, got "
+                                      f"safe_set_expansion={self.safe_set_expansion!r}")
         if not (is_real(self.phase_one_mix) and 0.0 <= float(self.phase_one_mix) <= 1.0):
             raise HyperparameterError(f"phase_one_mix must be a number in [0, 1], got "
                                       f"{self.phase_one_mix!r}")

@@ -136,6 +136,10 @@ class OptimisticLSVI:
         # finite states, per h, with expansion_step="sphere": where pi_k steps on D^eps(s)
         # instead, and that action (mask (S,), actions (S, ...)); kept as _greedy_rows
         self._probes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # expansion_budget: whether this episode may expand, and the episodes that did
+        self._expansion_on = True
+        self._expansion_for: int | None = None  # the episode k it was decided for
+        self.expansion_episodes = 0
         # finite states, per h: <phi, w> + b^k_h of every candidate, fixed between plans
         # (kept with the w it was computed from: a plan replaces w^k_h)
         self._q_base: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -225,7 +229,24 @@ class OptimisticLSVI:
     @property
     def _expansion(self) -> bool:
         """Line 13 steers toward the best plausibly safe candidate (:func:`~.planner.choose`)."""
-        return bool(getattr(self.config, "safe_set_expansion", False)) and self.safe
+        return (bool(getattr(self.config, "safe_set_expansion", False)) and self.safe
+                and self._expansion_on)
+
+    def _schedule_expansion(self) -> None:
+        """``expansion_budget`` c: phase-2 episode j (1-based) may expand only while the
+        episodes that could expand number fewer than c sqrt(j), so expansion's episodes, at
+        most H of regret each, add at most H c sqrt(K) (the sqrt(K) of Theorems 5.1 and 5.4).
+        Decided once per episode, before it is played (or evaluated by plan_if_due)."""
+        budget = getattr(self.config, "expansion_budget", None)
+        if (budget is None or self._expansion_for == self.k or not self.safe
+                or not getattr(self.config, "safe_set_expansion", False)):
+            return
+        self._expansion_for = self.k
+        on = self.expansion_episodes < float(budget) * math.sqrt(self.k - self.k_prime + 1)
+        if on != self._expansion_on:
+            self._expansion_on = on
+            self._parameters_changed()  # the greedy rows were computed under the other rule
+        self.expansion_episodes += int(on)
 
     @property
     def _sphere_steps(self) -> bool:
@@ -457,7 +478,10 @@ class OptimisticLSVI:
 
         Does nothing in phase 1, nor before the first episode (the constants are resolved
         at s1 then; with no data pi_1 is the same either way)."""
-        if not self._resolved or self.k < self.k_prime or not self._should_plan():
+        if not self._resolved or self.k < self.k_prime:
+            return False
+        self._schedule_expansion()
+        if not self._should_plan():
             return False
         self._plan()
         return True

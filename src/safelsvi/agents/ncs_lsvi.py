@@ -145,6 +145,8 @@ class NCSLSVI(OptimisticLSVI):
         phase = 1 if self._in_phase_one() else 2  # line 2: k <= K'; line 8: k > K'
         if phase == 2 and self._should_plan():
             self._plan()  # lines 9-12 (on the update schedule)
+        if phase == 2:
+            self._schedule_expansion()  # expansion_budget (none: expansion as configured)
         # lines 3-5 (phase 1) or 13 (phase 2) at each step h, then lines 15-17
         visited, row_args, references = self._play(env, obs, phase, self._explore)
         certificate = self._update_certificate(visited, phase)
