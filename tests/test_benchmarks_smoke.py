@@ -168,3 +168,12 @@ def test_batched_seeds_probe_matches_the_one_seed_calls():
     figures = batched_seeds.probe(3, np.random.default_rng(1))
     assert set(figures) == {"update_one", "update_batched", "greedy_one", "greedy_batched"}
     assert all(np.isfinite(v) and v > 0 for v in figures.values())
+
+
+def test_expansion_firing_sees_expansion_and_its_budget():
+    from benchmarks.expansion_firing import firing
+    free = firing("star", 6, 3, 101, episodes=300, tail=50)
+    held = firing("star", 6, 3, 101, episodes=300, tail=50, budget=1e-9)
+    assert free["fired"] > 0.5  # at these parameters expansion changes pi_k
+    assert held["fired"] == 0.0  # one expansion episode, before the tail
+    assert 0.0 <= held["tail_regret_over_v_star"] <= 1.0

@@ -1,0 +1,79 @@
+"""How often safe-set expansion changes the policy late in a run.
+
+``python -m benchmarks.expansion_firing GEOMETRY D H INSTANCE_SEED [--algorithm A]
+[--episodes K] [--tail N] [--seed S] [--budget C] [--step admitted|sphere]``
+
+One run of an instance of ``safelsvi.studies.linear_benchmark``'s family at the linear
+preset's optimism (beta_1_scale 1e-4, nu_scale 0.1) with ``safe_set_expansion=True``.  In
+each of the last ``--tail`` episodes, pi_k is computed twice at the same parameters: with
+expansion and with line 13's argmax.  Printed: the fraction of those episodes in which the
+two tables differ (expansion fired at some (s, h)), and the mean regret per episode over the
+tail as % of V*.  A diagnosis of the sixth exploration study (expansion that never stops);
+the default learning seed 9000 lies outside every seed set of the library.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from safelsvi.agents import make_agent
+from safelsvi.envs.linear_mdp import LinearMDPEnv
+from safelsvi.studies import linear_benchmark as lb
+
+
+def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: str = "ncs-lsvi",
+           episodes: int = 5000, tail: int = 500, seed: int = 9000, budget: float | None = None,
+           step: str = "sphere") -> dict[str, float]:
+    """The fraction of the last ``tail`` episodes whose pi_k expansion changed, and the
+    tail's regret per episode / V*."""
+    inst = lb.Instance(geometry, d, horizon, instance_seed)
+    env = LinearMDPEnv(**inst.env_kwargs)
+    base = dict(lb._algorithms(geometry))[algorithm]
+    extra = {} if budget is None else {"expansion_budget": budget}
+    agent = make_agent(env, algorithm, episodes=episodes, rng=np.random.default_rng(seed),
+                       preset="practical", **base, beta_1_scale=1e-4, nu_scale=0.1,
+                       safe_set_expansion=True, expansion_step=step, **extra)
+    env.reset(seed=seed + 1)
+    fired, regret = [], []
+    for k in range(episodes):
+        if k >= max(agent.k_prime, episodes - tail):
+            agent.plan_if_due()
+            played = agent._greedy_table()[1].copy()
+            was_on = agent._expansion_on
+            agent._expansion_on = False  # line 13's argmax at the same parameters
+            agent._parameters_changed()
+            argmax = agent._table_actions(agent._greedy_index())
+            agent._expansion_on = was_on
+            agent._parameters_changed()
+            fired.append(not np.array_equal(played, argmax))
+        regret.append(agent.run_episode(env)["regret"])
+    out = {"fired": float(np.mean(fired)) if fired else float("nan"),
+           "tail_regret": float(np.mean(regret[-tail:]))}
+    v_star = getattr(env, "optimal_value", None)
+    if callable(v_star):
+        out["tail_regret_over_v_star"] = out["tail_regret"] / float(v_star())
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.expansion_firing")
+    parser.add_argument("geometry", choices=lb.GEOMETRIES)
+    parser.add_argument("d", type=int)
+    parser.add_argument("horizon", type=int)
+    parser.add_argument("instance_seed", type=int)
+    parser.add_argument("--algorithm", default="ncs-lsvi", choices=("ncs-lsvi", "slucb-qvi"))
+    parser.add_argument("--episodes", type=int, default=5000)
+    parser.add_argument("--tail", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=9000)
+    parser.add_argument("--budget", type=float, default=None)
+    parser.add_argument("--step", default="sphere", choices=("admitted", "sphere"))
+    args = parser.parse_args(argv)
+    out = firing(args.geometry, args.d, args.horizon, args.instance_seed, args.algorithm,
+                 args.episodes, args.tail, args.seed, args.budget, args.step)
+    print(" ".join(f"{k}={v:.4g}" for k, v in out.items()))
+
+
+if __name__ == "__main__":
+    main()
