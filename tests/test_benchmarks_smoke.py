@@ -177,3 +177,24 @@ def test_expansion_firing_sees_expansion_and_its_budget():
     assert free["fired"] > 0.5  # at these parameters expansion changes pi_k
     assert held["fired"] == 0.0  # one expansion episode, before the tail
     assert 0.0 <= held["tail_regret_over_v_star"] <= 1.0
+
+
+def test_compare_tails_reads_both_kinds_of_table(tmp_path):
+    from benchmarks.compare_tails import benchmark_tails, compare, study_tails
+    study = tmp_path / "study.md"
+    study.write_text(
+        "| setting | score | star d=6 H=3 seed=201 ncs-lsvi | local-point d=6 H=3 seed=201 "
+        "ncs-lsvi | violations |\n|---|---:|---:|---:|---:|\n"
+        "| a | 2.00% | 1.00% (sublinear, 0.5) | 3.00% (plateau, 1.0) | 0 |\n")
+    bench = tmp_path / "benchmark.md"
+    bench.write_text(
+        "| instance | algorithm | V* | tail | x |\n|---|---|---:|---:|---:|\n"
+        "| star d=6 H=3 seed=201 | ncs-lsvi | 1.9 | 2.50 [2.0, 3.0] | 0.9 |\n"
+        "| local-point d=6 H=3 seed=201 | ncs-lsvi | 1.9 | 2.00 [1.0, 3.0] | 0.9 |\n")
+    ours, theirs = study_tails(study, "a"), benchmark_tails(bench)
+    assert ours == {"star d=6 H=3 seed=201 ncs-lsvi": 1.0,
+                    "local-point d=6 H=3 seed=201 ncs-lsvi": 3.0}
+    out = compare(ours, theirs)
+    assert out["pairs"] == 2 and out["score"] == 2.0 and out["score_against"] == 2.25
+    assert out["difference"] == -0.25 and out["better"] == 1 and out["worse"] == 1
+    assert out["ci95"][0] == -1.5 and out["ci95"][1] == 1.0  # the two resampled extremes

@@ -1,0 +1,100 @@
+"""One setting's held-out tails against another's, pair by pair, from committed tables.
+
+``python -m benchmarks.compare_tails STUDY_MD SETTING --against TABLE [--against TABLE ...]
+[--setting-against NAME]``
+
+``STUDY_MD`` is an exploration study's ``study.md`` and ``SETTING`` one of its rows.  Each
+``TABLE`` is a ``benchmark.md`` of ``safelsvi.studies.linear_benchmark`` (its per-pair
+"regret per episode, last 10%" column) or another ``study.md`` (its row
+``--setting-against``); the first table that holds a pair gives it.  Both sides are the
+same objective: the mean regret per episode over the last 10% of the run, as % of V*.
+
+Prints the score of each side over the pairs both hold, the mean per-pair difference
+(SETTING minus the other) with a 95% bootstrap CI over the pairs (10,000 resamples, seed
+12345), and the per-group means (Local Point, star NCS-LSVI, SLUCB-QVI by d).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import numpy as np
+
+PAIR = re.compile(r"(local-point|star) d=(\d+) H=(\d+) seed=(\d+) (ncs-lsvi|slucb-qvi)")
+
+
+def study_tails(path: Path, setting: str) -> dict[str, float]:
+    """{pair: tail %} of one row of a study.md."""
+    lines = path.read_text().splitlines()
+    header = [c.strip() for c in next(x for x in lines if x.startswith("| setting")).split("|")]
+    for line in lines:
+        cells = [c.strip() for c in line.split("|")]
+        if len(cells) == len(header) and cells[1] == setting:
+            return {h: float(c.split("%")[0]) for h, c in zip(header, cells)
+                    if PAIR.fullmatch(h)}
+    raise SystemExit(f"{path}: no row {setting!r}")
+
+
+def benchmark_tails(path: Path) -> dict[str, float]:
+    """{pair: tail %} of a linear_benchmark benchmark.md."""
+    out = {}
+    for line in path.read_text().splitlines():
+        cells = [c.strip() for c in line.split("|")]
+        if len(cells) > 5 and PAIR.fullmatch(f"{cells[1]} {cells[2]}"):
+            out[f"{cells[1]} {cells[2]}"] = float(cells[4].split()[0])
+    return out
+
+
+def group(pair: str) -> str:
+    geometry, d, _, _, algorithm = PAIR.fullmatch(pair).groups()
+    kind = ("Local Point" if geometry == "local-point"
+            else "star NCS-LSVI" if algorithm == "ncs-lsvi" else "SLUCB-QVI")
+    return f"{kind} d={d}"
+
+
+def compare(ours: dict[str, float], theirs: dict[str, float]) -> dict[str, object]:
+    pairs = sorted(set(ours) & set(theirs))
+    diff = np.array([ours[p] - theirs[p] for p in pairs])
+    rng = np.random.default_rng(12345)
+    means = diff[rng.integers(0, len(diff), (10_000, len(diff)))].mean(axis=1)
+    groups: dict[str, list[tuple[float, float]]] = {}
+    for p in pairs:
+        groups.setdefault(group(p), []).append((ours[p], theirs[p]))
+    return {"pairs": len(pairs), "score": float(np.mean([ours[p] for p in pairs])),
+            "score_against": float(np.mean([theirs[p] for p in pairs])),
+            "difference": float(diff.mean()),
+            "ci95": [float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))],
+            "better": int(np.sum(diff < -0.3)), "worse": int(np.sum(diff > 0.3)),
+            "at_most_1": int(sum(ours[p] <= 1.0 for p in pairs)),
+            "at_most_1_against": int(sum(theirs[p] <= 1.0 for p in pairs)),
+            "groups": {g: (float(np.mean([a for a, _ in v])), float(np.mean([b for _, b in v])))
+                       for g, v in sorted(groups.items())}}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.compare_tails")
+    parser.add_argument("study", type=Path)
+    parser.add_argument("setting")
+    parser.add_argument("--against", type=Path, action="append", required=True)
+    parser.add_argument("--setting-against", default=None)
+    args = parser.parse_args(argv)
+    ours = study_tails(args.study, args.setting)
+    theirs: dict[str, float] = {}
+    for table in args.against:
+        got = (benchmark_tails(table) if table.name == "benchmark.md"
+               else study_tails(table, args.setting_against or args.setting))
+        theirs.update({k: v for k, v in got.items() if k not in theirs})
+    out = compare(ours, theirs)
+    print(f"{out['pairs']} pairs: score {out['score']:.2f}% against {out['score_against']:.2f}%; "
+          f"mean difference {out['difference']:+.2f} points, 95% CI "
+          f"[{out['ci95'][0]:+.2f}, {out['ci95'][1]:+.2f}]; better by > 0.3 on "
+          f"{out['better']}, worse on {out['worse']}; tails <= 1% of V*: {out['at_most_1']} "
+          f"against {out['at_most_1_against']}")
+    for g, (a, b) in out["groups"].items():
+        print(f"  {g}: {a:.2f} against {b:.2f}")
+
+
+if __name__ == "__main__":
+    main()
