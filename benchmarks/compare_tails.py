@@ -32,7 +32,7 @@ def study_tails(path: Path, setting: str) -> dict[str, float]:
     for line in lines:
         cells = [c.strip() for c in line.split("|")]
         if len(cells) == len(header) and cells[1] == setting:
-            return {h: float(c.split("%")[0]) for h, c in zip(header, cells)
+            return {h: float(c.split("%")[0]) for h, c in zip(header, cells, strict=True)
                     if PAIR.fullmatch(h)}
     raise SystemExit(f"{path}: no row {setting!r}")
 

@@ -319,8 +319,8 @@ class NCSLSVIConfig(Hyperparameters):
         "episodes it was played in number fewer than expansion_budget * sqrt(j); the other "
         "episodes play line 13's argmax.  Each expansion episode costs at most H of regret, "
         "so expansion adds at most H expansion_budget sqrt(K) (the order in K of the "
-        "bounds of Theorems 5.1 and 5.4); the actions played are the same kinds as without a budget, so safety is "
-        "untouched.  None: every episode", default=None)
+        "bounds of Theorems 5.1 and 5.4); the actions played are the same kinds as without "
+        "a budget, so safety is untouched.  None: every episode", default=None)
     phase_one: str = _help(
         "where phase 1 steps in D^eps(s) (lines 3-5): 'uniform' (the paper: a uniform point "
         "of the eps-sphere); 'widest' (a G-optimal design: toward the candidate of largest "
