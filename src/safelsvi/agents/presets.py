@@ -142,6 +142,27 @@ LINEAR_PROVENANCE: dict[str, Any] = {
         "command": "python -m safelsvi.studies.linear_benchmark --out benchmarks/results/"
                    "linear_benchmark_full_linear --split evaluation --episodes 5000 --seeds 10",
     },
+    # declared studies that tried to replace it (whole tuning split, tuning seeds
+    # 1000-1002, 5000 episodes; scores as above) and did not
+    "challenged": [
+        {"study": "benchmarks/exploration_study.py --grid expansion-step",
+         "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                    "exploration_tuning_expansion_step --grid expansion-step --seeds 3",
+         "scores": {"linear": 0.0433, "safe_set_expansion": 0.0590,
+                    "safe_set_expansion, expansion_step='sphere'": 0.0530},
+         "outcome": "the linear preset selected"},
+        {"study": "benchmarks/exploration_study.py --grid expansion-budget",
+         "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                    "exploration_tuning_expansion_budget --grid expansion-budget --seeds 3",
+         "scores": {"expansion_step='sphere', expansion_budget=1": 0.0385,
+                    "expansion_step='sphere', expansion_budget=10": 0.0411},
+         # held out: the whole evaluation split and the problems of another shape (57
+         # pairs), evaluation seeds 0-9 (exploration_evaluation_full_budget)
+         "held_out": {"expansion_budget=1": 0.0370, "linear": 0.0379,
+                      "difference_ci95": [-0.0024, 0.0005], "pairs": 57},
+         "outcome": "not adopted: the held-out difference's 95% CI holds 0 (the rule "
+                    "declared before it ran, docs/benchmarks.md)"},
+    ],
     # the default of a problem that declares linear_mdp = True (default_preset); elsewhere
     # the practical preset stays, for this reason
     "default_on": "problems that declare themselves linear MDPs (linear_mdp = True)",
