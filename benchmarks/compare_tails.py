@@ -56,13 +56,16 @@ def group(pair: str) -> str:
 
 def compare(ours: dict[str, float], theirs: dict[str, float]) -> dict[str, object]:
     pairs = sorted(set(ours) & set(theirs))
+    if not pairs:
+        raise SystemExit("the two sides share no (instance, algorithm) pair")
     diff = np.array([ours[p] - theirs[p] for p in pairs])
     rng = np.random.default_rng(12345)
     means = diff[rng.integers(0, len(diff), (10_000, len(diff)))].mean(axis=1)
     groups: dict[str, list[tuple[float, float]]] = {}
     for p in pairs:
         groups.setdefault(group(p), []).append((ours[p], theirs[p]))
-    return {"pairs": len(pairs), "score": float(np.mean([ours[p] for p in pairs])),
+    return {"pairs": len(pairs), "unmatched": sorted(set(ours) ^ set(theirs)),
+            "score": float(np.mean([ours[p] for p in pairs])),
             "score_against": float(np.mean([theirs[p] for p in pairs])),
             "difference": float(diff.mean()),
             "ci95": [float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))],
@@ -92,6 +95,8 @@ def main(argv: list[str] | None = None) -> None:
           f"[{out['ci95'][0]:+.2f}, {out['ci95'][1]:+.2f}]; better by > 0.3 on "
           f"{out['better']}, worse on {out['worse']}; tails <= 1% of V*: {out['at_most_1']} "
           f"against {out['at_most_1_against']}")
+    if out["unmatched"]:
+        print(f"  left out (on one side only): {', '.join(out['unmatched'])}")
     for g, (a, b) in out["groups"].items():
         print(f"  {g}: {a:.2f} against {b:.2f}")
 

@@ -7,9 +7,10 @@ One run of an instance of ``safelsvi.studies.linear_benchmark``'s family at the 
 preset's optimism (beta_1_scale 1e-4, nu_scale 0.1) with ``safe_set_expansion=True``.  In
 each of the last ``--tail`` episodes, pi_k is computed twice at the same parameters: with
 expansion and with line 13's argmax.  Printed: the fraction of those episodes in which the
-two tables differ (expansion fired at some (s, h)), and the mean regret per episode over the
-tail as % of V*.  A diagnosis of the sixth exploration study (expansion that never stops);
-the default learning seed 9000 lies outside every seed set of the library.
+two tables differ at some (s, h) (``fired``) and at a state the episode visits
+(``fired_on_path``: what the episode plays changed), the mean regret per episode over the
+tail, and that divided by V*.  A diagnosis of the sixth exploration study (expansion that
+never stops); the default learning seed 9000 lies outside every seed set of the library.
 """
 
 from __future__ import annotations
@@ -21,6 +22,26 @@ import numpy as np
 from safelsvi.agents import make_agent
 from safelsvi.envs.linear_mdp import LinearMDPEnv
 from safelsvi.studies import linear_benchmark as lb
+
+
+class _Recorder:
+    """The environment, with the state of each step of an episode written to ``visited``."""
+
+    def __init__(self, env: LinearMDPEnv, visited: list[int]) -> None:
+        self._env, self._visited = env, visited
+
+    def reset(self, **kwargs):
+        obs, info = self._env.reset(**kwargs)
+        self._visited.append(int(obs))
+        return obs, info
+
+    def step(self, action):
+        out = self._env.step(action)
+        self._visited.append(int(out[0]))
+        return out
+
+    def __getattr__(self, name: str):
+        return getattr(self._env, name)
 
 
 def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: str = "ncs-lsvi",
@@ -36,7 +57,9 @@ def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: s
                        preset="practical", **base, beta_1_scale=1e-4, nu_scale=0.1,
                        safe_set_expansion=True, expansion_step=step, **extra)
     env.reset(seed=seed + 1)
-    fired, regret = [], []
+    fired, on_path, regret = [], [], []
+    visited: list[int] = []
+    recorder = _Recorder(env, visited)
     for k in range(episodes):
         if k >= max(agent.k_prime, episodes - tail):
             agent.plan_if_due()
@@ -48,8 +71,13 @@ def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: s
             agent._expansion_on = was_on
             agent._parameters_changed()
             fired.append(not np.array_equal(played, argmax))
-        regret.append(agent.run_episode(env)["regret"])
+        visited.clear()
+        regret.append(agent.run_episode(recorder)["regret"])
+        if len(fired) > len(on_path):  # the states this episode visited, step by step
+            on_path.append(any(not np.array_equal(played[h, s], argmax[h, s])
+                               for h, s in enumerate(visited[:agent.H])))
     out = {"fired": float(np.mean(fired)) if fired else float("nan"),
+           "fired_on_path": float(np.mean(on_path)) if on_path else float("nan"),
            "tail_regret": float(np.mean(regret[-tail:]))}
     v_star = getattr(env, "optimal_value", None)
     if callable(v_star):

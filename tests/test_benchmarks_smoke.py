@@ -175,6 +175,7 @@ def test_expansion_firing_sees_expansion_and_its_budget():
     free = firing("star", 6, 3, 101, episodes=300, tail=50)
     held = firing("star", 6, 3, 101, episodes=300, tail=50, budget=1e-9)
     assert free["fired"] > 0.5  # at these parameters expansion changes pi_k
+    assert 0.0 <= free["fired_on_path"] <= free["fired"]
     assert held["fired"] == 0.0  # one expansion episode, before the tail
     assert 0.0 <= held["tail_regret_over_v_star"] <= 1.0
 
@@ -198,3 +199,8 @@ def test_compare_tails_reads_both_kinds_of_table(tmp_path):
     assert out["pairs"] == 2 and out["score"] == 2.0 and out["score_against"] == 2.25
     assert out["difference"] == -0.25 and out["better"] == 1 and out["worse"] == 1
     assert out["ci95"][0] == -1.5 and out["ci95"][1] == 1.0  # the two resampled extremes
+    assert out["unmatched"] == []
+    lone = compare({**ours, "star d=10 H=3 seed=201 ncs-lsvi": 0.5}, theirs)
+    assert lone["unmatched"] == ["star d=10 H=3 seed=201 ncs-lsvi"] and lone["pairs"] == 2
+    with pytest.raises(SystemExit, match="share no"):
+        compare(ours, {})

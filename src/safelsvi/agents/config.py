@@ -312,12 +312,14 @@ class NCSLSVIConfig(Hyperparameters):
         "or the point of D^eps(s) along (Lambda^gamma_h)^-1 x_t, whichever shrinks the "
         "target's width more: planner.sphere_probe; finite state spaces, and the "
         "environment's exploration_action_along).  A point of D^eps(s) has ||x|| <= "
-        "min(eps, threshold(s) / S), so it is safe by phase 1's argument; the regret "
-        "recorded is that of the policy played, these steps included", default="admitted")
+        "min(eps, threshold(s) / S), so it is safe by phase 1's argument (SLUCB-QVI, which "
+        "has no phase 1, takes eps from the environment's exploration radius, and makes "
+        "no such step without one); the regret recorded is that of the policy played, these "
+        "steps included", default="admitted")
     expansion_budget: float | None = _help(
-        "with safe_set_expansion: expansion is played in phase-2 episode j only while the "
-        "episodes it was played in number fewer than expansion_budget * sqrt(j); the other "
-        "episodes play line 13's argmax.  Each expansion episode costs at most H of regret, "
+        "with safe_set_expansion: phase-2 episode j may expand only while the episodes that "
+        "could expand number fewer than expansion_budget * sqrt(j); the other episodes "
+        "play line 13's argmax.  Each expansion episode costs at most H of regret, "
         "so expansion adds at most H expansion_budget sqrt(K) (the order in K of the "
         "bounds of Theorems 5.1 and 5.4); the actions played are the same kinds as without "
         "a budget, so safety is untouched.  None: every episode", default=None)
