@@ -16,20 +16,28 @@ from safelsvi.envs.merge import MergeEnv
 FAST = {"beta_2_form": "logdet", "lam": 0.05}
 
 
-def _slow_choice(q, adm, phi, valid, upper, lower, p):
-    """The rule of planner.choose written out for one state, candidate by candidate."""
-    n = len(q)
-    best = max((i for i in range(n) if adm[i]), key=lambda i: q[i])
-    x = [phi[i] - phi[0] for i in range(n)]
+def _slow_target(q, adm, x, valid, upper, lower, p):
+    """Expansion's target for one state, written out: the plausibly safe candidate outside
+    the safe set of largest Q (None if there is none), and its Q."""
     g = p.g_inverse
     target, q_target = None, -np.inf
-    for i in range(n):
+    for i in range(len(q)):
         w = p.beta_2 * np.sqrt(x[i] @ g @ x[i])
         pred = x[i] @ p.gamma
         plausible = all(pred[j] - w <= upper[j] and pred[j] + w >= lower[j]
                         for j in range(len(upper)))
         if valid[i] and not adm[i] and plausible and q[i] > q_target:
             target, q_target = i, q[i]
+    return target, q_target
+
+
+def _slow_choice(q, adm, phi, valid, upper, lower, p):
+    """The rule of planner.choose written out for one state, candidate by candidate."""
+    n = len(q)
+    best = max((i for i in range(n) if adm[i]), key=lambda i: q[i])
+    x = [phi[i] - phi[0] for i in range(n)]
+    g = p.g_inverse
+    target, q_target = _slow_target(q, adm, x, valid, upper, lower, p)
     if target is None or q_target <= q[best]:
         return best
     info = {i: float(x[i] @ g @ x[target]) ** 2 / (1.0 + float(x[i] @ g @ x[i]))
@@ -94,18 +102,11 @@ def test_bad_value_is_one_line():
 def _slow_probe(q, adm, phi, valid, upper, lower, p, radius):
     """sphere_probe for one state, written out: the target of choose, every admitted
     candidate's Sherman-Morrison reduction of its width, and the reduction of the point of
-    norm ``radius`` along Lambda^-1 x_t."""
+    norm ``radius`` along (Lambda + r^2 I)^-1 x_t."""
     n, g = len(q), p.g_inverse
     x = [phi[i] - phi[0] for i in range(n)]
     best_q = max(q[i] for i in range(n) if adm[i])
-    target, q_target = None, -np.inf
-    for i in range(n):
-        w = p.beta_2 * np.sqrt(x[i] @ g @ x[i])
-        pred = x[i] @ p.gamma
-        plausible = all(pred[j] - w <= upper[j] and pred[j] + w >= lower[j]
-                        for j in range(len(upper)))
-        if valid[i] and not adm[i] and plausible and q[i] > q_target:
-            target, q_target = i, q[i]
+    target, q_target = _slow_target(q, adm, x, valid, upper, lower, p)
     if target is None or q_target <= best_q:
         return False, None, None
     xt = x[target]

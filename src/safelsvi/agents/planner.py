@@ -104,6 +104,30 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
     return q, admissible
 
 
+def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
+                      valid: np.ndarray, upper: np.ndarray, lower: np.ndarray, p: Params
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Expansion's target t at each state, shared by :func:`choose` and
+    :func:`sphere_probe`: the plausibly safe candidate outside A^k_h(s) of largest Q.
+
+    Returns (gain (...,): t's Q beats every admitted one; x_t (..., d); info (..., N): each
+    candidate's Sherman-Morrison reduction (x_a^T Lambda^-1 x_t)^2 / (1 + x_a^T Lambda^-1
+    x_a) of t's width, over every candidate)."""
+    x = phi - phi[..., :1, :]
+    w = safety_width(x, p)[..., None]
+    pred = x @ p.gamma
+    plausible = (valid & ~admissible & np.all((pred - w <= upper[..., None, :])
+                                              & (pred + w >= lower[..., None, :]), axis=-1))
+    q_target = np.where(plausible, q, -np.inf)
+    target = np.argmax(q_target, axis=-1)
+    gain = (np.take_along_axis(q_target, target[..., None], axis=-1)[..., 0]
+            > np.max(np.where(admissible, q, -np.inf), axis=-1))
+    x_t = np.take_along_axis(x, target[..., None, None], axis=-2)[..., 0, :]  # (..., d)
+    xg = x @ p.g_inverse
+    info = np.sum(xg * x_t[..., None, :], axis=-1) ** 2 / (1.0 + np.sum(xg * x, axis=-1))
+    return gain, x_t, info
+
+
 def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.ndarray,
            upper: np.ndarray, lower: np.ndarray, p: Params, expansion: bool) -> np.ndarray:
     """Line 13: the index of argmax over A^k_h(s) ∪ {a0} of Q^k_h(s, .), shape (...).
@@ -122,18 +146,7 @@ def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.nda
     best = np.argmax(np.where(admissible, q, -np.inf), axis=-1)
     if not expansion:
         return best
-    x = phi - phi[..., :1, :]
-    w = safety_width(x, p)[..., None]
-    pred = x @ p.gamma
-    plausible = (valid & ~admissible & np.all((pred - w <= upper[..., None, :])
-                                              & (pred + w >= lower[..., None, :]), axis=-1))
-    q_target = np.where(plausible, q, -np.inf)
-    target = np.argmax(q_target, axis=-1)
-    gain = (np.take_along_axis(q_target, target[..., None], axis=-1)[..., 0]
-            > np.max(np.where(admissible, q, -np.inf), axis=-1))
-    x_t = np.take_along_axis(x, target[..., None, None], axis=-2)  # (..., 1, d)
-    xg = x @ p.g_inverse
-    info = np.sum(xg * x_t, axis=-1) ** 2 / (1.0 + np.sum(xg * x, axis=-1))
+    gain, _, info = _expansion_target(q, admissible, phi, valid, upper, lower, p)
     info = np.where(admissible, info, -np.inf)
     expander = np.argmax(info, axis=-1)
     useful = np.take_along_axis(info, expander[..., None], axis=-1)[..., 0] > 0.0
@@ -157,18 +170,7 @@ def sphere_probe(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: 
     Returns (probe (...,), direction (..., d)).  Every such step has ||x|| <= r(s), so it
     is safe by phase 1's argument (Cauchy-Schwarz, Section 4), whatever its direction.
     """
-    x = phi - phi[..., :1, :]
-    w = safety_width(x, p)[..., None]
-    pred = x @ p.gamma
-    plausible = (valid & ~admissible & np.all((pred - w <= upper[..., None, :])
-                                              & (pred + w >= lower[..., None, :]), axis=-1))
-    q_target = np.where(plausible, q, -np.inf)
-    target = np.argmax(q_target, axis=-1)
-    gain = (np.take_along_axis(q_target, target[..., None], axis=-1)[..., 0]
-            > np.max(np.where(admissible, q, -np.inf), axis=-1))
-    x_t = np.take_along_axis(x, target[..., None, None], axis=-2)[..., 0, :]  # (..., d)
-    xg = x @ p.g_inverse
-    info = np.sum(xg * x_t[..., None, :], axis=-1) ** 2 / (1.0 + np.sum(xg * x, axis=-1))
+    gain, x_t, info = _expansion_target(q, admissible, phi, valid, upper, lower, p)
     helper = np.max(np.where(admissible, info, -np.inf), axis=-1)
     g = p.g_inverse
     a = x_t @ g  # Lambda^-1 x_t (symmetric inverse)
