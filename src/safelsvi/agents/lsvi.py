@@ -136,6 +136,7 @@ class OptimisticLSVI:
         # finite states, per h, with expansion_step="sphere": where pi_k steps on D^eps(s)
         # instead, and that action (mask (S,), actions (S, ...)); kept as _greedy_rows
         self._probes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._probe_q: dict[int, np.ndarray] = {}  # ... and the Q^k_h they were chosen by
         # expansion_budget: whether this episode may expand, and the episodes that did
         self._expansion_on = True
         self._expansion_for: int | None = None  # the episode k it was decided for
@@ -200,6 +201,7 @@ class OptimisticLSVI:
         self._greedy_memo.clear()
         self._greedy_rows.clear()
         self._probes.clear()
+        self._probe_q.clear()
 
     @staticmethod
     def _state_key(state: Any) -> Any:
@@ -340,6 +342,8 @@ class OptimisticLSVI:
                           self.safe, base=base, x=stack.x, one_sided=stack.one_sided)
         best = choose(q, adm, stack.phi, stack.valid, stack.upper, stack.lower, params,
                       self._expansion)
+        if self._sphere_steps:  # _probe_row ranks the same Q
+            self._probe_q[h] = q
         row = self._greedy_rows[h] = (best, adm)
         return row
 
@@ -352,10 +356,7 @@ class OptimisticLSVI:
         best, adm = self._greedy_row(h)
         stack = self._stacked_candidates(h)
         params = self._params(h)
-        base = self._q_base[h][1]
-        q, _ = evaluate(stack.phi, stack.valid, stack.upper, stack.lower, params,
-                        self._bonus_beta, self.planner.nu_at(stack.upper, stack.lower), self.H,
-                        self.safe, base=base, x=stack.x, one_sided=stack.one_sided)
+        q = self._probe_q[h]  # Q^k_h of every candidate, as _greedy_row computed it
         # r(s) = min(eps, threshold(s) / S), the radius of D^eps(s) (explore_action's)
         slack = np.min(np.minimum(stack.upper, -stack.lower), axis=-1)
         eps = float(getattr(self, "epsilon", math.nan))
