@@ -46,6 +46,17 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     expansion adds at most H c sqrt(K) of regret), on the sixth's problems and seeds; its
     winner by the rule is then set beside the sixth's selected setting (the default on a
     linear MDP, score 4.33%) and is evaluated held out only if its score is below that;
+  - ``phase-one-linear`` (the eighth, declared after the fifth study's held-out result on
+    the whole evaluation split: the aimed phase 1 with K' = "auto" lowered Local Point's
+    tails at d <= 10 under the practical preset's optimism, 5.73% against 6.40%, but stayed
+    above the default on a linear MDP, 3.79%, and the two were never combined): at the
+    linear preset's optimism (beta_1_scale 1e-4, nu_scale 0.1), K' in ``GRID5_K_PRIME``
+    x phase 1 in ``GRID8_PHASE_ONE`` (the paper's uniform draw, and the fifth study's
+    selected rule), on the whole tuning split with the sixth's seeds; the first setting is
+    the default on a linear MDP (the sixth's selected setting, so its row must repeat the
+    sixth's 4.33%); if another setting wins by the rule it is evaluated held out, and it
+    replaces the default only if its held-out score is below the default's and the 95%
+    bootstrap CI over the pairs of the mean per-pair difference lies below 0;
   - ``expansion-step`` (the sixth, declared after the information floor of
     ``safelsvi.studies.diagnostics --family floor`` had shown the safety radius alone
     forcing no price above 1% at 5000 episodes on the evaluation split, and a single
@@ -111,8 +122,11 @@ GRID6_EXPANSION = ((False, None), (True, "admitted"), (True, "sphere"))
 #: the seventh study: the sixth's sphere expansion held to expansion_budget c sqrt(j) of
 #: the phase-2 episodes (without a budget it is the sixth's own setting)
 GRID7_BUDGET = (1.0, 10.0)
+#: the eighth study: phase 1 at the linear preset's optimism, the paper's uniform draw and
+#: the fifth study's selected rule (aimed at the widest plausibly safe candidate, every step)
+GRID8_PHASE_ONE = (("uniform", None), ("plausible", 1.0))
 GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one", "expansion-step",
-         "expansion-budget")
+         "expansion-budget", "phase-one-linear")
 #: hyperparameters of NCS-LSVI's phase 1, which SLUCB-QVI (K' = 0) does not have
 PHASE_ONE_KEYS = ("k_prime", "phase_one", "phase_one_mix")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
@@ -167,6 +181,15 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
         sphere = {"safe_set_expansion": True, "expansion_step": "sphere"}
         return [(f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g} expansion sphere budget={c:g}",
                  {**base, **sphere, "expansion_budget": c}) for c in GRID7_BUDGET]
+    if grid == "phase-one-linear":
+        base = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
+        return [(("K'=auto + " if k == "auto" else "") + f"ucb beta_1_scale={1e-4:g} "
+                 f"nu_scale={0.1:.3g}" + ("" if rule == "uniform"
+                                          else f" phase_one={rule} mix={mix:g}"),
+                 {**base, **({} if rule == "uniform" else {"phase_one": rule,
+                                                           "phase_one_mix": mix}),
+                  **({"k_prime": "auto"} if k == "auto" else {})})
+                for k in GRID5_K_PRIME for rule, mix in GRID8_PHASE_ONE]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 

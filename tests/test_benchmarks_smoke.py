@@ -204,3 +204,25 @@ def test_compare_tails_reads_both_kinds_of_table(tmp_path):
     assert lone["unmatched"] == ["star d=10 H=3 seed=201 ncs-lsvi"] and lone["pairs"] == 2
     with pytest.raises(SystemExit, match="share no"):
         compare(ours, {})
+
+
+def test_phase_one_linear_grid_is_a_two_by_two_at_the_linear_optimism():
+    """The eighth study: K' x phase 1 at nu_scale 0.1; SLUCB-QVI (no phase 1) runs once."""
+    from benchmarks import exploration_study as es
+    grid = dict(es.settings("phase-one-linear"))
+    assert len(grid) == 4 and all(h["nu_scale"] == 0.1 and h["beta_1_scale"] == 1e-4
+                                  for h in grid.values())
+    # its first setting is the sixth's selected one (the default on a linear MDP)
+    default = next(iter(grid.items()))
+    assert default == es.settings("expansion-step")[0]
+    signatures = {es._signature(h) for h in grid.values()}
+    assert len(signatures) == 4
+    # 12 star instances x SLUCB-QVI once + 24 NCS-LSVI pairs x 4 settings, 3 seeds each
+    runs = es.spec(False, 10, "tuning", grid, (1000, 1001, 1002)).runs
+    assert len(runs) == 3 * (12 + 24 * 4)
+    assert sum(r.algorithm == "slucb-qvi" for r in runs) == 36
+    # "K'=auto + NAME" on --evaluate resolves to the grid's own setting
+    known = es.named_settings()
+    name = "K'=auto + ucb beta_1_scale=0.0001 nu_scale=0.1 phase_one=plausible mix=1"
+    parts = name.split(" + ")
+    assert {k: v for p in parts for k, v in known[p].items()} == grid[name]
