@@ -162,6 +162,17 @@ LINEAR_PROVENANCE: dict[str, Any] = {
                       "difference_ci95": [-0.0024, 0.0005], "pairs": 57},
          "outcome": "not adopted: the held-out difference's 95% CI holds 0 (the rule "
                     "declared before it ran, docs/benchmarks.md)"},
+        {"study": "benchmarks/exploration_study.py --grid phase-one-linear",
+         "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                    "exploration_tuning_phase_one_linear --grid phase-one-linear --seeds 3",
+         "scores": {"linear": 0.0433, "phase_one='plausible', phase_one_mix=1": 0.0410,
+                    "k_prime='auto'": 0.0427,
+                    "k_prime='auto', phase_one='plausible', phase_one_mix=1": 0.0459},
+         # held out: 57 pairs, evaluation seeds 0-9 (exploration_evaluation_full_phase_one_linear)
+         "held_out": {"phase_one='plausible', phase_one_mix=1": 0.0380, "linear": 0.0379,
+                      "difference_ci95": [-0.0006, 0.0007], "pairs": 57},
+         "outcome": "not adopted: the held-out difference's 95% CI holds 0 (the rule "
+                    "declared before it ran, docs/benchmarks.md)"},
     ],
     # the default of a problem that declares linear_mdp = True (default_preset); elsewhere
     # the practical preset stays, for this reason
