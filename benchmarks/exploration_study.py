@@ -57,6 +57,15 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     sixth's 4.33%); if another setting wins by the rule it is evaluated held out, and it
     replaces the default only if its held-out score is below the default's and the 95%
     bootstrap CI over the pairs of the mean per-pair difference lies below 0;
+  - ``expansion-patience`` (the ninth, declared after the eighth's held-out result and the
+    seventh's, where a budget on the clock gave too few expansion episodes to certify the
+    far region and more cost the tails): the sixth's sphere expansion held to
+    ``expansion_patience`` P (it stops after P episodes that could expand without a new
+    candidate admitted, and resumes at the next), P in ``GRID9_PATIENCE``, on the sixth's
+    problems and seeds; its winner by the rule is evaluated held out only if its score is
+    below the sixth's selected setting (the default on a linear MDP, 4.33%), and replaces the
+    default only if its held-out score is below the default's and the 95% bootstrap CI over
+    the pairs of the mean per-pair difference lies below 0;
   - ``expansion-step`` (the sixth, declared after the information floor of
     ``safelsvi.studies.diagnostics --family floor`` had shown the safety radius alone
     forcing no price above 1% at 5000 episodes on the evaluation split, and a single
@@ -125,8 +134,11 @@ GRID7_BUDGET = (1.0, 10.0)
 #: the eighth study: phase 1 at the linear preset's optimism, the paper's uniform draw and
 #: the fifth study's selected rule (aimed at the widest plausibly safe candidate, every step)
 GRID8_PHASE_ONE = (("uniform", None), ("plausible", 1.0))
+#: the ninth study: the sixth's sphere expansion held to expansion_patience P episodes
+#: without a new admission (100: about the seventh's c = 1 over a run; 1000: twice the tail)
+GRID9_PATIENCE = (100, 1000)
 GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one", "expansion-step",
-         "expansion-budget", "phase-one-linear")
+         "expansion-budget", "phase-one-linear", "expansion-patience")
 #: hyperparameters of NCS-LSVI's phase 1, which SLUCB-QVI (K' = 0) does not have
 PHASE_ONE_KEYS = ("k_prime", "phase_one", "phase_one_mix")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
@@ -190,6 +202,11 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
                                                            "phase_one_mix": mix}),
                   **({"k_prime": "auto"} if k == "auto" else {})})
                 for k in GRID5_K_PRIME for rule, mix in GRID8_PHASE_ONE]
+    if grid == "expansion-patience":
+        base = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
+        sphere = {"safe_set_expansion": True, "expansion_step": "sphere"}
+        return [(f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g} expansion sphere patience={n}",
+                 {**base, **sphere, "expansion_patience": n}) for n in GRID9_PATIENCE]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 
@@ -212,6 +229,7 @@ def _signature(hyper: dict[str, Any]) -> tuple[Any, ...]:
             else None,
             None if hyper.get("expansion_budget") is None
             else round(float(hyper["expansion_budget"]), 12),
+            hyper.get("expansion_patience"),
             hyper.get("phase_one", "uniform"),
             None if hyper.get("phase_one", "uniform") == "uniform"
             else round(float(hyper.get("phase_one_mix", 0.5)), 12))

@@ -226,3 +226,16 @@ def test_phase_one_linear_grid_is_a_two_by_two_at_the_linear_optimism():
     name = "K'=auto + ucb beta_1_scale=0.0001 nu_scale=0.1 phase_one=plausible mix=1"
     parts = name.split(" + ")
     assert {k: v for p in parts for k, v in known[p].items()} == grid[name]
+
+
+def test_expansion_patience_grid_tells_its_settings_apart():
+    """The ninth study: two patiences of the sixth's sphere expansion, told apart from it."""
+    from benchmarks import exploration_study as es
+    grid = dict(es.settings("expansion-patience"))
+    sixth = dict(es.settings("expansion-step"))
+    sphere = "ucb beta_1_scale=0.0001 nu_scale=0.1 expansion sphere"
+    assert [h["expansion_patience"] for h in grid.values()] == list(es.GRID9_PATIENCE)
+    signatures = {es._signature(h) for h in grid.values()} | {es._signature(sixth[sphere])}
+    assert len(signatures) == 3
+    runs = es.spec(False, 10, "tuning", grid, (1000, 1001, 1002)).runs
+    assert len(runs) == 3 * (12 + 12 + 12) * 2  # every algorithm expands: none is shared

@@ -242,3 +242,66 @@ def test_expansion_budget_bad_values_are_one_line():
         NCSLSVI(LinearMDPEnv(), k_prime=1, expansion_budget=3.0)
     with pytest.raises(HyperparameterError, match="expansion_budget"):
         NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion=True, expansion_budget=-1.0)
+
+
+# ------------------------------------- expansion_patience: P episodes after the last growth
+def test_expansion_patience_stops_p_episodes_after_the_safe_set_last_grew(monkeypatch):
+    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
+    from safelsvi.agents import make_agent
+    patience, k_prime, episodes = 3, 30, 300
+    env = LinearMDPEnv(n_states=5, seed=2)
+    agent = make_agent(env, "ncs-lsvi", episodes=episodes, rng=np.random.default_rng(1),
+                       k_prime=k_prime, safe_set_expansion=True, expansion_step="sphere",
+                       expansion_patience=patience, update_schedule="doubling", **FAST)
+    env.reset(seed=4)
+    ever: set[tuple[int, int, int]] = set()
+    since, spent, growths, probing_episodes, off_probes = 0, 0, 0, 0, 0
+    for _ in range(episodes):
+        played = None
+        if agent.k >= k_prime:
+            agent.plan_if_due()
+            # the rule, written out: A^k_h(s) of every (h, s) through estimated_safe_set
+            now = {(h, s, i) for h in range(env.horizon) for s in range(env.n_states)
+                   for i, ok in enumerate(agent.estimated_safe_set(
+                       s, h, env.candidate_actions(s, h))) if ok}
+            if now - ever:
+                since, growths = 0, growths + 1
+                ever |= now
+            on = since < patience
+            since, spent = since + int(on), spent + int(on)
+            assert agent.expansion_episodes == spent and agent.safe_set_growths == growths
+            table = agent._greedy_table()[1]
+            played = env.policy_value(agent.greedy_policy())
+            probe = any(not np.any(np.all(np.isclose(env.candidate_actions(s, h),
+                                                     table[h, s]), axis=1))
+                        for h in range(env.horizon) for s in range(env.n_states))
+            probing_episodes += int(probe and on)
+            off_probes += int(probe and not on)
+        row = agent.run_episode(env)
+        assert row["violations"] == 0 and row["unsafe_in_safe_set"] == 0
+        if played is not None:
+            assert row["policy_value"] == pytest.approx(played, abs=1e-12)
+    assert growths > 1  # the count was reset by a later growth, not only at the start
+    assert spent <= patience * (1 + growths) < episodes - k_prime  # it stopped, and resumed
+    assert probing_episodes > 0 and off_probes == 0  # no D^eps(s) step while it is off
+
+
+def test_an_unreachable_patience_is_none_and_a_short_one_changes_phase_2_only():
+    kw = dict(k_prime=30, safe_set_expansion=True, update_schedule="doubling", **FAST)
+    env = {"geometry": "local-point", "n_states": 5, "seed": 2}
+    free = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, **kw)
+    long = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, expansion_patience=10**9, **kw)
+    short = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, expansion_patience=1, **kw)
+    assert np.array_equal(free["regret"], long["regret"])
+    assert np.array_equal(free["regret"][:30], short["regret"][:30])
+    assert not np.array_equal(free["regret"], short["regret"])
+    assert short.total_violations == 0
+
+
+def test_expansion_patience_bad_values_are_one_line():
+    with pytest.raises(HyperparameterError, match="expansion_patience needs safe_set_expansion"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, expansion_patience=3)
+    with pytest.raises(HyperparameterError, match="expansion_patience must be an integer >= 1"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion=True, expansion_patience=0)
+    with pytest.raises(HyperparameterError, match="expansion_patience needs a finite state"):
+        NCSLSVI(MergeEnv(), k_prime=1, safe_set_expansion=True, expansion_patience=5)

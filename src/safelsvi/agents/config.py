@@ -323,6 +323,16 @@ class NCSLSVIConfig(Hyperparameters):
         "so expansion adds at most H expansion_budget sqrt(K) (the order in K of the "
         "bounds of Theorems 5.1 and 5.4); the actions played are the same kinds as without "
         "a budget, so safety is untouched.  None: every episode", default=None)
+    expansion_patience: int | None = _help(
+        "with safe_set_expansion, on a finite state space: phase-2 episode k may expand "
+        "only while fewer than expansion_patience episodes that could expand have passed "
+        "since the safe set last grew (a candidate (h, s, a) in A^k_h(s) at the start of an "
+        "episode for the first time in the run).  Expansion stops where its probes no "
+        "longer certify anything, and resumes when the data admit a new candidate; each "
+        "candidate is first admitted once, so expansion's episodes number at most "
+        "expansion_patience (1 + H S N) over any K (N candidates per state).  The actions "
+        "played are the same kinds as without it, so safety is untouched.  None: no such "
+        "limit (it combines with expansion_budget: both must allow an episode)", default=None)
     phase_one: str = _help(
         "where phase 1 steps in D^eps(s) (lines 3-5): 'uniform' (the paper: a uniform point "
         "of the eps-sphere); 'widest' (a G-optimal design: toward the candidate of largest "
@@ -371,6 +381,10 @@ class NCSLSVIConfig(Hyperparameters):
         _positive("expansion_budget", self.expansion_budget, allow_none=True)
         if self.expansion_budget is not None and self.safe_set_expansion is not True:
             raise HyperparameterError("expansion_budget needs safe_set_expansion=True, got "
+                                      f"safe_set_expansion={self.safe_set_expansion!r}")
+        _integer("expansion_patience", self.expansion_patience, 1, allow_none=True)
+        if self.expansion_patience is not None and self.safe_set_expansion is not True:
+            raise HyperparameterError("expansion_patience needs safe_set_expansion=True, got "
                                       f"safe_set_expansion={self.safe_set_expansion!r}")
         if not (is_real(self.phase_one_mix) and 0.0 <= float(self.phase_one_mix) <= 1.0):
             raise HyperparameterError(f"phase_one_mix must be a number in [0, 1], got "

@@ -141,6 +141,11 @@ class OptimisticLSVI:
         self._expansion_on = True
         self._expansion_for: int | None = None  # the episode k it was decided for
         self.expansion_episodes = 0
+        # expansion_patience: per h, every (s, candidate) ever in A^k_h(s) at an episode's
+        # start; the episodes that could expand since that set last grew; its growths
+        self._ever_admitted: dict[int, np.ndarray] = {}
+        self.since_growth = 0
+        self.safe_set_growths = 0
         # finite states, per h: <phi, w> + b^k_h of every candidate, fixed between plans
         # (kept with the w it was computed from: a plan replaces w^k_h)
         self._q_base: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -240,15 +245,43 @@ class OptimisticLSVI:
         most H of regret each, add at most H c sqrt(K) (the sqrt(K) of Theorems 5.1 and 5.4).
         Decided once per episode, before it is played (or evaluated by plan_if_due)."""
         budget = getattr(self.config, "expansion_budget", None)
-        if (budget is None or self._expansion_for == self.k or not self.safe
-                or not getattr(self.config, "safe_set_expansion", False)):
+        patience = getattr(self.config, "expansion_patience", None)
+        if ((budget is None and patience is None) or self._expansion_for == self.k
+                or not self.safe or not getattr(self.config, "safe_set_expansion", False)):
             return
         self._expansion_for = self.k
-        on = self.expansion_episodes < float(budget) * math.sqrt(self.k - self.k_prime + 1)
+        on = True
+        if budget is not None:
+            on = self.expansion_episodes < float(budget) * math.sqrt(self.k - self.k_prime + 1)
+        if patience is not None:
+            # expansion_patience P: at most P episodes that could expand between two
+            # growths of the set of candidates ever admitted (finite, so a bound in K)
+            if self._safe_set_grew():
+                self.since_growth = 0
+                self.safe_set_growths += 1
+            on = on and self.since_growth < int(patience)
+            self.since_growth += int(on)
         if on != self._expansion_on:
             self._expansion_on = on
             self._parameters_changed()  # the greedy rows were computed under the other rule
         self.expansion_episodes += int(on)
+
+    def _safe_set_grew(self) -> bool:
+        """Whether some candidate (h, s, a) is in A^k_h(s) now for the first time in the
+        run (finite states; the membership the episode about to start plays by)."""
+        grew = False
+        for h in range(self.H):
+            _, adm = self._greedy_row(h)
+            admitted = adm & self._stacked_candidates(h).valid
+            admitted[:, 0] = False  # a0, not a member of A^k_h(s)
+            ever = self._ever_admitted.get(h)
+            if ever is None:
+                ever = self._ever_admitted[h] = np.zeros_like(admitted)
+            new = admitted & ~ever
+            if new.any():
+                ever |= new
+                grew = True
+        return grew
 
     @property
     def _sphere_steps(self) -> bool:
@@ -481,11 +514,11 @@ class OptimisticLSVI:
         at s1 then; with no data pi_1 is the same either way)."""
         if not self._resolved or self.k < self.k_prime:
             return False
-        self._schedule_expansion()
-        if not self._should_plan():
-            return False
-        self._plan()
-        return True
+        planned = self._should_plan()
+        if planned:
+            self._plan()
+        self._schedule_expansion()  # after the plan, as run_episode decides it
+        return planned
 
     def bonus_profile(self, state: Any, h: int) -> dict[str, np.ndarray]:
         """The optimism bonuses over the candidates at (s, h), a0 first (line 12).

@@ -129,6 +129,10 @@ class NCSLSVI(OptimisticLSVI):
                 f"exploration_action_along; {type(self.problem).__name__} has "
                 + ("no finite state space" if self._n_states is None
                    else "no exploration_action_along") + " (use 'admitted')")
+        if self.config.expansion_patience is not None and self._n_states is None:
+            raise HyperparameterError(
+                "expansion_patience needs a finite state space (a Discrete observation "
+                f"space); {type(self.problem).__name__} has none")
         rule = getattr(self.config, "phase_one", "uniform")
         if (rule != "uniform" and self.config.k_prime != 0
                 and not callable(getattr(self.problem, "exploration_action_along", None))):
