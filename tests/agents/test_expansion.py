@@ -245,14 +245,16 @@ def test_expansion_budget_bad_values_are_one_line():
 
 
 # ------------------------------------- expansion_patience: P episodes after the last growth
-def test_expansion_patience_stops_p_episodes_after_the_safe_set_last_grew(monkeypatch):
+@pytest.mark.parametrize("budget", [None, 0.5])
+def test_expansion_patience_stops_p_episodes_after_the_safe_set_last_grew(monkeypatch, budget):
     monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
     from safelsvi.agents import make_agent
     patience, k_prime, episodes = 3, 30, 300
     env = LinearMDPEnv(n_states=5, seed=2)
     agent = make_agent(env, "ncs-lsvi", episodes=episodes, rng=np.random.default_rng(1),
                        k_prime=k_prime, safe_set_expansion=True, expansion_step="sphere",
-                       expansion_patience=patience, update_schedule="doubling", **FAST)
+                       expansion_patience=patience, expansion_budget=budget,
+                       update_schedule="doubling", **FAST)
     env.reset(seed=4)
     ever: set[tuple[int, int, int]] = set()
     since, spent, growths, probing_episodes, off_probes = 0, 0, 0, 0, 0
@@ -267,7 +269,9 @@ def test_expansion_patience_stops_p_episodes_after_the_safe_set_last_grew(monkey
             if now - ever:
                 since, growths = 0, growths + 1
                 ever |= now
-            on = since < patience
+            # both limits must allow an episode; one the budget blocks spends no patience
+            j = agent.k - k_prime + 1
+            on = since < patience and (budget is None or spent < budget * np.sqrt(j))
             since, spent = since + int(on), spent + int(on)
             assert agent.expansion_episodes == spent and agent.safe_set_growths == growths
             table = agent._greedy_table()[1]

@@ -325,14 +325,15 @@ class NCSLSVIConfig(Hyperparameters):
         "a budget, so safety is untouched.  None: every episode", default=None)
     expansion_patience: int | None = _help(
         "with safe_set_expansion, on a finite state space: phase-2 episode k may expand "
-        "only while fewer than expansion_patience episodes that could expand have passed "
-        "since the safe set last grew (a candidate (h, s, a) in A^k_h(s) at the start of an "
-        "episode for the first time in the run).  Expansion stops where its probes no "
-        "longer certify anything, and resumes when the data admit a new candidate; each "
-        "candidate is first admitted once, so expansion's episodes number at most "
-        "expansion_patience (1 + H S N) over any K (N candidates per state).  The actions "
-        "played are the same kinds as without it, so safety is untouched.  None: no such "
-        "limit (it combines with expansion_budget: both must allow an episode)", default=None)
+        "only while fewer than expansion_patience episodes that could expand (allowed by "
+        "expansion_budget too, if set) have passed since the safe set last grew (a "
+        "candidate (h, s, a) in A^k_h(s) at the start of an episode for the first time in "
+        "the run; that episode is the first of the P).  So expansion stops once P such "
+        "episodes pass with no new admission, and resumes at the next one; each candidate "
+        "is first admitted once, so expansion's episodes number at most expansion_patience "
+        "(1 + H S N) over any K (N: the most candidates of a state, a0 excluded).  The "
+        "actions played are the same kinds as without it, so safety is untouched.  None: "
+        "no such limit", default=None)
     phase_one: str = _help(
         "where phase 1 steps in D^eps(s) (lines 3-5): 'uniform' (the paper: a uniform point "
         "of the eps-sphere); 'widest' (a G-optimal design: toward the candidate of largest "

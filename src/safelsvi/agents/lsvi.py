@@ -243,7 +243,10 @@ class OptimisticLSVI:
         """``expansion_budget`` c: phase-2 episode j (1-based) may expand only while the
         episodes that could expand number fewer than c sqrt(j), so expansion's episodes, at
         most H of regret each, add at most H c sqrt(K) (the sqrt(K) of Theorems 5.1 and 5.4).
-        Decided once per episode, before it is played (or evaluated by plan_if_due)."""
+        ``expansion_patience`` P (finite states): besides, fewer than P episodes that could
+        expand since the safe set last grew (:meth:`_safe_set_grew`), so at most P (1 + H S N)
+        over the run.  Decided once per episode, after any plan, before it is played (or
+        evaluated by plan_if_due)."""
         budget = getattr(self.config, "expansion_budget", None)
         patience = getattr(self.config, "expansion_patience", None)
         if ((budget is None and patience is None) or self._expansion_for == self.k
