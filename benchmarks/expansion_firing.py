@@ -1,7 +1,7 @@
 """How often safe-set expansion changes the policy late in a run.
 
 ``python -m benchmarks.expansion_firing GEOMETRY D H INSTANCE_SEED [--algorithm A]
-[--episodes K] [--tail N] [--seed S] [--budget C] [--step admitted|sphere]``
+[--episodes K] [--tail N] [--seed S] [--budget C] [--patience P] [--step admitted|sphere]``
 
 One run of an instance of ``safelsvi.studies.linear_benchmark``'s family at the linear
 preset's optimism (beta_1_scale 1e-4, nu_scale 0.1) with ``safe_set_expansion=True``.  In
@@ -9,7 +9,9 @@ each of the last ``--tail`` episodes, pi_k is computed twice at the same paramet
 expansion and with line 13's argmax.  Printed: the fraction of those episodes in which the
 two tables differ at some (s, h) (``fired``) and at a state the episode visits
 (``fired_on_path``: what the episode plays changed), the mean regret per episode over the
-tail, and that divided by V*.  A diagnosis of the sixth exploration study (expansion that
+tail, and that divided by V*; the episodes that could expand (``expansion_episodes``), and
+with ``--patience`` the growths of the set of candidates ever admitted and the episode of the
+last one (``last_growth``).  A diagnosis of the sixth exploration study (expansion that
 never stops); the default learning seed 9000 lies outside every seed set of the library.
 """
 
@@ -46,18 +48,21 @@ class _Recorder:
 
 def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: str = "ncs-lsvi",
            episodes: int = 5000, tail: int = 500, seed: int = 9000, budget: float | None = None,
-           step: str = "sphere") -> dict[str, float]:
+           step: str = "sphere", patience: int | None = None) -> dict[str, float]:
     """The fraction of the last ``tail`` episodes whose pi_k expansion changed, and the
     tail's regret per episode / V*."""
     inst = lb.Instance(geometry, d, horizon, instance_seed)
     env = LinearMDPEnv(**inst.env_kwargs)
     base = dict(lb._algorithms(geometry))[algorithm]
     extra = {} if budget is None else {"expansion_budget": budget}
+    if patience is not None:
+        extra["expansion_patience"] = patience
     agent = make_agent(env, algorithm, episodes=episodes, rng=np.random.default_rng(seed),
                        preset="practical", **base, beta_1_scale=1e-4, nu_scale=0.1,
                        safe_set_expansion=True, expansion_step=step, **extra)
     env.reset(seed=seed + 1)
     fired, on_path, regret = [], [], []
+    last_growth = -1
     visited: list[int] = []
     recorder = _Recorder(env, visited)
     for k in range(episodes):
@@ -72,13 +77,20 @@ def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: s
             agent._parameters_changed()
             fired.append(not np.array_equal(played, argmax))
         visited.clear()
+        growths = agent.safe_set_growths
         regret.append(agent.run_episode(recorder)["regret"])
+        if agent.safe_set_growths > growths:
+            last_growth = k
         if len(fired) > len(on_path):  # the states this episode visited, step by step
             on_path.append(any(not np.array_equal(played[h, s], argmax[h, s])
                                for h, s in enumerate(visited[:agent.H])))
     out = {"fired": float(np.mean(fired)) if fired else float("nan"),
            "fired_on_path": float(np.mean(on_path)) if on_path else float("nan"),
-           "tail_regret": float(np.mean(regret[-tail:]))}
+           "tail_regret": float(np.mean(regret[-tail:])),
+           "expansion_episodes": float(agent.expansion_episodes)}
+    if patience is not None:
+        out["growths"] = float(agent.safe_set_growths)
+        out["last_growth"] = float(last_growth)
     v_star = getattr(env, "optimal_value", None)
     if callable(v_star):
         out["tail_regret_over_v_star"] = out["tail_regret"] / float(v_star())
@@ -96,10 +108,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tail", type=int, default=500)
     parser.add_argument("--seed", type=int, default=9000)
     parser.add_argument("--budget", type=float, default=None)
+    parser.add_argument("--patience", type=int, default=None)
     parser.add_argument("--step", default="sphere", choices=("admitted", "sphere"))
     args = parser.parse_args(argv)
     out = firing(args.geometry, args.d, args.horizon, args.instance_seed, args.algorithm,
-                 args.episodes, args.tail, args.seed, args.budget, args.step)
+                 args.episodes, args.tail, args.seed, args.budget, args.step, args.patience)
     print(" ".join(f"{k}={v:.4g}" for k, v in out.items()))
 
 
