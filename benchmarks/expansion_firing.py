@@ -66,6 +66,7 @@ def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: s
     visited: list[int] = []
     recorder = _Recorder(env, visited)
     for k in range(episodes):
+        growths = agent.safe_set_growths  # plan_if_due below may count episode k's growth
         if k >= max(agent.k_prime, episodes - tail):
             agent.plan_if_due()
             played = agent._greedy_table()[1].copy()
@@ -77,7 +78,6 @@ def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: s
             agent._parameters_changed()
             fired.append(not np.array_equal(played, argmax))
         visited.clear()
-        growths = agent.safe_set_growths
         regret.append(agent.run_episode(recorder)["regret"])
         if agent.safe_set_growths > growths:
             last_growth = k

@@ -179,7 +179,7 @@ def test_expansion_firing_sees_expansion_and_its_budget():
     assert held["fired"] == 0.0  # one expansion episode, before the tail
     assert 0.0 <= held["tail_regret_over_v_star"] <= 1.0
     # a patience of 1: expansion only in the episodes that open with a growth
-    short = firing("star", 6, 3, 101, episodes=300, tail=50, patience=1)
+    short = firing("star", 6, 3, 101, episodes=300, tail=300, patience=1)  # every k
     assert 0 < short["expansion_episodes"] == short["growths"] <= 3 * 10 * 20
     assert 0 <= short["last_growth"] < 300
 
