@@ -173,6 +173,12 @@ LINEAR_PROVENANCE: dict[str, Any] = {
                       "difference_ci95": [-0.0006, 0.0007], "pairs": 57},
          "outcome": "not adopted: the held-out difference's 95% CI holds 0 (the rule "
                     "declared before it ran, docs/benchmarks.md)"},
+        {"study": "benchmarks/exploration_study.py --grid expansion-patience",
+         "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                    "exploration_tuning_expansion_patience --grid expansion-patience --seeds 3",
+         "scores": {"expansion_step='sphere', expansion_patience=100": 0.0441,
+                    "expansion_step='sphere', expansion_patience=1000": 0.0493},
+         "outcome": "the linear preset selected (4.33%): not evaluated held out, by the rule"},
     ],
     # the default of a problem that declares linear_mdp = True (default_preset); elsewhere
     # the practical preset stays, for this reason
