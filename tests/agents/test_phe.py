@@ -78,3 +78,33 @@ def test_bad_phe_settings_are_refused():
         NCSLSVI(LinearMDPEnv(), exploration="thompson")
     with pytest.raises(HyperparameterError, match="phe_samples"):
         NCSLSVI(LinearMDPEnv(), exploration="phe", phe_samples=0)
+
+
+@pytest.mark.parametrize("schedule", ["every", "doubling"])
+def test_plan_if_due_shows_the_policy_played_and_does_not_change_the_run(schedule):
+    """Evaluating pi_k between episodes (plan_if_due, as the diagnostics do) plans once for
+    episode k: the episode does not plan again (LSVI-PHE would draw new offsets), so the
+    policy evaluated is the one played and the run is the run without the evaluation."""
+    from safelsvi.agents import make_agent
+    kw = dict(k_prime=20, exploration="phe", phe_samples=3, update_schedule=schedule, **FAST)
+
+    def run(observe: bool):
+        env = LinearMDPEnv(seed=4, n_states=6)
+        agent = make_agent(env, "ncs-lsvi", episodes=80, rng=np.random.default_rng(3), **kw)
+        env.reset(seed=5)
+        regrets, shown = [], []
+        for _ in range(80):
+            value = None
+            if observe and agent.k >= 20:
+                agent.plan_if_due()
+                value = env.policy_value(agent.greedy_policy())
+            row = agent.run_episode(env)
+            regrets.append(row["regret"])
+            if value is not None:
+                shown.append(row["policy_value"] - value)
+        return np.array(regrets), np.array(shown)
+
+    plain, _ = run(False)
+    watched, gaps = run(True)
+    assert np.array_equal(plain, watched)
+    assert len(gaps) == 60 and np.max(np.abs(gaps)) <= 1e-12
