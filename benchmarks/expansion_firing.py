@@ -11,7 +11,9 @@ two tables differ at some (s, h) (``fired``) and at a state the episode visits
 (``fired_on_path``: what the episode plays changed), the mean regret per episode over the
 tail, and that divided by V*; the episodes that could expand (``expansion_episodes``), and
 with ``--patience`` the growths of the set of candidates ever admitted and the episode of the
-last one (``last_growth``).  A diagnosis of the sixth exploration study (expansion that
+last one (``last_growth``); with ``--trace``, expansion's target at s1 (h = 1)
+every ``--trace`` episodes: its width beta_2 ||x_t||_{(Lambda^gamma)^-1} and its margin
+tau - tau0 - <x_t, gamma^k> (admitted once the width is below the margin).  A diagnosis of the sixth exploration study (expansion that
 never stops); the default learning seed 9000 lies outside every seed set of the library.
 """
 
@@ -21,7 +23,7 @@ import argparse
 
 import numpy as np
 
-from safelsvi.agents import make_agent
+from safelsvi.agents import make_agent, planner
 from safelsvi.envs.linear_mdp import LinearMDPEnv
 from safelsvi.studies import linear_benchmark as lb
 
@@ -46,9 +48,28 @@ class _Recorder:
         return getattr(self._env, name)
 
 
+def _target_at_start(agent, s1: int) -> tuple[int, float, float]:
+    """Expansion's target at (s1, h = 1) under the current parameters (whether or not
+    expansion is on): its index, width beta_2 ||x_t|| and margin to the first constraint's
+    upper bound (-1, NaN, NaN where no plausibly safe candidate beats the admitted ones)."""
+    stack, p = agent._stacked_candidates(0), agent._params(0)
+    # Q^k_1 and A^k_1 of every candidate (expansion on or not)
+    q, adm = planner.evaluate(stack.phi, stack.valid, stack.upper, stack.lower, p,
+                              agent._bonus_beta, agent.planner.nu_at(stack.upper, stack.lower),
+                              agent.H, agent.safe, x=stack.x, one_sided=stack.one_sided)
+    gain, x_t, _ = planner._expansion_target(q[s1], adm[s1], stack.phi[s1], stack.valid[s1],
+                                             stack.upper[s1], stack.lower[s1], p)
+    if not gain:
+        return -1, float("nan"), float("nan")
+    target = int(np.argmax(np.all(stack.phi[s1] - stack.phi[s1, :1] == x_t, axis=-1)))
+    width = float(planner.safety_width(x_t, p))
+    return target, width, float(stack.upper[s1][0] - x_t @ p.gamma[:, 0])
+
+
 def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: str = "ncs-lsvi",
            episodes: int = 5000, tail: int = 500, seed: int = 9000, budget: float | None = None,
-           step: str = "sphere", patience: int | None = None) -> dict[str, float]:
+           step: str = "sphere", patience: int | None = None, trace: int = 0,
+           traced: list[tuple[int, int, float, float]] | None = None) -> dict[str, float]:
     """The fraction of the last ``tail`` episodes whose pi_k expansion changed, and the
     tail's regret per episode / V*."""
     inst = lb.Instance(geometry, d, horizon, instance_seed)
@@ -77,6 +98,10 @@ def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: s
             agent._expansion_on = was_on
             agent._parameters_changed()
             fired.append(not np.array_equal(played, argmax))
+        if trace and k >= agent.k_prime and k % trace == 0 \
+                and traced is not None:
+            agent.plan_if_due()
+            traced.append((k, *_target_at_start(agent, int(env.start_state))))
         visited.clear()
         regret.append(agent.run_episode(recorder)["regret"])
         if agent.safe_set_growths > growths:
@@ -110,9 +135,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--budget", type=float, default=None)
     parser.add_argument("--patience", type=int, default=None)
     parser.add_argument("--step", default="sphere", choices=("admitted", "sphere"))
+    parser.add_argument("--trace", type=int, default=0, metavar="N",
+                        help="print expansion's target at s1 every N episodes (sphere)")
     args = parser.parse_args(argv)
+    traced: list[tuple[int, int, float, float]] = []
     out = firing(args.geometry, args.d, args.horizon, args.instance_seed, args.algorithm,
-                 args.episodes, args.tail, args.seed, args.budget, args.step, args.patience)
+                 args.episodes, args.tail, args.seed, args.budget, args.step, args.patience,
+                 args.trace, traced)
+    for k, target, width, margin in traced:
+        print(f"k={k} target={target} width={width:.4g} margin={margin:.4g}")
     print(" ".join(f"{k}={v:.4g}" for k, v in out.items()))
 
 

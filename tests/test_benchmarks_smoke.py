@@ -182,6 +182,13 @@ def test_expansion_firing_sees_expansion_and_its_budget():
     short = firing("star", 6, 3, 101, episodes=300, tail=300, patience=1)  # every k
     assert 0 < short["expansion_episodes"] == short["growths"] <= 3 * 10 * 20
     assert 0 <= short["last_growth"] < 300
+    # the target at s1 is plausibly safe and not admitted: -width <= margin < width
+    traced = []
+    firing("local-point", 6, 3, 101, episodes=200, tail=10, patience=100, trace=50,
+           traced=traced)
+    assert [k for k, *_ in traced] == [100, 150]  # phase 2 only (K' = 100)
+    for _, target, width, margin in traced:
+        assert target == -1 or (target > 0 and 0 < width and abs(margin) <= width)
 
 
 def test_compare_tails_reads_both_kinds_of_table(tmp_path):
