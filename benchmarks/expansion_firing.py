@@ -1,7 +1,8 @@
 """How often safe-set expansion changes the policy late in a run.
 
 ``python -m benchmarks.expansion_firing GEOMETRY D H INSTANCE_SEED [--algorithm A]
-[--episodes K] [--tail N] [--seed S] [--budget C] [--patience P] [--step admitted|sphere]``
+[--episodes K] [--tail N] [--seed S] [--budget C] [--patience P] [--step admitted|sphere]
+[--target plausible|estimated] [--trace N]``
 
 One run of an instance of ``safelsvi.studies.linear_benchmark``'s family at the linear
 preset's optimism (beta_1_scale 1e-4, nu_scale 0.1) with ``safe_set_expansion=True``.  In
@@ -58,7 +59,8 @@ def _target_at_start(agent, s1: int) -> tuple[int, float, float]:
                               agent._bonus_beta, agent.planner.nu_at(stack.upper, stack.lower),
                               agent.H, agent.safe, x=stack.x, one_sided=stack.one_sided)
     gain, x_t, _ = planner._expansion_target(q[s1], adm[s1], stack.phi[s1], stack.valid[s1],
-                                             stack.upper[s1], stack.lower[s1], p)
+                                             stack.upper[s1], stack.lower[s1], p,
+                                             agent._estimated_target)
     if not gain:
         return -1, float("nan"), float("nan")
     target = int(np.argmax(np.all(stack.phi[s1] - stack.phi[s1, :1] == x_t, axis=-1)))
@@ -69,6 +71,7 @@ def _target_at_start(agent, s1: int) -> tuple[int, float, float]:
 def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: str = "ncs-lsvi",
            episodes: int = 5000, tail: int = 500, seed: int = 9000, budget: float | None = None,
            step: str = "sphere", patience: int | None = None, trace: int = 0,
+           target: str = "plausible",
            traced: list[tuple[int, int, float, float]] | None = None) -> dict[str, float]:
     """The fraction of the last ``tail`` episodes whose pi_k expansion changed, and the
     tail's regret per episode / V*."""
@@ -78,6 +81,8 @@ def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: s
     extra = {} if budget is None else {"expansion_budget": budget}
     if patience is not None:
         extra["expansion_patience"] = patience
+    if target != "plausible":
+        extra["expansion_target"] = target
     agent = make_agent(env, algorithm, episodes=episodes, rng=np.random.default_rng(seed),
                        preset="practical", **base, beta_1_scale=1e-4, nu_scale=0.1,
                        safe_set_expansion=True, expansion_step=step, **extra)
@@ -135,13 +140,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--budget", type=float, default=None)
     parser.add_argument("--patience", type=int, default=None)
     parser.add_argument("--step", default="sphere", choices=("admitted", "sphere"))
+    parser.add_argument("--target", default="plausible", choices=("plausible", "estimated"))
     parser.add_argument("--trace", type=int, default=0, metavar="N",
                         help="print expansion's target at s1 every N episodes (sphere)")
     args = parser.parse_args(argv)
     traced: list[tuple[int, int, float, float]] = []
     out = firing(args.geometry, args.d, args.horizon, args.instance_seed, args.algorithm,
                  args.episodes, args.tail, args.seed, args.budget, args.step, args.patience,
-                 args.trace, traced)
+                 args.trace, args.target, traced)
     for k, target, width, margin in traced:
         print(f"k={k} target={target} width={width:.4g} margin={margin:.4g}")
     print(" ".join(f"{k}={v:.4g}" for k, v in out.items()))

@@ -66,6 +66,15 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     below the sixth's selected setting (the default on a linear MDP, 4.33%), and replaces the
     default only if its held-out score is below the default's and the 95% bootstrap CI over
     the pairs of the mean per-pair difference lies below 0;
+  - ``expansion-target`` (the tenth, declared after the ninth's map and its trace: at Local
+    Point d = 16 expansion's target at s1 is predicted unsafe, its margin negative, from
+    episode 2000 on, and the probes chase it to the end): the sixth's sphere expansion with
+    ``expansion_target="estimated"`` (only candidates whose point estimate is within the
+    bounds are targets), without a limit and with the ninth's P = 100, on the sixth's
+    problems and seeds; its winner by the rule is evaluated held out only if its score is
+    below the sixth's selected setting (the default on a linear MDP, 4.33%), and replaces the
+    default only if its held-out score is below the default's and the 95% bootstrap CI over
+    the pairs of the mean per-pair difference lies below 0;
   - ``expansion-step`` (the sixth, declared after the information floor of
     ``safelsvi.studies.diagnostics --family floor`` had shown the safety radius alone
     forcing no price above 1% at 5000 episodes on the evaluation split, and a single
@@ -137,8 +146,11 @@ GRID8_PHASE_ONE = (("uniform", None), ("plausible", 1.0))
 #: the ninth study: the sixth's sphere expansion held to expansion_patience P episodes
 #: without a new admission (100: about the seventh's c = 1 over a run; 1000: twice the tail)
 GRID9_PATIENCE = (100, 1000)
+#: the tenth study: the sixth's sphere expansion aimed only at candidates the data could
+#: admit (expansion_target="estimated"), without a limit and with the ninth's P = 100
+GRID10_PATIENCE = (None, 100)
 GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one", "expansion-step",
-         "expansion-budget", "phase-one-linear", "expansion-patience")
+         "expansion-budget", "phase-one-linear", "expansion-patience", "expansion-target")
 #: hyperparameters of NCS-LSVI's phase 1, which SLUCB-QVI (K' = 0) does not have
 PHASE_ONE_KEYS = ("k_prime", "phase_one", "phase_one_mix")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
@@ -207,6 +219,14 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
         sphere = {"safe_set_expansion": True, "expansion_step": "sphere"}
         return [(f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g} expansion sphere patience={n}",
                  {**base, **sphere, "expansion_patience": n}) for n in GRID9_PATIENCE]
+    if grid == "expansion-target":
+        base = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
+        aimed = {"safe_set_expansion": True, "expansion_step": "sphere",
+                 "expansion_target": "estimated"}
+        return [(f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g} expansion sphere estimated"
+                 + ("" if n is None else f" patience={n}"),
+                 {**base, **aimed, **({} if n is None else {"expansion_patience": n})})
+                for n in GRID10_PATIENCE]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 
@@ -230,6 +250,8 @@ def _signature(hyper: dict[str, Any]) -> tuple[Any, ...]:
             None if hyper.get("expansion_budget") is None
             else round(float(hyper["expansion_budget"]), 12),
             hyper.get("expansion_patience"),
+            hyper.get("expansion_target", "plausible") if hyper.get("safe_set_expansion")
+            else None,
             hyper.get("phase_one", "uniform"),
             None if hyper.get("phase_one", "uniform") == "uniform"
             else round(float(hyper.get("phase_one_mix", 0.5)), 12))

@@ -250,3 +250,9 @@ def test_expansion_patience_grid_tells_its_settings_apart():
     assert len(signatures) == 3
     runs = es.spec(False, 10, "tuning", grid, (1000, 1001, 1002)).runs
     assert len(runs) == 3 * (12 + 12 + 12) * 2  # every algorithm expands: none is shared
+    # the tenth: the same two limits (none, P = 100) aimed at estimated targets only
+    tenth = dict(es.settings("expansion-target"))
+    assert [h.get("expansion_patience") for h in tenth.values()] == [None, 100]
+    assert all(h["expansion_target"] == "estimated" for h in tenth.values())
+    signatures |= {es._signature(h) for h in tenth.values()}
+    assert len(signatures) == 5

@@ -16,9 +16,10 @@ from safelsvi.envs.merge import MergeEnv
 FAST = {"beta_2_form": "logdet", "lam": 0.05}
 
 
-def _slow_target(q, adm, x, valid, upper, lower, p):
+def _slow_target(q, adm, x, valid, upper, lower, p, estimated=False):
     """Expansion's target for one state, written out: the plausibly safe candidate outside
-    the safe set of largest Q (None if there is none), and its Q."""
+    the safe set of largest Q (None if there is none), and its Q; with ``estimated``, only
+    among those whose point estimate is within the bounds."""
     g = p.g_inverse
     target, q_target = None, -np.inf
     for i in range(len(q)):
@@ -26,18 +27,21 @@ def _slow_target(q, adm, x, valid, upper, lower, p):
         pred = x[i] @ p.gamma
         plausible = all(pred[j] - w <= upper[j] and pred[j] + w >= lower[j]
                         for j in range(len(upper)))
+        if estimated:
+            plausible = plausible and all(lower[j] <= pred[j] <= upper[j]
+                                          for j in range(len(upper)))
         if valid[i] and not adm[i] and plausible and q[i] > q_target:
             target, q_target = i, q[i]
     return target, q_target
 
 
-def _slow_choice(q, adm, phi, valid, upper, lower, p):
+def _slow_choice(q, adm, phi, valid, upper, lower, p, estimated=False):
     """The rule of planner.choose written out for one state, candidate by candidate."""
     n = len(q)
     best = max((i for i in range(n) if adm[i]), key=lambda i: q[i])
     x = [phi[i] - phi[0] for i in range(n)]
     g = p.g_inverse
-    target, q_target = _slow_target(q, adm, x, valid, upper, lower, p)
+    target, q_target = _slow_target(q, adm, x, valid, upper, lower, p, estimated)
     if target is None or q_target <= q[best]:
         return best
     info = {i: float(x[i] @ g @ x[target]) ** 2 / (1.0 + float(x[i] @ g @ x[i]))
@@ -46,7 +50,8 @@ def _slow_choice(q, adm, phi, valid, upper, lower, p):
     return expander if info[expander] > 0.0 else best
 
 
-def test_choose_matches_the_per_state_loop_and_stays_in_the_safe_set():
+@pytest.mark.parametrize("estimated", [False, True])
+def test_choose_matches_the_per_state_loop_and_stays_in_the_safe_set(estimated):
     rng = np.random.default_rng(0)
     d, n, m, states = 4, 9, 1, 200
     expanded = 0
@@ -61,12 +66,12 @@ def test_choose_matches_the_per_state_loop_and_stays_in_the_safe_set():
         upper = np.full((states, m), 0.5) + rng.random((states, m))
         lower = np.full((states, m), -np.inf)
         q, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True)
-        fast = choose(q, adm, phi, valid, upper, lower, p, True)
+        fast = choose(q, adm, phi, valid, upper, lower, p, True, estimated)
         plain = choose(q, adm, phi, valid, upper, lower, p, False)
         assert np.array_equal(plain, np.argmax(np.where(adm, q, -np.inf), axis=1))
         for s in range(states):
             assert fast[s] == _slow_choice(q[s], adm[s], phi[s], valid[s], upper[s],
-                                           lower[s], p)
+                                           lower[s], p, estimated)
             assert adm[s, fast[s]]  # never outside A^k_h(s) ∪ {a0}
         expanded += int(np.sum(fast != plain))
     assert expanded > 50  # the rule does fire on these batches
@@ -99,14 +104,14 @@ def test_bad_value_is_one_line():
 
 
 # ------------------------------------------------ expansion_step="sphere": D^eps(s) steps
-def _slow_probe(q, adm, phi, valid, upper, lower, p, radius):
+def _slow_probe(q, adm, phi, valid, upper, lower, p, radius, estimated=False):
     """sphere_probe for one state, written out: the target of choose, every admitted
     candidate's Sherman-Morrison reduction of its width, and the reduction of the point of
     norm ``radius`` along (Lambda + r^2 I)^-1 x_t."""
     n, g = len(q), p.g_inverse
     x = [phi[i] - phi[0] for i in range(n)]
     best_q = max(q[i] for i in range(n) if adm[i])
-    target, q_target = _slow_target(q, adm, x, valid, upper, lower, p)
+    target, q_target = _slow_target(q, adm, x, valid, upper, lower, p, estimated)
     if target is None or q_target <= best_q:
         return False, None, None
     xt = x[target]
@@ -118,7 +123,8 @@ def _slow_probe(q, adm, phi, valid, upper, lower, p, radius):
     return bool(radius > 0 and sphere > helper), u, xt
 
 
-def test_sphere_probe_matches_the_per_state_loop_and_its_direction_is_the_best():
+@pytest.mark.parametrize("estimated", [False, True])
+def test_sphere_probe_matches_the_per_state_loop_and_its_direction_is_the_best(estimated):
     from safelsvi.agents.planner import sphere_probe
     rng = np.random.default_rng(3)
     d, n, m, states = 4, 9, 1, 150
@@ -133,10 +139,11 @@ def test_sphere_probe_matches_the_per_state_loop_and_its_direction_is_the_best()
         lower = np.full((states, m), -np.inf)
         radius = rng.uniform(0.0, 2.0, size=states)
         q, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True)
-        probe, direction = sphere_probe(q, adm, phi, valid, upper, lower, p, radius)
+        probe, direction = sphere_probe(q, adm, phi, valid, upper, lower, p, radius,
+                                        estimated)
         for s in range(states):
             want, u, xt = _slow_probe(q[s], adm[s], phi[s], valid[s], upper[s], lower[s],
-                                      p, radius[s])
+                                      p, radius[s], estimated)
             assert probe[s] == want
             if want:
                 assert np.allclose(direction[s], u)
@@ -309,3 +316,36 @@ def test_expansion_patience_bad_values_are_one_line():
         NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion=True, expansion_patience=0)
     with pytest.raises(HyperparameterError, match="expansion_patience needs a finite state"):
         NCSLSVI(MergeEnv(), k_prime=1, safe_set_expansion=True, expansion_patience=5)
+
+
+# --------------------------- expansion_target="estimated": only candidates the data could admit
+def test_estimated_targets_are_fewer_and_runs_stay_safe(monkeypatch):
+    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
+    rng = np.random.default_rng(5)
+    d, n, m, states = 4, 9, 1, 300
+    a = rng.normal(size=(d, d))
+    p = Params(w=rng.normal(size=d), q_inverse=np.eye(d) * 0.5,
+               gamma=rng.normal(size=(d, m)) * 0.3, g_inverse=a @ a.T * 0.2, beta_2=0.4)
+    phi = rng.normal(size=(states, n, d))
+    valid = np.ones((states, n), dtype=bool)
+    upper = np.full((states, m), 0.1) + 0.1 * rng.random((states, m))  # tight: some
+    lower = np.full((states, m), -np.inf)  # plausible targets are predicted unsafe
+    q, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True)
+    plain = choose(q, adm, phi, valid, upper, lower, p, False)
+    wide = choose(q, adm, phi, valid, upper, lower, p, True) != plain
+    narrow = choose(q, adm, phi, valid, upper, lower, p, True, True) != plain
+    # a target predicted outside the bounds is no longer chased; some states still expand
+    assert narrow.sum() < wide.sum() and narrow.sum() > 0
+    kw = dict(k_prime=30, safe_set_expansion=True, expansion_step="sphere",
+              update_schedule="doubling", **FAST)
+    env = {"geometry": "local-point", "n_states": 5, "seed": 2}
+    both = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, **kw)
+    est = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, expansion_target="estimated",
+                **kw)
+    assert np.array_equal(both["regret"][:30], est["regret"][:30])
+    assert not np.array_equal(both["regret"], est["regret"])
+    assert est.total_violations == 0 and est["unsafe_in_safe_set"].sum() == 0
+    with pytest.raises(HyperparameterError, match="expansion_target needs safe_set_expansion"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, expansion_target="estimated")
+    with pytest.raises(HyperparameterError, match="expansion_target must be one of"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion=True, expansion_target="mean")

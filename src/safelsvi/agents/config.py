@@ -19,6 +19,7 @@ from safelsvi.validation import check_int, check_positive, check_probability, is
 
 __all__ = [
     "EXPANSION_STEPS",
+    "EXPANSION_TARGETS",
     "EXPLORATIONS",
     "PHASE_ONE_RULES",
     "UPDATE_SCHEDULES",
@@ -43,6 +44,7 @@ EXPLORATIONS = ("ucb", "phe")
 PHASE_ONE_RULES = ("uniform", "widest", "plausible")
 #: what safe_set_expansion may play: an admitted candidate, or also a point of D^eps(s)
 EXPANSION_STEPS = ("admitted", "sphere")
+EXPANSION_TARGETS = ("plausible", "estimated")
 
 
 def _help(text: str, **kwargs: Any) -> Any:
@@ -323,6 +325,13 @@ class NCSLSVIConfig(Hyperparameters):
         "so expansion adds at most H expansion_budget sqrt(K) (the order in K of the "
         "bounds of Theorems 5.1 and 5.4); the actions played are the same kinds as without "
         "a budget, so safety is untouched.  None: every episode", default=None)
+    expansion_target: str = _help(
+        "with safe_set_expansion: which candidates outside A^k_h(s) expansion aims at: "
+        "'plausible' (those plausibly safe, their lower confidence bound within the bounds) "
+        "or 'estimated' (those whose point estimate <x, gamma^k> is within the bounds too: "
+        "the ones the data could admit, not those they are about to show unsafe).  It "
+        "changes only where expansion steps, never A^k_h(s), so safety is untouched",
+        default="plausible")
     expansion_patience: int | None = _help(
         "with safe_set_expansion, on a finite state space: phase-2 episode k may expand "
         "only while fewer than expansion_patience episodes that could expand (allowed by "
@@ -382,6 +391,10 @@ class NCSLSVIConfig(Hyperparameters):
         _positive("expansion_budget", self.expansion_budget, allow_none=True)
         if self.expansion_budget is not None and self.safe_set_expansion is not True:
             raise HyperparameterError("expansion_budget needs safe_set_expansion=True, got "
+                                      f"safe_set_expansion={self.safe_set_expansion!r}")
+        _choice("expansion_target", self.expansion_target, EXPANSION_TARGETS)
+        if self.expansion_target != "plausible" and self.safe_set_expansion is not True:
+            raise HyperparameterError("expansion_target needs safe_set_expansion=True, got "
                                       f"safe_set_expansion={self.safe_set_expansion!r}")
         _integer("expansion_patience", self.expansion_patience, 1, allow_none=True)
         if self.expansion_patience is not None and self.safe_set_expansion is not True:

@@ -289,6 +289,12 @@ class OptimisticLSVI:
         return grew
 
     @property
+    def _estimated_target(self) -> bool:
+        """Expansion aims only at candidates whose point estimate is within the bounds
+        (``expansion_target="estimated"``)."""
+        return getattr(self.config, "expansion_target", "plausible") == "estimated"
+
+    @property
     def _sphere_steps(self) -> bool:
         """Expansion may step on D^eps(s) (``expansion_step="sphere"``, finite states)."""
         return (self._expansion and self._n_states is not None
@@ -358,7 +364,8 @@ class OptimisticLSVI:
             q, adm = self._greedy_arrays(cands, h)
             if self._expansion:  # the parameters only where the rule needs them
                 i = int(choose(q, adm, cands.phi, np.ones(len(q), dtype=bool), cands.upper,
-                               cands.lower, self.planner.params(h), True))
+                               cands.lower, self.planner.params(h), True,
+                               self._estimated_target))
             else:
                 i = int(np.argmax(np.where(adm, q, -np.inf)))
             hit = self._greedy_memo[key] = (i, adm, cands.actions[i])
@@ -381,7 +388,7 @@ class OptimisticLSVI:
                           self._bonus_beta, self.planner.nu_at(stack.upper, stack.lower), self.H,
                           self.safe, base=base, x=stack.x, one_sided=stack.one_sided)
         best = choose(q, adm, stack.phi, stack.valid, stack.upper, stack.lower, params,
-                      self._expansion)
+                      self._expansion, self._estimated_target)
         if self._sphere_steps:  # _probe_row ranks the same Q
             self._probe_q[h] = q
         row = self._greedy_rows[h] = (best, adm)
@@ -404,7 +411,7 @@ class OptimisticLSVI:
         radius = np.maximum(np.minimum(eps, slack / self.S) if self.S > 0
                             else np.full(len(slack), eps), 0.0)
         probe, direction = sphere_probe(q, adm, stack.phi, stack.valid, stack.upper,
-                                        stack.lower, params, radius)
+                                        stack.lower, params, radius, self._estimated_target)
         actions = stack.actions[np.arange(len(best)), best].copy()
         for s in np.flatnonzero(probe):
             action = self.problem.exploration_action_along(int(s), h, float(radius[s]),

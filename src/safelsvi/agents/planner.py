@@ -105,10 +105,12 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
 
 
 def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
-                      valid: np.ndarray, upper: np.ndarray, lower: np.ndarray, p: Params
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      valid: np.ndarray, upper: np.ndarray, lower: np.ndarray, p: Params,
+                      estimated: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Expansion's target t at each state, shared by :func:`choose` and
-    :func:`sphere_probe`: the plausibly safe candidate outside A^k_h(s) of largest Q.
+    :func:`sphere_probe`: the plausibly safe candidate outside A^k_h(s) of largest Q (with
+    ``estimated``, ``expansion_target="estimated"``: only those whose point estimate
+    <x, gamma^k> is within the bounds, the ones the data could admit).
 
     Returns (gain (...,): t's Q beats every admitted one; x_t (..., d); info (..., N): each
     candidate's Sherman-Morrison reduction (x_a^T Lambda^-1 x_t)^2 / (1 + x_a^T Lambda^-1
@@ -118,6 +120,9 @@ def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
     pred = x @ p.gamma
     plausible = (valid & ~admissible & np.all((pred - w <= upper[..., None, :])
                                               & (pred + w >= lower[..., None, :]), axis=-1))
+    if estimated:
+        plausible &= np.all((pred <= upper[..., None, :]) & (pred >= lower[..., None, :]),
+                            axis=-1)
     q_target = np.where(plausible, q, -np.inf)
     target = np.argmax(q_target, axis=-1)
     gain = (np.take_along_axis(q_target, target[..., None], axis=-1)[..., 0]
@@ -129,7 +134,8 @@ def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
 
 
 def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.ndarray,
-           upper: np.ndarray, lower: np.ndarray, p: Params, expansion: bool) -> np.ndarray:
+           upper: np.ndarray, lower: np.ndarray, p: Params, expansion: bool,
+           estimated: bool = False) -> np.ndarray:
     """Line 13: the index of argmax over A^k_h(s) ∪ {a0} of Q^k_h(s, .), shape (...).
 
     With ``expansion`` (``safe_set_expansion=True``), where the best *plausibly safe*
@@ -146,7 +152,7 @@ def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.nda
     best = np.argmax(np.where(admissible, q, -np.inf), axis=-1)
     if not expansion:
         return best
-    gain, _, info = _expansion_target(q, admissible, phi, valid, upper, lower, p)
+    gain, _, info = _expansion_target(q, admissible, phi, valid, upper, lower, p, estimated)
     info = np.where(admissible, info, -np.inf)
     expander = np.argmax(info, axis=-1)
     useful = np.take_along_axis(info, expander[..., None], axis=-1)[..., 0] > 0.0
@@ -155,7 +161,8 @@ def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.nda
 
 def sphere_probe(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.ndarray,
                  upper: np.ndarray, lower: np.ndarray, p: Params,
-                 radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                 radius: np.ndarray, estimated: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Where the expansion of :func:`choose` should step on D^eps(s) instead
     (``expansion_step="sphere"``), and the direction, batched over states.
 
@@ -170,7 +177,7 @@ def sphere_probe(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: 
     Returns (probe (...,), direction (..., d)).  Every such step has ||x|| <= r(s), so it
     is safe by phase 1's argument (Cauchy-Schwarz, Section 4), whatever its direction.
     """
-    gain, x_t, info = _expansion_target(q, admissible, phi, valid, upper, lower, p)
+    gain, x_t, info = _expansion_target(q, admissible, phi, valid, upper, lower, p, estimated)
     helper = np.max(np.where(admissible, info, -np.inf), axis=-1)
     g = p.g_inverse
     a = x_t @ g  # Lambda^-1 x_t (symmetric inverse)
