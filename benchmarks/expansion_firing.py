@@ -52,8 +52,12 @@ class _Recorder:
 def _target_at_start(agent, s1: int) -> tuple[int, float, float]:
     """Expansion's target at (s1, h = 1) under the current parameters (whether or not
     expansion is on): its index, width beta_2 ||x_t|| and margin to the first constraint's
-    upper bound (-1, NaN, NaN where no plausibly safe candidate beats the admitted ones)."""
+    upper bound (-1, NaN, NaN where no target beats the admitted ones).  The margin is to
+    the first constraint's upper bound: LinearMDP-v0 has one, one-sided."""
     stack, p = agent._stacked_candidates(0), agent._params(0)
+    if stack.upper.shape[-1] != 1:
+        raise ValueError("the trace reads one constraint; this problem has "
+                         f"{stack.upper.shape[-1]}")
     # Q^k_1 and A^k_1 of every candidate (expansion on or not)
     q, adm = planner.evaluate(stack.phi, stack.valid, stack.upper, stack.lower, p,
                               agent._bonus_beta, agent.planner.nu_at(stack.upper, stack.lower),

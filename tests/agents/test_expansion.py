@@ -349,3 +349,28 @@ def test_estimated_targets_are_fewer_and_runs_stay_safe(monkeypatch):
         NCSLSVI(LinearMDPEnv(), k_prime=1, expansion_target="estimated")
     with pytest.raises(HyperparameterError, match="expansion_target must be one of"):
         NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion=True, expansion_target="mean")
+
+
+def test_estimated_targets_with_two_sided_bounds_match_the_per_state_loop():
+    """Two constraints with finite bounds on both sides: the point estimate must be within
+    [lower, upper] for every constraint (the loop of _slow_target)."""
+    rng = np.random.default_rng(11)
+    d, n, m, states = 4, 9, 2, 400
+    differ = 0
+    for _ in range(3):
+        a = rng.normal(size=(d, d))
+        p = Params(w=rng.normal(size=d), q_inverse=np.eye(d) * 0.5,
+                   gamma=rng.normal(size=(d, m)) * 0.3, g_inverse=a @ a.T * 0.05, beta_2=0.4)
+        phi = rng.normal(size=(states, n, d))
+        valid = np.ones((states, n), dtype=bool)
+        upper = 0.5 + 0.5 * rng.random((states, m))
+        lower = -0.5 - 0.5 * rng.random((states, m))
+        q, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True, one_sided=False)
+        for estimated in (False, True):
+            fast = choose(q, adm, phi, valid, upper, lower, p, True, estimated)
+            for s in range(states):
+                assert fast[s] == _slow_choice(q[s], adm[s], phi[s], valid[s], upper[s],
+                                               lower[s], p, estimated)
+        differ += int(np.sum(choose(q, adm, phi, valid, upper, lower, p, True, True)
+                             != choose(q, adm, phi, valid, upper, lower, p, True, False)))
+    assert differ > 10  # the estimated rule does choose differently on these batches

@@ -147,7 +147,9 @@ def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.nda
     The played action is still in A^k_h(s) ∪ {a0}, so the safety argument is untouched;
     the values V^k_{h+1} of the backward induction are the paper's.  Expansion stops at
     a state once its best plausible candidate is admitted, shown unsafe (its lower bound
-    above tau - tau0) or no better than the admitted ones.
+    above tau - tau0) or no better than the admitted ones.  With ``estimated``
+    (``expansion_target="estimated"``) the target must also have its point estimate
+    <x, gamma^k> within the bounds (:func:`_expansion_target`).
     """
     best = np.argmax(np.where(admissible, q, -np.inf), axis=-1)
     if not expansion:
@@ -167,7 +169,8 @@ def sphere_probe(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: 
     (``expansion_step="sphere"``), and the direction, batched over states.
 
     The target t is :func:`choose`'s: the plausibly safe candidate outside A^k_h(s) of
-    largest Q, where it beats every admitted one.  Its width shrinks by the
+    largest Q (with ``estimated``, among those whose point estimate is within the bounds),
+    where it beats every admitted one.  Its width shrinks by the
     Sherman-Morrison reduction (y^T Lambda^-1 x_t)^2 / (1 + y^T Lambda^-1 y) when the row y
     enters Lambda^gamma_h.  Among the points of D^eps(s), of norm ``radius`` (r(s) =
     min(eps, threshold(s) / S)), the largest reduction is along u = (Lambda + r^2 I)^-1 x_t
