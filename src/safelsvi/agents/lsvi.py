@@ -141,7 +141,7 @@ class OptimisticLSVI:
         self._expansion_on = True
         self._expansion_for: int | None = None  # the episode k it was decided for
         self.expansion_episodes = 0
-        self._planned_for: int | None = None  # the episode k the last plan was made for
+        self._planned_for: int | None = None  # the episode k plan_if_due last planned for
         # expansion_patience: per h, every (s, candidate) ever in A^k_h(s) at an episode's
         # start; the episodes that could expand since that set last grew; its growths
         self._ever_admitted: dict[int, np.ndarray] = {}
@@ -223,7 +223,6 @@ class OptimisticLSVI:
     def _plan(self) -> None:
         """Lines 9-11: backward over h = H..1, regress w^k_h on r + V^k_{h+1}(s')."""
         self._parameters_changed()
-        self._planned_for = self.k  # plan_if_due's plan is episode k's: not planned twice
         # under the 2^k schedule the next plan is j episodes away (j: this plan's 1-based
         # phase-2 index), so its syncs are exact once j > d: the per-pair caches then go
         j = self.k - self.k_prime + 1
@@ -531,6 +530,7 @@ class OptimisticLSVI:
         planned = self._should_plan()
         if planned:
             self._plan()
+            self._planned_for = self.k  # episode k's plan: run_episode does not plan again
         self._schedule_expansion()  # after the plan, as run_episode decides it
         return planned
 
