@@ -80,7 +80,7 @@ def test_bad_phe_settings_are_refused():
         NCSLSVI(LinearMDPEnv(), exploration="phe", phe_samples=0)
 
 
-@pytest.mark.parametrize("schedule", ["every", "doubling"])
+@pytest.mark.parametrize("schedule", ["every", "doubling", "det-doubling"])
 def test_plan_if_due_shows_the_policy_played_and_does_not_change_the_run(schedule):
     """Evaluating pi_k between episodes (plan_if_due, as the diagnostics do) plans once for
     episode k: the episode does not plan again (LSVI-PHE would draw new offsets), so the
