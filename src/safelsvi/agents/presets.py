@@ -179,6 +179,15 @@ LINEAR_PROVENANCE: dict[str, Any] = {
          "scores": {"expansion_step='sphere', expansion_patience=100": 0.0441,
                     "expansion_step='sphere', expansion_patience=1000": 0.0493},
          "outcome": "the linear preset selected (4.33%): not evaluated held out, by the rule"},
+        {"study": "benchmarks/exploration_study.py --grid expansion-target",
+         "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                    "exploration_tuning_expansion_target --grid expansion-target --seeds 3",
+         "scores": {"expansion_step='sphere', expansion_target='estimated'": 0.0440,
+                    "expansion_step='sphere', expansion_target='estimated', "
+                    "expansion_patience=100": 0.0391},
+         "outcome": "selected on the tuning split; its held-out evaluation "
+                    "(exploration_evaluation_full_expansion_target) is declared and pending, "
+                    "so the linear preset stays the default"},
     ],
     # the default of a problem that declares linear_mdp = True (default_preset); elsewhere
     # the practical preset stays, for this reason
