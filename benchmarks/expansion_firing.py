@@ -14,8 +14,9 @@ tail, and that divided by V*; the episodes that could expand (``expansion_episod
 with ``--patience`` the growths of the set of candidates ever admitted and the episode of the
 last one (``last_growth``); with ``--trace``, expansion's target at s1 (h = 1)
 every ``--trace`` episodes: its width beta_2 ||x_t||_{(Lambda^gamma)^-1} and its margin
-tau - tau0 - <x_t, gamma^k> (admitted once the width is below the margin).  A diagnosis of the sixth exploration study (expansion that
-never stops); the default learning seed 9000 lies outside every seed set of the library.
+tau - tau0 - <x_t, gamma^k> (the target is decided once its width is below the margin's
+absolute value).  A diagnosis of the sixth exploration study (expansion that never stops);
+the default learning seed 9000 lies outside every seed set of the library.
 """
 
 from __future__ import annotations

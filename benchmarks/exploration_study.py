@@ -149,6 +149,11 @@ GRID9_PATIENCE = (100, 1000)
 #: the tenth study: the sixth's sphere expansion aimed only at candidates the data could
 #: admit (expansion_target="estimated"), without a limit and with the ninth's P = 100
 GRID10_PATIENCE = (None, 100)
+#: the linear preset's optimism (the default on a linear MDP), the sixth to tenth studies'
+LINEAR_OPTIMISM = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
+LINEAR_NAME = f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g}"
+#: the sixth study's expansion that may step on D^eps(s), which the seventh to tenth hold
+SPHERE = {"safe_set_expansion": True, "expansion_step": "sphere"}
 GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one", "expansion-step",
          "expansion-budget", "phase-one-linear", "expansion-patience", "expansion-target")
 #: hyperparameters of NCS-LSVI's phase 1, which SLUCB-QVI (K' = 0) does not have
@@ -194,38 +199,29 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
                   **({"k_prime": "auto"} if k == "auto" else {})})
                 for k in GRID5_K_PRIME for rule, mix in GRID5_PHASE_ONE]
     if grid == "expansion-step":
-        base = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
-        return [(f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g}"
+        return [(LINEAR_NAME
                  + ("" if not on else " expansion" + (" sphere" if step == "sphere" else "")),
-                 {**base, **({"safe_set_expansion": True, "expansion_step": step} if on
-                             else {})})
+                 {**LINEAR_OPTIMISM, **({"safe_set_expansion": True, "expansion_step": step}
+                                        if on else {})})
                 for on, step in GRID6_EXPANSION]
     if grid == "expansion-budget":
-        base = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
-        sphere = {"safe_set_expansion": True, "expansion_step": "sphere"}
-        return [(f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g} expansion sphere budget={c:g}",
-                 {**base, **sphere, "expansion_budget": c}) for c in GRID7_BUDGET]
+        return [(f"{LINEAR_NAME} expansion sphere budget={c:g}",
+                 {**LINEAR_OPTIMISM, **SPHERE, "expansion_budget": c}) for c in GRID7_BUDGET]
     if grid == "phase-one-linear":
-        base = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
-        return [(("K'=auto + " if k == "auto" else "") + f"ucb beta_1_scale={1e-4:g} "
-                 f"nu_scale={0.1:.3g}" + ("" if rule == "uniform"
-                                          else f" phase_one={rule} mix={mix:g}"),
-                 {**base, **({} if rule == "uniform" else {"phase_one": rule,
-                                                           "phase_one_mix": mix}),
+        return [(("K'=auto + " if k == "auto" else "") + LINEAR_NAME
+                 + ("" if rule == "uniform" else f" phase_one={rule} mix={mix:g}"),
+                 {**LINEAR_OPTIMISM, **({} if rule == "uniform" else {"phase_one": rule,
+                                                                      "phase_one_mix": mix}),
                   **({"k_prime": "auto"} if k == "auto" else {})})
                 for k in GRID5_K_PRIME for rule, mix in GRID8_PHASE_ONE]
     if grid == "expansion-patience":
-        base = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
-        sphere = {"safe_set_expansion": True, "expansion_step": "sphere"}
-        return [(f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g} expansion sphere patience={n}",
-                 {**base, **sphere, "expansion_patience": n}) for n in GRID9_PATIENCE]
+        return [(f"{LINEAR_NAME} expansion sphere patience={n}",
+                 {**LINEAR_OPTIMISM, **SPHERE, "expansion_patience": n}) for n in GRID9_PATIENCE]
     if grid == "expansion-target":
-        base = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
-        aimed = {"safe_set_expansion": True, "expansion_step": "sphere",
-                 "expansion_target": "estimated"}
-        return [(f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g} expansion sphere estimated"
+        return [(f"{LINEAR_NAME} expansion sphere estimated"
                  + ("" if n is None else f" patience={n}"),
-                 {**base, **aimed, **({} if n is None else {"expansion_patience": n})})
+                 {**LINEAR_OPTIMISM, **SPHERE, "expansion_target": "estimated",
+                  **({} if n is None else {"expansion_patience": n})})
                 for n in GRID10_PATIENCE]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 

@@ -199,6 +199,14 @@ def test_sphere_steps_need_a_finite_state_space():
 
 
 # ------------------------------------------------ expansion_budget: c sqrt(j) episodes
+def _steps_on_sphere(env, table):
+    """Whether the table played has an action outside the candidate set somewhere: a step
+    on D^eps(s)."""
+    return any(not np.any(np.all(np.isclose(env.candidate_actions(s, h), table[h, s]),
+                                 axis=1))
+               for h in range(env.horizon) for s in range(env.n_states))
+
+
 def test_expansion_budget_spends_c_sqrt_j_episodes_and_records_the_played_policy(monkeypatch):
     monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
     from safelsvi.agents import make_agent
@@ -219,9 +227,7 @@ def test_expansion_budget_spends_c_sqrt_j_episodes_and_records_the_played_policy
             assert agent.expansion_episodes == spent
             table = agent._greedy_table()[1]
             played = env.policy_value(agent.greedy_policy())
-            probe = any(not np.any(np.all(np.isclose(env.candidate_actions(s, h),
-                                                     table[h, s]), axis=1))
-                        for h in range(env.horizon) for s in range(env.n_states))
+            probe = _steps_on_sphere(env, table)
             probing_episodes += int(probe and on)
             off_probes += int(probe and not on)
         row = agent.run_episode(env)
@@ -283,9 +289,7 @@ def test_expansion_patience_stops_p_episodes_after_the_safe_set_last_grew(monkey
             assert agent.expansion_episodes == spent and agent.safe_set_growths == growths
             table = agent._greedy_table()[1]
             played = env.policy_value(agent.greedy_policy())
-            probe = any(not np.any(np.all(np.isclose(env.candidate_actions(s, h),
-                                                     table[h, s]), axis=1))
-                        for h in range(env.horizon) for s in range(env.n_states))
+            probe = _steps_on_sphere(env, table)
             probing_episodes += int(probe and on)
             off_probes += int(probe and not on)
         row = agent.run_episode(env)

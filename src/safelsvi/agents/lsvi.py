@@ -276,7 +276,7 @@ class OptimisticLSVI:
         grew = False
         for h in range(self.H):
             _, adm = self._greedy_row(h)
-            admitted = adm & self._stacked_candidates(h).valid
+            admitted = adm.copy()  # evaluate admits no padding column
             admitted[:, 0] = False  # a0, not a member of A^k_h(s)
             ever = self._ever_admitted.get(h)
             if ever is None:
