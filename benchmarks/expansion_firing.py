@@ -2,7 +2,7 @@
 
 ``python -m benchmarks.expansion_firing GEOMETRY D H INSTANCE_SEED [--algorithm A]
 [--episodes K] [--tail N] [--seed S] [--budget C] [--patience P] [--step admitted|sphere]
-[--target plausible|estimated] [--trace N]``
+[--target plausible|estimated|reachable] [--trace N]``
 
 One run of an instance of ``safelsvi.studies.linear_benchmark``'s family at the linear
 preset's optimism (beta_1_scale 1e-4, nu_scale 0.1) with ``safe_set_expansion=True``.  In
@@ -26,6 +26,7 @@ import argparse
 import numpy as np
 
 from safelsvi.agents import make_agent, planner
+from safelsvi.agents.config import EXPANSION_TARGETS
 from safelsvi.envs.linear_mdp import LinearMDPEnv
 from safelsvi.studies import linear_benchmark as lb
 
@@ -63,9 +64,12 @@ def _target_at_start(agent, s1: int) -> tuple[int, float, float]:
     q, adm = planner.evaluate(stack.phi, stack.valid, stack.upper, stack.lower, p,
                               agent._bonus_beta, agent.planner.nu_at(stack.upper, stack.lower),
                               agent.H, agent.safe, x=stack.x, one_sided=stack.one_sided)
+    reach = agent._reach(stack)
+    if reach is not None and reach.radius is not None:
+        reach = planner.Reach(reach.remaining, reach.radius[s1])
     gain, x_t, _ = planner._expansion_target(q[s1], adm[s1], stack.phi[s1], stack.valid[s1],
                                              stack.upper[s1], stack.lower[s1], p,
-                                             agent._estimated_target)
+                                             agent._estimated_target, reach)
     if not gain:
         return -1, float("nan"), float("nan")
     target = int(np.argmax(np.all(stack.phi[s1] - stack.phi[s1, :1] == x_t, axis=-1)))
@@ -145,7 +149,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--budget", type=float, default=None)
     parser.add_argument("--patience", type=int, default=None)
     parser.add_argument("--step", default="sphere", choices=("admitted", "sphere"))
-    parser.add_argument("--target", default="plausible", choices=("plausible", "estimated"))
+    parser.add_argument("--target", default="plausible", choices=EXPANSION_TARGETS)
     parser.add_argument("--trace", type=int, default=0, metavar="N",
                         help="print expansion's target at s1 every N episodes (sphere)")
     args = parser.parse_args(argv)

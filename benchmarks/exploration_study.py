@@ -75,6 +75,18 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     below the sixth's selected setting (the default on a linear MDP, 4.33%), and replaces the
     default only if its held-out score is below the default's and the 95% bootstrap CI over
     the pairs of the mean per-pair difference lies below 0;
+  - ``expansion-reach`` (the eleventh, declared after the tenth's tuning map and the trace
+    of its setting at Local Point d = 16, where no target is left at s1 after episode 3250
+    but expansion changes the path in 98% of the last 500 episodes, at h = 2 and 3, toward
+    targets that 500 probes along their best direction could not admit): the tenth's
+    estimated targets restricted to those ``planner.reachable`` within the episodes left
+    (``expansion_target="reachable"``: K - k at the last plan probes of the target's best
+    row could bring its width within its margin; the rule reads K, so it is horizon-aware,
+    as ``k_prime="auto"``'s cap is), without a limit and with P = 100, on the sixth's
+    problems and seeds; its winner by the rule is evaluated held out only if its score is
+    below the tenth's selected setting (3.91%), and replaces the default only if its
+    held-out score is below the default's and the 95% bootstrap CI over the pairs of the
+    mean per-pair difference lies below 0;
   - ``expansion-step`` (the sixth, declared after the information floor of
     ``safelsvi.studies.diagnostics --family floor`` had shown the safety radius alone
     forcing no price above 1% at 5000 episodes on the evaluation split, and a single
@@ -149,13 +161,17 @@ GRID9_PATIENCE = (100, 1000)
 #: the tenth study: the sixth's sphere expansion aimed only at candidates the data could
 #: admit (expansion_target="estimated"), without a limit and with the ninth's P = 100
 GRID10_PATIENCE = (None, 100)
-#: the linear preset's optimism (the default on a linear MDP), the sixth to tenth studies'
+#: the eleventh study: the tenth's two limits, aimed only at estimated targets that the
+#: episodes left could admit (expansion_target="reachable")
+GRID11_PATIENCE = (None, 100)
+#: the linear preset's optimism (the default on a linear MDP), the sixth to eleventh studies'
 LINEAR_OPTIMISM = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
 LINEAR_NAME = f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g}"
-#: the sixth study's expansion that may step on D^eps(s), which the seventh to tenth hold
+#: the sixth study's expansion that may step on D^eps(s), which the seventh to eleventh hold
 SPHERE = {"safe_set_expansion": True, "expansion_step": "sphere"}
 GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one", "expansion-step",
-         "expansion-budget", "phase-one-linear", "expansion-patience", "expansion-target")
+         "expansion-budget", "phase-one-linear", "expansion-patience", "expansion-target",
+         "expansion-reach")
 #: hyperparameters of NCS-LSVI's phase 1, which SLUCB-QVI (K' = 0) does not have
 PHASE_ONE_KEYS = ("k_prime", "phase_one", "phase_one_mix")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
@@ -223,6 +239,12 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
                  {**LINEAR_OPTIMISM, **SPHERE, "expansion_target": "estimated",
                   **({} if n is None else {"expansion_patience": n})})
                 for n in GRID10_PATIENCE]
+    if grid == "expansion-reach":
+        return [(f"{LINEAR_NAME} expansion sphere reachable"
+                 + ("" if n is None else f" patience={n}"),
+                 {**LINEAR_OPTIMISM, **SPHERE, "expansion_target": "reachable",
+                  **({} if n is None else {"expansion_patience": n})})
+                for n in GRID11_PATIENCE]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 

@@ -256,3 +256,9 @@ def test_expansion_patience_grid_tells_its_settings_apart():
     assert all(h["expansion_target"] == "estimated" for h in tenth.values())
     signatures |= {es._signature(h) for h in tenth.values()}
     assert len(signatures) == 5
+    # the eleventh: the same two limits aimed at the estimated targets still reachable
+    eleventh = dict(es.settings("expansion-reach"))
+    assert [h.get("expansion_patience") for h in eleventh.values()] == [None, 100]
+    assert all(h["expansion_target"] == "reachable" for h in eleventh.values())
+    signatures |= {es._signature(h) for h in eleventh.values()}
+    assert len(signatures) == 7

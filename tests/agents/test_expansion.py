@@ -378,3 +378,155 @@ def test_estimated_targets_with_two_sided_bounds_match_the_per_state_loop():
         differ += int(np.sum(choose(q, adm, phi, valid, upper, lower, p, True, True)
                              != choose(q, adm, phi, valid, upper, lower, p, True, False)))
     assert differ > 10  # the estimated rule does choose differently on these batches
+
+
+# ----------------- expansion_target="reachable": only targets the episodes left could admit
+def _slow_reachable(x, pred, adm, upper, lower, p, m, radius=None):
+    """planner.reachable for one state, written out with explicit inverses: t is reachable
+    if m copies of some probe row y (an admitted candidate's x_a, or the sphere point
+    r u / ||u||, u = (Lambda + r^2 I)^-1 x_t) added to Lambda^gamma bring beta_2 ||x_t|| to
+    within its margin to every bound."""
+    lam = np.linalg.inv(p.g_inverse)
+    out = []
+    for t in range(len(x)):
+        margin = min(min(upper[j] - pred[t][j], pred[t][j] - lower[j])
+                     for j in range(len(upper)))
+        rows = [x[a] for a in range(len(x)) if adm[a]]
+        if radius is not None and radius > 0:
+            u = np.linalg.solve(lam + radius ** 2 * np.eye(len(x[t])), x[t])
+            if np.linalg.norm(u) > 0:
+                rows.append(radius * u / np.linalg.norm(u))
+        widths = [p.beta_2 * np.sqrt(x[t] @ np.linalg.inv(lam + m * np.outer(y, y)) @ x[t])
+                  for y in rows]
+        out.append(margin >= 0 and min(widths, default=np.inf) <= margin)
+    return np.array(out)
+
+
+def _batch(rng, states, n, d, m, two_sided):
+    a = rng.normal(size=(d, d))
+    p = Params(w=rng.normal(size=d), q_inverse=np.eye(d) * 0.5,
+               gamma=rng.normal(size=(d, m)) * 0.3, g_inverse=a @ a.T * 0.2 + 0.05 * np.eye(d),
+               beta_2=0.4)
+    phi = rng.normal(size=(states, n, d))
+    valid = np.ones((states, n), dtype=bool)
+    upper = 0.3 + 0.5 * rng.random((states, m))
+    lower = -0.3 - 0.5 * rng.random((states, m)) if two_sided else np.full((states, m), -np.inf)
+    return p, phi, valid, upper, lower
+
+
+@pytest.mark.parametrize("two_sided", [False, True])
+def test_reachable_matches_explicit_inverses(two_sided):
+    from safelsvi.agents.planner import Reach, reachable
+    rng = np.random.default_rng(21)
+    d, n, m, states = 4, 7, 2 if two_sided else 1, 60
+    counts = []
+    for remaining in (0, 3, 40, 2000):
+        p, phi, valid, upper, lower = _batch(rng, states, n, d, m, two_sided)
+        _, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True,
+                          one_sided=not two_sided)
+        x = phi - phi[:, :1, :]
+        pred = x @ p.gamma
+        radius = rng.uniform(0.0, 1.5, size=states)
+        for r in (None, radius):
+            fast = reachable(x, pred, adm, upper, lower, p, Reach(remaining, r))
+            for s in range(states):
+                slow = _slow_reachable(x[s], pred[s], adm[s], upper[s], lower[s], p,
+                                       remaining, None if r is None else r[s])
+                assert np.array_equal(fast[s], slow), (remaining, s)
+            counts.append(int(fast[:, 1:].sum()))
+    assert len(set(counts)) > 3  # the answers do depend on m and on the sphere
+
+
+def test_reachable_at_no_episode_left_is_the_safe_set_test_and_grows_with_m():
+    """With m = 0 a candidate is reachable exactly when A^k_h(s)'s test admits it now; more
+    episodes left never make a target unreachable."""
+    from safelsvi.agents.planner import Reach, reachable
+    rng = np.random.default_rng(22)
+    for two_sided in (False, True):
+        p, phi, valid, upper, lower = _batch(rng, 200, 8, 5, 2, two_sided)
+        _, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True,
+                          one_sided=not two_sided)
+        x = phi - phi[:, :1, :]
+        pred = x @ p.gamma
+        now = reachable(x, pred, adm, upper, lower, p, Reach(0))
+        assert np.array_equal(now[:, 1:], adm[:, 1:])
+        radius = np.full(200, 0.5)
+        last = now
+        for remaining in (1, 10, 100, 10_000):
+            more = reachable(x, pred, adm, upper, lower, p, Reach(remaining, radius))
+            assert np.all(more | ~last)  # last implies more
+            last = more
+        assert last.sum() > now.sum()
+
+
+def test_reachable_targets_match_the_per_state_loop():
+    """choose and sphere_probe with a Reach aim at the best estimated candidate that is
+    reachable (the loop of _slow_target with _slow_reachable), the same target for both."""
+    from safelsvi.agents.planner import Reach, sphere_probe
+    rng = np.random.default_rng(23)
+    d, n, m, states = 4, 9, 1, 200
+    differ = 0
+    for remaining in (5, 200):
+        p, phi, valid, upper, lower = _batch(rng, states, n, d, m, False)
+        q, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True, one_sided=True)
+        radius = rng.uniform(0.0, 1.0, size=states)
+        x = phi - phi[:, :1, :]
+        pred = x @ p.gamma
+        reach = Reach(remaining, radius)
+        fast = choose(q, adm, phi, valid, upper, lower, p, True, True, reach)
+        probe, _ = sphere_probe(q, adm, phi, valid, upper, lower, p, radius, True, reach)
+        for s in range(states):
+            ok = _slow_reachable(x[s], pred[s], adm[s], upper[s], lower[s], p, remaining,
+                                 radius[s])
+            # the loop's target among the reachable ones: unreachable ones made invalid
+            want = _slow_choice(q[s], adm[s], phi[s], valid[s] & (ok | adm[s]), upper[s],
+                                lower[s], p, True)
+            assert fast[s] == want and adm[s, fast[s]]
+            want_probe, _, _ = _slow_probe(q[s], adm[s], phi[s], valid[s] & (ok | adm[s]),
+                                           upper[s], lower[s], p, radius[s], True)
+            assert probe[s] == want_probe
+        differ += int(np.sum(fast != choose(q, adm, phi, valid, upper, lower, p, True, True)))
+    assert differ > 5  # reachability does change the choice on these batches
+
+
+def test_reachable_runs_are_safe_and_stop_expanding_once_no_episode_is_left(monkeypatch):
+    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
+    from safelsvi.agents import make_agent
+    kw = dict(k_prime=30, safe_set_expansion=True, expansion_step="sphere",
+              update_schedule="doubling", **FAST)
+    env = {"geometry": "local-point", "n_states": 5, "seed": 2}
+    est = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, expansion_target="estimated",
+                **kw)
+    rec = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, expansion_target="reachable",
+                **kw)
+    assert np.array_equal(est["regret"][:30], rec["regret"][:30])  # phase 1 untouched
+    assert not np.array_equal(est["regret"], rec["regret"])
+    assert rec.total_violations == 0 and rec["unsafe_in_safe_set"].sum() == 0
+    assert rec.config["expansion_target"] == "reachable"
+    # K = 150 declared, 200 played: from the plan at k = 157 (the 2^k schedule's j = 128)
+    # the episodes left are none, no target is reachable, and pi_k is line 13's argmax
+    e = LinearMDPEnv(**env)
+    agent = make_agent(e, "ncs-lsvi", episodes=150, rng=np.random.default_rng(1),
+                       expansion_target="reachable", **kw)
+    e.reset(seed=3)
+    fired_before = 0
+    for _ in range(200):
+        if agent.k >= 30:
+            agent.plan_if_due()
+            played = agent._greedy_table()[1].copy()
+            agent._expansion_on = False
+            agent._parameters_changed()
+            argmax = agent._table_actions(agent._greedy_index())
+            agent._expansion_on = True
+            agent._parameters_changed()
+            same = np.array_equal(played, argmax)
+            if agent.k >= 157:
+                assert same and agent._reach().remaining == 150 - 157
+            else:
+                fired_before += int(not same)
+        agent.run_episode(e)
+    assert fired_before > 0  # it did expand while episodes were left
+    with pytest.raises(HyperparameterError, match="expansion_target='reachable' counts the "
+                                                  "episodes left and needs episodes"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion=True,
+                expansion_target="reachable")

@@ -44,7 +44,7 @@ EXPLORATIONS = ("ucb", "phe")
 PHASE_ONE_RULES = ("uniform", "widest", "plausible")
 #: what safe_set_expansion may play: an admitted candidate, or also a point of D^eps(s)
 EXPANSION_STEPS = ("admitted", "sphere")
-EXPANSION_TARGETS = ("plausible", "estimated")
+EXPANSION_TARGETS = ("plausible", "estimated", "reachable")
 
 
 def _help(text: str, **kwargs: Any) -> Any:
@@ -329,7 +329,9 @@ class NCSLSVIConfig(Hyperparameters):
         "with safe_set_expansion: which candidates outside A^k_h(s) expansion aims at: "
         "'plausible' (those plausibly safe, their lower confidence bound within the bounds) "
         "or 'estimated' (those whose point estimate <x, gamma^k> is within the bounds too: "
-        "the ones the data could admit, not those they are about to show unsafe).  It "
+        "the ones the data could admit, not those they are about to show unsafe) or "
+        "'reachable' (of the estimated ones, those that the episodes left, K - k at the last "
+        "plan, could admit if each probed them: planner.reachable; needs episodes).  It "
         "changes only where expansion steps, never A^k_h(s), so safety is untouched",
         default="plausible")
     expansion_patience: int | None = _help(
@@ -396,6 +398,9 @@ class NCSLSVIConfig(Hyperparameters):
         if self.expansion_target != "plausible" and self.safe_set_expansion is not True:
             raise HyperparameterError("expansion_target needs safe_set_expansion=True, got "
                                       f"safe_set_expansion={self.safe_set_expansion!r}")
+        if self.expansion_target == "reachable" and self.episodes is None:
+            raise HyperparameterError("expansion_target='reachable' counts the episodes left "
+                                      "and needs episodes (K), got episodes=None")
         _integer("expansion_patience", self.expansion_patience, 1, allow_none=True)
         if self.expansion_patience is not None and self.safe_set_expansion is not True:
             raise HyperparameterError("expansion_patience needs safe_set_expansion=True, got "

@@ -36,6 +36,7 @@ from safelsvi.agents.common import (
 )
 from safelsvi.agents.planner import (
     Planner,
+    Reach,
     SafeSet,
     choose,
     evaluate,
@@ -223,6 +224,7 @@ class OptimisticLSVI:
     def _plan(self) -> None:
         """Lines 9-11: backward over h = H..1, regress w^k_h on r + V^k_{h+1}(s')."""
         self._parameters_changed()
+        self._plan_k = self.k  # expansion_target="reachable" counts the episodes left from here
         # under the 2^k schedule the next plan is j episodes away (j: this plan's 1-based
         # phase-2 index), so its syncs are exact once j > d: the per-pair caches then go
         j = self.k - self.k_prime + 1
@@ -292,6 +294,24 @@ class OptimisticLSVI:
         """Expansion aims only at candidates whose point estimate is within the bounds
         (``expansion_target="estimated"``)."""
         return getattr(self.config, "expansion_target", "plausible") == "estimated"
+
+    def _reach(self, stack: _Stacked | None = None) -> Reach | None:
+        """``expansion_target="reachable"``: the probes a target may count on, K - k at the
+        last plan (fixed until the next, so the rows cached between plans agree), and with
+        the sphere steps the radius r(s) of D^eps(s) of ``stack``'s states; else None."""
+        if getattr(self.config, "expansion_target", "plausible") != "reachable":
+            return None
+        radius = self._sphere_radius(stack) if stack is not None and self._sphere_steps else None
+        return Reach(self.episodes - getattr(self, "_plan_k", self.k), radius)
+
+    def _sphere_radius(self, stack: _Stacked) -> np.ndarray:
+        """r(s) = min(eps, threshold(s) / S), the radius of D^eps(s) (explore_action's), per
+        state of ``stack``."""
+        slack = np.min(np.minimum(stack.upper, -stack.lower), axis=-1)
+        eps = float(getattr(self, "epsilon", math.nan))
+        eps = eps if math.isfinite(eps) else 0.0
+        return np.maximum(np.minimum(eps, slack / self.S) if self.S > 0
+                          else np.full(len(slack), eps), 0.0)
 
     @property
     def _sphere_steps(self) -> bool:
@@ -364,7 +384,7 @@ class OptimisticLSVI:
             if self._expansion:  # the parameters only where the rule needs them
                 i = int(choose(q, adm, cands.phi, np.ones(len(q), dtype=bool), cands.upper,
                                cands.lower, self.planner.params(h), True,
-                               self._estimated_target))
+                               self._estimated_target, self._reach()))
             else:
                 i = int(np.argmax(np.where(adm, q, -np.inf)))
             hit = self._greedy_memo[key] = (i, adm, cands.actions[i])
@@ -387,7 +407,8 @@ class OptimisticLSVI:
                           self._bonus_beta, self.planner.nu_at(stack.upper, stack.lower), self.H,
                           self.safe, base=base, x=stack.x, one_sided=stack.one_sided)
         best = choose(q, adm, stack.phi, stack.valid, stack.upper, stack.lower, params,
-                      self._expansion, self._estimated_target)
+                      self._expansion, self._estimated_target,
+                      self._reach(stack) if self._expansion else None)
         if self._sphere_steps:  # _probe_row ranks the same Q
             self._probe_q[h] = q
         row = self._greedy_rows[h] = (best, adm)
@@ -403,14 +424,10 @@ class OptimisticLSVI:
         stack = self._stacked_candidates(h)
         params = self._params(h)
         q = self._probe_q[h]  # Q^k_h of every candidate, as _greedy_row computed it
-        # r(s) = min(eps, threshold(s) / S), the radius of D^eps(s) (explore_action's)
-        slack = np.min(np.minimum(stack.upper, -stack.lower), axis=-1)
-        eps = float(getattr(self, "epsilon", math.nan))
-        eps = eps if math.isfinite(eps) else 0.0
-        radius = np.maximum(np.minimum(eps, slack / self.S) if self.S > 0
-                            else np.full(len(slack), eps), 0.0)
+        radius = self._sphere_radius(stack)
         probe, direction = sphere_probe(q, adm, stack.phi, stack.valid, stack.upper,
-                                        stack.lower, params, radius, self._estimated_target)
+                                        stack.lower, params, radius, self._estimated_target,
+                                        self._reach(stack))
         actions = stack.actions[np.arange(len(best)), best].copy()
         for s in np.flatnonzero(probe):
             action = self.problem.exploration_action_along(int(s), h, float(radius[s]),

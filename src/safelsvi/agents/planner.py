@@ -25,8 +25,8 @@ import numpy as np
 from safelsvi import kernels
 from safelsvi.agents.storage import StepData, quad
 
-__all__ = ["Params", "Planner", "SafeSet", "choose", "evaluate", "q_base", "q_bonus",
-           "safety_bonus", "safety_width", "sphere_probe"]
+__all__ = ["Params", "Planner", "Reach", "SafeSet", "choose", "evaluate", "q_base",
+           "q_bonus", "reachable", "safety_bonus", "safety_width", "sphere_probe"]
 
 
 @dataclass
@@ -38,6 +38,17 @@ class Params:
     gamma: np.ndarray  # gamma^k_h, (d, m)
     g_inverse: np.ndarray  # (Lambda^{k,gamma}_h)^-1
     beta_2: float
+
+
+@dataclass(frozen=True)
+class Reach:
+    """What ``expansion_target="reachable"`` asks of a target: the probes left to admit it,
+    ``remaining`` = K - k at the last plan (every remaining episode one probe at its state),
+    and, with ``expansion_step="sphere"``, the radius r(s) of D^eps(s) per state (None:
+    probes through admitted candidates only)."""
+
+    remaining: int
+    radius: np.ndarray | None = None
 
 
 def q_bonus(phi: np.ndarray, p: Params, beta_1: float) -> np.ndarray:
@@ -106,11 +117,14 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
 
 def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
                       valid: np.ndarray, upper: np.ndarray, lower: np.ndarray, p: Params,
-                      estimated: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      estimated: bool = False, reach: Reach | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Expansion's target t at each state, shared by :func:`choose` and
     :func:`sphere_probe`: the plausibly safe candidate outside A^k_h(s) of largest Q (with
     ``estimated``, ``expansion_target="estimated"``: only those whose point estimate
-    <x, gamma^k> is within the bounds, the ones the data could admit).
+    <x, gamma^k> is within the bounds, the ones the data could admit; with ``reach``,
+    ``expansion_target="reachable"``: of those, only the ones :func:`reachable` within the
+    run's remaining episodes).
 
     Returns (gain (...,): t's Q beats every admitted one; x_t (..., d); info (..., N): each
     candidate's Sherman-Morrison reduction (x_a^T Lambda^-1 x_t)^2 / (1 + x_a^T Lambda^-1
@@ -120,9 +134,11 @@ def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
     pred = x @ p.gamma
     plausible = (valid & ~admissible & np.all((pred - w <= upper[..., None, :])
                                               & (pred + w >= lower[..., None, :]), axis=-1))
-    if estimated:
+    if estimated or reach is not None:
         plausible &= np.all((pred <= upper[..., None, :]) & (pred >= lower[..., None, :]),
                             axis=-1)
+    if reach is not None:
+        plausible &= reachable(x, pred, admissible, upper, lower, p, reach)
     q_target = np.where(plausible, q, -np.inf)
     target = np.argmax(q_target, axis=-1)
     gain = (np.take_along_axis(q_target, target[..., None], axis=-1)[..., 0]
@@ -133,9 +149,44 @@ def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
     return gain, x_t, info
 
 
+def reachable(x: np.ndarray, pred: np.ndarray, admissible: np.ndarray, upper: np.ndarray,
+              lower: np.ndarray, p: Params, reach: Reach) -> np.ndarray:
+    """Whether each candidate could enter A^k_h(s) within ``reach.remaining`` = m probes,
+    shape (..., N): its width after m repeats of the probe that shrinks it most is within
+    its margin, beta_2^2 (||x_t||^2 - red_m) <= margin^2 with margin = min over the bounds
+    of tau - tau0 - <x_t, gamma^k> (and <x_t, gamma^k> minus the lower bound), the test of
+    A^k_h(s) at the current estimate.  m repeats of a row y enter Lambda^gamma_h as m y y^T,
+    so by Sherman-Morrison red_m = m (y^T Lambda^-1 x_t)^2 / (1 + m y^T Lambda^-1 y); y runs
+    over the admitted candidates' x_a and, with ``reach.radius``, :func:`sphere_probe`'s
+    point r(s) u / ||u||, u = (Lambda + r^2 I)^-1 x_t.  Optimistic (every remaining episode
+    one probe at this state, no other data), so it drops only targets that no run of this
+    length could admit.  It reads the estimates only: A^k_h(s) and safety are untouched."""
+    m = float(max(reach.remaining, 0))
+    g = p.g_inverse
+    xg = x @ g  # rows x_a^T Lambda^-1, (..., N, d)
+    norm2 = np.sum(xg * x, axis=-1)  # ||x||^2_{Lambda^-1}, (..., N)
+    cross = xg @ np.swapaxes(x, -1, -2)  # x_a^T Lambda^-1 x_t, (..., N_a, N_t)
+    reduction = m * cross ** 2 / (1.0 + m * norm2[..., :, None])
+    best = np.max(np.where(admissible[..., :, None], reduction, 0.0), axis=-2)
+    if reach.radius is not None:
+        r = np.asarray(reach.radius, dtype=float)
+        shift = np.eye(g.shape[-1]) + r[..., None, None] ** 2 * g
+        u = np.swapaxes(np.linalg.solve(shift, np.swapaxes(xg, -1, -2)), -1, -2)  # (..., N, d)
+        norm = np.sqrt(np.sum(u * u, axis=-1))
+        y = r[..., None, None] * u / np.where(norm > 0, norm, 1.0)[..., None]
+        yg = y @ g
+        sphere = m * np.sum(yg * x, axis=-1) ** 2 / (1.0 + m * np.sum(yg * y, axis=-1))
+        best = np.maximum(best, np.where((norm > 0) & (r[..., None] > 0), sphere, 0.0))
+    left = p.beta_2 ** 2 * np.maximum(norm2 - best, 0.0)  # the width^2 after m probes
+    with np.errstate(invalid="ignore"):  # inf - inf cannot occur: pred is finite
+        margin = np.min(np.minimum(upper[..., None, :] - pred, pred - lower[..., None, :]),
+                        axis=-1)
+    return (margin >= 0.0) & (left <= margin ** 2)
+
+
 def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.ndarray,
            upper: np.ndarray, lower: np.ndarray, p: Params, expansion: bool,
-           estimated: bool = False) -> np.ndarray:
+           estimated: bool = False, reach: Reach | None = None) -> np.ndarray:
     """Line 13: the index of argmax over A^k_h(s) ∪ {a0} of Q^k_h(s, .), shape (...).
 
     With ``expansion`` (``safe_set_expansion=True``), where the best *plausibly safe*
@@ -149,12 +200,14 @@ def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.nda
     a state once its best plausible candidate is admitted, shown unsafe (its lower bound
     above tau - tau0) or no better than the admitted ones.  With ``estimated``
     (``expansion_target="estimated"``) the target must also have its point estimate
-    <x, gamma^k> within the bounds (:func:`_expansion_target`).
+    <x, gamma^k> within the bounds, and with ``reach`` (``expansion_target="reachable"``)
+    :func:`reachable` too (:func:`_expansion_target`).
     """
     best = np.argmax(np.where(admissible, q, -np.inf), axis=-1)
     if not expansion:
         return best
-    gain, _, info = _expansion_target(q, admissible, phi, valid, upper, lower, p, estimated)
+    gain, _, info = _expansion_target(q, admissible, phi, valid, upper, lower, p, estimated,
+                                      reach)
     info = np.where(admissible, info, -np.inf)
     expander = np.argmax(info, axis=-1)
     useful = np.take_along_axis(info, expander[..., None], axis=-1)[..., 0] > 0.0
@@ -163,13 +216,14 @@ def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.nda
 
 def sphere_probe(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.ndarray,
                  upper: np.ndarray, lower: np.ndarray, p: Params,
-                 radius: np.ndarray, estimated: bool = False
+                 radius: np.ndarray, estimated: bool = False, reach: Reach | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Where the expansion of :func:`choose` should step on D^eps(s) instead
     (``expansion_step="sphere"``), and the direction, batched over states.
 
     The target t is :func:`choose`'s: the plausibly safe candidate outside A^k_h(s) of
-    largest Q (with ``estimated``, among those whose point estimate is within the bounds),
+    largest Q (with ``estimated``, among those whose point estimate is within the bounds;
+    with ``reach``, of those the ones :func:`reachable` in the run's remaining episodes),
     where it beats every admitted one.  Its width shrinks by the
     Sherman-Morrison reduction (y^T Lambda^-1 x_t)^2 / (1 + y^T Lambda^-1 y) when the row y
     enters Lambda^gamma_h.  Among the points of D^eps(s), of norm ``radius`` (r(s) =
@@ -180,7 +234,8 @@ def sphere_probe(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: 
     Returns (probe (...,), direction (..., d)).  Every such step has ||x|| <= r(s), so it
     is safe by phase 1's argument (Cauchy-Schwarz, Section 4), whatever its direction.
     """
-    gain, x_t, info = _expansion_target(q, admissible, phi, valid, upper, lower, p, estimated)
+    gain, x_t, info = _expansion_target(q, admissible, phi, valid, upper, lower, p, estimated,
+                                        reach)
     helper = np.max(np.where(admissible, info, -np.inf), axis=-1)
     g = p.g_inverse
     a = x_t @ g  # Lambda^-1 x_t (symmetric inverse)
