@@ -384,8 +384,8 @@ def test_estimated_targets_with_two_sided_bounds_match_the_per_state_loop():
 def _slow_reachable(x, pred, adm, upper, lower, p, m, radius=None):
     """planner.reachable for one state, written out with explicit inverses: t is reachable
     if m copies of some probe row y (an admitted candidate's x_a, or the sphere point
-    r u / ||u||, u = (Lambda + r^2 I)^-1 x_t) added to Lambda^gamma bring beta_2 ||x_t|| to
-    within its margin to every bound."""
+    r u / ||u||, u = (Lambda + m r^2 I)^-1 x_t) added to Lambda^gamma bring beta_2 ||x_t||
+    to within its margin to every bound."""
     lam = np.linalg.inv(p.g_inverse)
     out = []
     for t in range(len(x)):
@@ -393,7 +393,7 @@ def _slow_reachable(x, pred, adm, upper, lower, p, m, radius=None):
                      for j in range(len(upper)))
         rows = [x[a] for a in range(len(x)) if adm[a]]
         if radius is not None and radius > 0:
-            u = np.linalg.solve(lam + radius ** 2 * np.eye(len(x[t])), x[t])
+            u = np.linalg.solve(lam + m * radius ** 2 * np.eye(len(x[t])), x[t])
             if np.linalg.norm(u) > 0:
                 rows.append(radius * u / np.linalg.norm(u))
         widths = [p.beta_2 * np.sqrt(x[t] @ np.linalg.inv(lam + m * np.outer(y, y)) @ x[t])
@@ -435,6 +435,26 @@ def test_reachable_matches_explicit_inverses(two_sided):
                 assert np.array_equal(fast[s], slow), (remaining, s)
             counts.append(int(fast[:, 1:].sum()))
     assert len(set(counts)) > 3  # the answers do depend on m and on the sphere
+
+
+def test_reachable_sphere_point_is_the_best_repeated_point_of_its_norm():
+    """m repeats of r u / ||u||, u = (Lambda + m r^2 I)^-1 x_t, leave x_t's width no larger
+    than m repeats of any other point of norm r (random directions, explicit inverses)."""
+    rng = np.random.default_rng(24)
+    d = 5
+    for _ in range(20):
+        a = rng.normal(size=(d, d))
+        lam = a @ a.T + 0.1 * np.eye(d)
+        xt, r, m = rng.normal(size=d), rng.uniform(0.1, 2.0), int(rng.integers(1, 500))
+
+        def left(y, lam=lam, xt=xt, m=m):
+            return float(xt @ np.linalg.inv(lam + m * np.outer(y, y)) @ xt)
+        u = np.linalg.solve(lam + m * r ** 2 * np.eye(d), xt)
+        best = left(r * u / np.linalg.norm(u))
+        one = np.linalg.solve(lam + r ** 2 * np.eye(d), xt)  # the one-probe direction
+        assert best <= left(r * one / np.linalg.norm(one)) + 1e-12
+        for v in rng.normal(size=(100, d)):
+            assert best <= left(r * v / np.linalg.norm(v)) + 1e-12
 
 
 def test_reachable_at_no_episode_left_is_the_safe_set_test_and_grows_with_m():
@@ -487,6 +507,48 @@ def test_reachable_targets_match_the_per_state_loop():
             assert probe[s] == want_probe
         differ += int(np.sum(fast != choose(q, adm, phi, valid, upper, lower, p, True, True)))
     assert differ > 5  # reachability does change the choice on these batches
+
+
+def test_the_agents_rows_take_the_reachable_targets_of_the_per_state_loop():
+    """Under expansion_target="reachable" with the sphere steps, the agent's line-13 row and
+    its sphere probes at every (h, s) are the per-state loop's, with m = K - k of the last
+    plan and r(s) = min(eps, threshold(s) / S) computed here: choose and sphere_probe aim
+    at one target, with the radius of D^eps(s)."""
+    from safelsvi.agents import make_agent
+    env = LinearMDPEnv(geometry="local-point", n_states=4, n_actions=8, seed=2)
+    agent = make_agent(env, "ncs-lsvi", episodes=200, rng=np.random.default_rng(1),
+                       k_prime=30, safe_set_expansion=True, expansion_step="sphere",
+                       expansion_target="reachable", update_schedule="doubling", **FAST)
+    env.reset(seed=4)
+    planned_at, checked, probes, dropped = None, 0, 0, 0
+    for _ in range(200):
+        if agent.k >= 30:
+            if agent.plan_if_due():
+                planned_at = agent.k
+            if agent.k in (30, 31, 45, 61, 100, 157, 199):
+                m = 200 - planned_at
+                for h in range(env.horizon):
+                    best, adm = agent._greedy_row(h)
+                    probe = agent._probe_row(h)[0]
+                    stack, p, q = agent._stacked_candidates(h), agent._params(h), agent._probe_q[h]
+                    slack = np.min(np.minimum(stack.upper, -stack.lower), axis=-1)
+                    radius = np.maximum(np.minimum(agent.epsilon, slack / agent.S), 0.0)
+                    x = stack.phi - stack.phi[:, :1, :]
+                    for s in range(env.n_states):
+                        ok = _slow_reachable(x[s], x[s] @ p.gamma, adm[s], stack.upper[s],
+                                             stack.lower[s], p, m, radius[s])
+                        valid = stack.valid[s] & (ok | adm[s])
+                        assert best[s] == _slow_choice(q[s], adm[s], stack.phi[s], valid,
+                                                       stack.upper[s], stack.lower[s], p, True)
+                        # the probe's reduction is the one-step rule of sphere_probe
+                        assert probe[s] == _slow_probe(q[s], adm[s], stack.phi[s], valid,
+                                                       stack.upper[s], stack.lower[s], p,
+                                                       radius[s], True)[0]
+                        probes += int(probe[s])
+                        dropped += int(np.sum(stack.valid[s] & ~adm[s] & ~ok))
+                checked += 1
+        agent.run_episode(env)
+    assert checked == 7 and probes > 0 and dropped > 0  # it probes, and it drops targets
 
 
 def test_reachable_runs_are_safe_and_stop_expanding_once_no_episode_is_left(monkeypatch):

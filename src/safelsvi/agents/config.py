@@ -330,8 +330,9 @@ class NCSLSVIConfig(Hyperparameters):
         "'plausible' (those plausibly safe, their lower confidence bound within the bounds) "
         "or 'estimated' (those whose point estimate <x, gamma^k> is within the bounds too: "
         "the ones the data could admit, not those they are about to show unsafe) or "
-        "'reachable' (of the estimated ones, those that the episodes left, K - k at the last "
-        "plan, could admit if each probed them: planner.reachable; needs episodes).  It "
+        "'reachable' (of the estimated ones, those that K - k repeats, k at the last plan, "
+        "of the one probe that shrinks their width most would admit: planner.reachable, a "
+        "projection; needs episodes).  It "
         "changes only where expansion steps, never A^k_h(s), so safety is untouched",
         default="plausible")
     expansion_patience: int | None = _help(

@@ -297,8 +297,8 @@ class OptimisticLSVI:
 
     def _reach(self, stack: _Stacked | None = None) -> Reach | None:
         """``expansion_target="reachable"``: the probes a target may count on, K - k at the
-        last plan (fixed until the next, so the rows cached between plans agree), and with
-        the sphere steps the radius r(s) of D^eps(s) of ``stack``'s states; else None."""
+        last plan (the rule is decided at the plans, as the parameters are), and with the
+        sphere steps the radius r(s) of D^eps(s) of ``stack``'s states; else None."""
         if getattr(self.config, "expansion_target", "plausible") != "reachable":
             return None
         radius = self._sphere_radius(stack) if stack is not None and self._sphere_steps else None

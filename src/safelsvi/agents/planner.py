@@ -40,7 +40,7 @@ class Params:
     beta_2: float
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Reach:
     """What ``expansion_target="reachable"`` asks of a target: the probes left to admit it,
     ``remaining`` = K - k at the last plan (every remaining episode one probe at its state),
@@ -152,15 +152,18 @@ def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
 def reachable(x: np.ndarray, pred: np.ndarray, admissible: np.ndarray, upper: np.ndarray,
               lower: np.ndarray, p: Params, reach: Reach) -> np.ndarray:
     """Whether each candidate could enter A^k_h(s) within ``reach.remaining`` = m probes,
-    shape (..., N): its width after m repeats of the probe that shrinks it most is within
+    shape (..., N): its width after m repeats of the one row that shrinks it most is within
     its margin, beta_2^2 (||x_t||^2 - red_m) <= margin^2 with margin = min over the bounds
     of tau - tau0 - <x_t, gamma^k> (and <x_t, gamma^k> minus the lower bound), the test of
     A^k_h(s) at the current estimate.  m repeats of a row y enter Lambda^gamma_h as m y y^T,
     so by Sherman-Morrison red_m = m (y^T Lambda^-1 x_t)^2 / (1 + m y^T Lambda^-1 y); y runs
-    over the admitted candidates' x_a and, with ``reach.radius``, :func:`sphere_probe`'s
-    point r(s) u / ||u||, u = (Lambda + r^2 I)^-1 x_t.  Optimistic (every remaining episode
-    one probe at this state, no other data), so it drops only targets that no run of this
-    length could admit.  It reads the estimates only: A^k_h(s) and safety are untouched."""
+    over the admitted candidates' x_a and, with ``reach.radius``, every point of norm r(s),
+    the best of them along (Lambda + m r^2 I)^-1 x_t (:func:`sphere_probe`'s argument with
+    sqrt(m) r in place of r).  A projection, not a bound: it counts one probe at this state
+    in every remaining episode, but not a mix of rows (which can shrink a width faster than
+    any one repeated), nor the rows other states add at step h, nor the estimate's drift, so
+    it may drop a target that a run of this length would admit.  It reads the estimates
+    only: A^k_h(s) and safety are untouched."""
     m = float(max(reach.remaining, 0))
     g = p.g_inverse
     xg = x @ g  # rows x_a^T Lambda^-1, (..., N, d)
@@ -170,7 +173,7 @@ def reachable(x: np.ndarray, pred: np.ndarray, admissible: np.ndarray, upper: np
     best = np.max(np.where(admissible[..., :, None], reduction, 0.0), axis=-2)
     if reach.radius is not None:
         r = np.asarray(reach.radius, dtype=float)
-        shift = np.eye(g.shape[-1]) + r[..., None, None] ** 2 * g
+        shift = np.eye(g.shape[-1]) + m * r[..., None, None] ** 2 * g
         u = np.swapaxes(np.linalg.solve(shift, np.swapaxes(xg, -1, -2)), -1, -2)  # (..., N, d)
         norm = np.sqrt(np.sum(u * u, axis=-1))
         y = r[..., None, None] * u / np.where(norm > 0, norm, 1.0)[..., None]
