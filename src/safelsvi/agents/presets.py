@@ -185,9 +185,14 @@ LINEAR_PROVENANCE: dict[str, Any] = {
          "scores": {"expansion_step='sphere', expansion_target='estimated'": 0.0440,
                     "expansion_step='sphere', expansion_target='estimated', "
                     "expansion_patience=100": 0.0391},
-         "outcome": "selected on the tuning split; its held-out evaluation "
-                    "(exploration_evaluation_full_expansion_target) is declared and pending, "
-                    "so the linear preset stays the default"},
+         # held out: 57 pairs, evaluation seeds 0-9 (exploration_evaluation_full_expansion_target)
+         "held_out": {"expansion_step='sphere', expansion_target='estimated', "
+                      "expansion_patience=100": 0.0334, "linear": 0.0379,
+                      "difference_ci95": [-0.0165, 0.0076], "pairs": 57},
+         "outcome": "not adopted: the held-out difference's 95% CI holds 0 (the rule "
+                    "declared before it ran, docs/benchmarks.md); Local Point at d <= 10 "
+                    "falls to 0.07-1.96% of V* (12 of 13 pairs at most 1%), d = 16 rises to "
+                    "12-21% against the default's 10.6% on average"},
     ],
     # the default of a problem that declares linear_mdp = True (default_preset); elsewhere
     # the practical preset stays, for this reason
