@@ -137,20 +137,21 @@ def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
     if estimated or reach is not None:
         plausible &= np.all((pred <= upper[..., None, :]) & (pred >= lower[..., None, :]),
                             axis=-1)
+    xg = x @ p.g_inverse  # rows x_a^T Lambda^-1, shared with reachable
     if reach is not None:
-        plausible &= reachable(x, pred, admissible, upper, lower, p, reach)
+        plausible &= reachable(x, pred, admissible, upper, lower, p, reach, xg)
     q_target = np.where(plausible, q, -np.inf)
     target = np.argmax(q_target, axis=-1)
     gain = (np.take_along_axis(q_target, target[..., None], axis=-1)[..., 0]
             > np.max(np.where(admissible, q, -np.inf), axis=-1))
     x_t = np.take_along_axis(x, target[..., None, None], axis=-2)[..., 0, :]  # (..., d)
-    xg = x @ p.g_inverse
     info = np.sum(xg * x_t[..., None, :], axis=-1) ** 2 / (1.0 + np.sum(xg * x, axis=-1))
     return gain, x_t, info
 
 
 def reachable(x: np.ndarray, pred: np.ndarray, admissible: np.ndarray, upper: np.ndarray,
-              lower: np.ndarray, p: Params, reach: Reach) -> np.ndarray:
+              lower: np.ndarray, p: Params, reach: Reach,
+              xg: np.ndarray | None = None) -> np.ndarray:
     """Whether each candidate could enter A^k_h(s) within ``reach.remaining`` = m probes,
     shape (..., N): its width after m repeats of the one row that shrinks it most is within
     its margin, beta_2^2 (||x_t||^2 - red_m) <= margin^2 with margin = min over the bounds
@@ -166,7 +167,7 @@ def reachable(x: np.ndarray, pred: np.ndarray, admissible: np.ndarray, upper: np
     only: A^k_h(s) and safety are untouched."""
     m = float(max(reach.remaining, 0))
     g = p.g_inverse
-    xg = x @ g  # rows x_a^T Lambda^-1, (..., N, d)
+    xg = x @ g if xg is None else xg  # rows x_a^T Lambda^-1, (..., N, d)
     norm2 = np.sum(xg * x, axis=-1)  # ||x||^2_{Lambda^-1}, (..., N)
     cross = xg @ np.swapaxes(x, -1, -2)  # x_a^T Lambda^-1 x_t, (..., N_a, N_t)
     reduction = m * cross ** 2 / (1.0 + m * norm2[..., :, None])
