@@ -193,6 +193,16 @@ LINEAR_PROVENANCE: dict[str, Any] = {
                     "declared before it ran, docs/benchmarks.md); Local Point at d <= 10 "
                     "falls to 0.07-1.96% of V* (12 of 13 pairs at most 1%), d = 16 rises to "
                     "12-21% against the default's 10.6% on average"},
+        {"study": "benchmarks/exploration_study.py --grid expansion-reach",
+         "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                    "exploration_tuning_expansion_reach --grid expansion-reach --seeds 3",
+         "scores": {"expansion_step='sphere', expansion_target='reachable'": 0.0317,
+                    "expansion_step='sphere', expansion_target='reachable', "
+                    "expansion_patience=100": 0.0316},
+         "outcome": "selected on the tuning split (3.16% against the default's 4.33%); its "
+                    "held-out evaluation was declared before its first run "
+                    "(exploration_evaluation_full_expansion_reach/protocol.json) and the "
+                    "default stays until it is read"},
     ],
     # the default of a problem that declares linear_mdp = True (default_preset); elsewhere
     # the practical preset stays, for this reason
