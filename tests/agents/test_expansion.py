@@ -551,6 +551,55 @@ def test_the_agents_rows_take_the_reachable_targets_of_the_per_state_loop():
     assert checked == 7 and probes > 0 and dropped > 0  # it probes, and it drops targets
 
 
+class _UnenumeratedLinearMDP(LinearMDPEnv):
+    """LinearMDP-v0 behind a Box observation space: the agent cannot enumerate its states,
+    so line 13 takes the per-state path (_greedy's memo), as on Merge."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        from gymnasium import spaces
+        self.observation_space = spaces.Box(0, self.n_states - 1, shape=(), dtype=np.int64)
+
+
+def test_an_unenumerated_state_space_takes_the_reachable_targets_of_the_per_state_loop():
+    """Without a finite state space (no sphere steps), line 13 under
+    expansion_target="reachable" is the per-state loop's choice with m = K - k of the last
+    plan and admitted rows only; it differs from the estimated targets' somewhere."""
+    from safelsvi.agents import make_agent
+    env = _UnenumeratedLinearMDP(geometry="local-point", n_states=4, n_actions=8, seed=2)
+    agent = make_agent(env, "ncs-lsvi", episodes=200, rng=np.random.default_rng(1),
+                       k_prime=30, safe_set_expansion=True, expansion_target="reachable",
+                       update_schedule="doubling", **FAST)
+    assert agent._n_states is None
+    env.reset(seed=4)
+    planned_at, checked, dropped, differ = None, 0, 0, 0
+    for _ in range(200):
+        if agent.k >= 30:
+            if agent.plan_if_due():
+                planned_at = agent.k
+            if agent.k in (30, 31, 45, 61, 100, 157, 199):
+                m = 200 - planned_at
+                for h in range(env.horizon):
+                    p = agent._params(h)
+                    for s in range(env.n_states):
+                        cands = agent._candidates(s, h)
+                        q, adm = agent._greedy_arrays(cands, h)
+                        x = cands.phi - cands.phi[:1]
+                        ok = _slow_reachable(x, x @ p.gamma, adm, cands.upper, cands.lower,
+                                             p, m)
+                        valid = np.ones(len(q), dtype=bool)
+                        want = _slow_choice(q, adm, cands.phi, valid & (ok | adm),
+                                            cands.upper, cands.lower, p, True)
+                        assert agent._greedy(cands, h)[0] == want and adm[want]
+                        estimated = _slow_choice(q, adm, cands.phi, valid, cands.upper,
+                                                 cands.lower, p, True)
+                        differ += int(want != estimated)
+                        dropped += int(np.sum(~adm & ~ok))
+                checked += 1
+        agent.run_episode(env)
+    assert checked == 7 and dropped > 0 and differ > 0
+
+
 def test_reachable_runs_are_safe_and_stop_expanding_once_no_episode_is_left(monkeypatch):
     monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
     from safelsvi.agents import make_agent
