@@ -87,6 +87,19 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     below the tenth's selected setting (3.91%), and replaces the default only if its
     held-out score is below the default's and the 95% bootstrap CI over the pairs of the
     mean per-pair difference lies below 0;
+  - ``expansion-visits`` (the twelfth, declared while the eleventh's held-out evaluation
+    ran, after its first held-out pairs at Local Point d = 16 were seen to lose where the
+    default won (d = 16, H = 3, seed 203: 18.6% against 5.5%), and after the tenth's trace,
+    where the probes that change the path in the tail are at h = 2 and 3): the eleventh's
+    reachable targets with the probes a target at (h, s) may count on taken as the visits
+    expected there (``expansion_reach="visits"``: K - k at the last plan times the fraction
+    of the k episodes so far that were at s at step h) rather than every episode left, so a
+    state visited in one episode of ten counts a tenth of the probes; without a limit and
+    with P = 100, on the sixth's problems and seeds; its winner by the rule is evaluated
+    held out only if its score is below the eleventh's selected setting (3.16%), and
+    replaces the default on linear MDPs (the one in force when its held-out evaluation
+    ends) only if its held-out score is below that default's and the 95% bootstrap CI over
+    the pairs of the mean per-pair difference lies below 0;
   - ``expansion-step`` (the sixth, declared after the information floor of
     ``safelsvi.studies.diagnostics --family floor`` had shown the safety radius alone
     forcing no price above 1% at 5000 episodes on the evaluation split, and a single
@@ -164,14 +177,17 @@ GRID10_PATIENCE = (None, 100)
 #: the eleventh study: the tenth's two limits, aimed only at estimated targets that the
 #: episodes left could admit (expansion_target="reachable")
 GRID11_PATIENCE = (None, 100)
-#: the linear preset's optimism (the default on a linear MDP), the sixth to eleventh studies'
+#: the twelfth study: the eleventh's two limits, its reachable targets counting the visits
+#: expected at each state (expansion_reach="visits") rather than every episode left
+GRID12_PATIENCE = (None, 100)
+#: the linear preset's optimism (the default on a linear MDP), the sixth to twelfth studies'
 LINEAR_OPTIMISM = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
 LINEAR_NAME = f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g}"
-#: the sixth study's expansion that may step on D^eps(s), which the seventh to eleventh hold
+#: the sixth study's expansion that may step on D^eps(s), which the seventh to twelfth hold
 SPHERE = {"safe_set_expansion": True, "expansion_step": "sphere"}
 GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one", "expansion-step",
          "expansion-budget", "phase-one-linear", "expansion-patience", "expansion-target",
-         "expansion-reach")
+         "expansion-reach", "expansion-visits")
 #: hyperparameters of NCS-LSVI's phase 1, which SLUCB-QVI (K' = 0) does not have
 PHASE_ONE_KEYS = ("k_prime", "phase_one", "phase_one_mix")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
@@ -245,6 +261,13 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
                  {**LINEAR_OPTIMISM, **SPHERE, "expansion_target": "reachable",
                   **({} if n is None else {"expansion_patience": n})})
                 for n in GRID11_PATIENCE]
+    if grid == "expansion-visits":
+        return [(f"{LINEAR_NAME} expansion sphere reachable visits"
+                 + ("" if n is None else f" patience={n}"),
+                 {**LINEAR_OPTIMISM, **SPHERE, "expansion_target": "reachable",
+                  "expansion_reach": "visits",
+                  **({} if n is None else {"expansion_patience": n})})
+                for n in GRID12_PATIENCE]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 
@@ -272,7 +295,8 @@ def _signature(hyper: dict[str, Any]) -> tuple[Any, ...]:
             else None,
             hyper.get("phase_one", "uniform"),
             None if hyper.get("phase_one", "uniform") == "uniform"
-            else round(float(hyper.get("phase_one_mix", 0.5)), 12))
+            else round(float(hyper.get("phase_one_mix", 0.5)), 12),
+            hyper.get("expansion_reach", "episodes"))
 
 
 def problems(split: str, quick: bool) -> list[lb.Instance]:

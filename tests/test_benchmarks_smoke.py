@@ -262,3 +262,10 @@ def test_expansion_patience_grid_tells_its_settings_apart():
     assert all(h["expansion_target"] == "reachable" for h in eleventh.values())
     signatures |= {es._signature(h) for h in eleventh.values()}
     assert len(signatures) == 7
+    # the twelfth: the eleventh's settings with the visits expected at each state
+    twelfth = dict(es.settings("expansion-visits"))
+    assert [h.get("expansion_patience") for h in twelfth.values()] == [None, 100]
+    assert all(h["expansion_target"] == "reachable" and h["expansion_reach"] == "visits"
+               for h in twelfth.values())
+    signatures |= {es._signature(h) for h in twelfth.values()}
+    assert len(signatures) == 9

@@ -551,6 +551,137 @@ def test_the_agents_rows_take_the_reachable_targets_of_the_per_state_loop():
     assert checked == 7 and probes > 0 and dropped > 0  # it probes, and it drops targets
 
 
+# ------------------ expansion_reach="visits": the probes a state can expect, not every episode
+@pytest.mark.parametrize("two_sided", [False, True])
+def test_reachable_with_a_count_per_state_is_the_one_state_rule_at_each_count(two_sided):
+    """Reach(remaining) with one count per state gives, at each state, the rule with that
+    state's count alone (and _slow_reachable's)."""
+    from safelsvi.agents.planner import Reach, reachable
+    rng = np.random.default_rng(41)
+    states, n, d = 40, 7, 4
+    p, phi, valid, upper, lower = _batch(rng, states, n, d, 2, two_sided)
+    _, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True,
+                      one_sided=not two_sided)
+    x = phi - phi[:, :1, :]
+    pred = x @ p.gamma
+    counts = rng.choice([0.0, 3.5, 40.0, 900.0], size=states)
+    radius = rng.uniform(0.0, 1.0, size=states)
+    fast = reachable(x, pred, adm, upper, lower, p, Reach(counts, radius))
+    kept = 0
+    for s in range(states):
+        one = reachable(x[s:s + 1], pred[s:s + 1], adm[s:s + 1], upper[s:s + 1],
+                        lower[s:s + 1], p, Reach(float(counts[s]), radius[s:s + 1]))[0]
+        assert np.array_equal(fast[s], one)
+        assert np.array_equal(fast[s], _slow_reachable(x[s], pred[s], adm[s], upper[s],
+                                                       lower[s], p, counts[s], radius[s]))
+        kept += int(np.sum(fast[s] & ~adm[s]))
+    assert kept > 0 and not np.array_equal(  # the counts matter on this batch
+        fast, reachable(x, pred, adm, upper, lower, p, Reach(900.0, radius)))
+
+
+class _StateLog:
+    """An environment that logs the state at every step (the test counts visits itself)."""
+
+    def __init__(self, env):
+        self.env, self.states = env, []
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        self._h = 0
+        self.states.append([])
+        self.states[-1].append(int(obs))
+        return obs, info
+
+    def step(self, action):
+        out = self.env.step(action)
+        self._h += 1
+        if self._h < self.env.horizon:
+            self.states[-1].append(int(out[0]))
+        return out
+
+
+def test_the_agents_rows_under_visits_take_the_per_state_loop_with_each_states_visits():
+    """Under expansion_reach="visits" the agent's line-13 row and sphere probes at every
+    (h, s) are the per-state loop's with m(h, s) = (K - k) n(h, s) / k, k at the last plan
+    and n(h, s) the episodes before it that were at s at step h, counted here from the
+    states the environment gave."""
+    from safelsvi.agents import make_agent
+    env = LinearMDPEnv(geometry="local-point", n_states=4, n_actions=8, seed=2)
+    log = _StateLog(env)
+    agent = make_agent(env, "ncs-lsvi", episodes=200, rng=np.random.default_rng(1),
+                       k_prime=30, safe_set_expansion=True, expansion_step="sphere",
+                       expansion_target="reachable", expansion_reach="visits",
+                       update_schedule="doubling", **FAST)
+    log.reset(seed=4)
+    log.states.clear()
+    planned_at, checked, probes, differ = None, 0, 0, 0
+    for _ in range(200):
+        if agent.k >= 30:
+            if agent.plan_if_due():
+                planned_at = agent.k
+            if agent.k in (31, 61, 100, 157, 199):
+                for h in range(env.horizon):
+                    n = np.bincount([e[h] for e in log.states[:planned_at]],
+                                    minlength=env.n_states)
+                    m = (200 - planned_at) * n / planned_at
+                    stack = agent._stacked_candidates(h)
+                    assert np.allclose(agent._reach(stack, h).remaining, m, rtol=1e-12, atol=0)
+                    best, adm = agent._greedy_row(h)
+                    probe = agent._probe_row(h)[0]
+                    stack, p, q = agent._stacked_candidates(h), agent._params(h), agent._probe_q[h]
+                    slack = np.min(np.minimum(stack.upper, -stack.lower), axis=-1)
+                    radius = np.maximum(np.minimum(agent.epsilon, slack / agent.S), 0.0)
+                    x = stack.phi - stack.phi[:, :1, :]
+                    for s in range(env.n_states):
+                        ok = _slow_reachable(x[s], x[s] @ p.gamma, adm[s], stack.upper[s],
+                                             stack.lower[s], p, m[s], radius[s])
+                        every = _slow_reachable(x[s], x[s] @ p.gamma, adm[s], stack.upper[s],
+                                                stack.lower[s], p, 200 - planned_at,
+                                                radius[s])
+                        valid = stack.valid[s] & (ok | adm[s])
+                        assert best[s] == _slow_choice(q[s], adm[s], stack.phi[s], valid,
+                                                       stack.upper[s], stack.lower[s], p, True)
+                        assert probe[s] == _slow_probe(q[s], adm[s], stack.phi[s], valid,
+                                                       stack.upper[s], stack.lower[s], p,
+                                                       radius[s], True)[0]
+                        probes += int(probe[s])
+                        differ += int(np.sum(ok != every))
+                checked += 1
+        agent.run_episode(log)
+    assert checked == 5 and probes > 0 and differ > 0  # it probes; visits drop targets
+
+
+def test_visits_runs_are_safe_and_bad_values_are_one_line(monkeypatch):
+    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
+    kw = dict(k_prime=30, safe_set_expansion=True, expansion_step="sphere",
+              expansion_target="reachable", update_schedule="doubling", **FAST)
+    env = {"geometry": "local-point", "n_states": 5, "seed": 2}
+    every = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, **kw)
+    visits = train(LinearMDPEnv(**env), "ncs-lsvi", 300, seed=1, expansion_reach="visits",
+                   **kw)
+    assert np.array_equal(every["regret"][:30], visits["regret"][:30])  # phase 1 untouched
+    assert not np.array_equal(every["regret"], visits["regret"])
+    assert visits.total_violations == 0 and visits["unsafe_in_safe_set"].sum() == 0
+    assert visits.config["expansion_reach"] == "visits"
+    star = train(LinearMDPEnv(geometry="star", n_states=5, seed=2), "slucb-qvi", 120, seed=1,
+                 expansion_reach="visits", **{k: v for k, v in kw.items() if k != "k_prime"})
+    assert star.total_violations == 0  # its first plan, at k = 0, counts every episode
+    with pytest.raises(HyperparameterError, match="expansion_reach must be one of"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, episodes=10, expansion_reach="often", **{
+            k: v for k, v in kw.items() if k != "k_prime"})
+    with pytest.raises(HyperparameterError, match="expansion_reach needs "
+                                                  "expansion_target='reachable'"):
+        NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion=True,
+                expansion_target="estimated", expansion_reach="visits")
+    with pytest.raises(HyperparameterError, match="expansion_reach='visits' counts the "
+                                                  "visits of each state"):
+        NCSLSVI(_UnenumeratedLinearMDP(), k_prime=1, episodes=10, safe_set_expansion=True,
+                expansion_target="reachable", expansion_reach="visits")
+
+
 class _UnenumeratedLinearMDP(LinearMDPEnv):
     """LinearMDP-v0 behind a Box observation space: the agent cannot enumerate its states,
     so line 13 takes the per-state path (_greedy's memo), as on Merge."""

@@ -45,6 +45,8 @@ PHASE_ONE_RULES = ("uniform", "widest", "plausible")
 #: what safe_set_expansion may play: an admitted candidate, or also a point of D^eps(s)
 EXPANSION_STEPS = ("admitted", "sphere")
 EXPANSION_TARGETS = ("plausible", "estimated", "reachable")
+#: how expansion_target="reachable" counts the probes a target has left at its state
+EXPANSION_REACH = ("episodes", "visits")
 
 
 def _help(text: str, **kwargs: Any) -> Any:
@@ -335,6 +337,12 @@ class NCSLSVIConfig(Hyperparameters):
         "projection; needs episodes).  It "
         "changes only where expansion steps, never A^k_h(s), so safety is untouched",
         default="plausible")
+    expansion_reach: str = _help(
+        "with expansion_target='reachable': the probes a target at (h, s) may count on, "
+        "'episodes' (one in every episode left, K - k at the last plan) or 'visits' (one "
+        "per expected visit: K - k times the fraction of the k episodes so far that were "
+        "at s at step h; finite state spaces).  It changes only where expansion steps, "
+        "never A^k_h(s), so safety is untouched", default="episodes")
     expansion_patience: int | None = _help(
         "with safe_set_expansion, on a finite state space: phase-2 episode k may expand "
         "only while fewer than expansion_patience episodes that could expand (allowed by "
@@ -402,6 +410,10 @@ class NCSLSVIConfig(Hyperparameters):
         if self.expansion_target == "reachable" and self.episodes is None:
             raise HyperparameterError("expansion_target='reachable' counts the episodes left "
                                       "and needs episodes (K), got episodes=None")
+        _choice("expansion_reach", self.expansion_reach, EXPANSION_REACH)
+        if self.expansion_reach != "episodes" and self.expansion_target != "reachable":
+            raise HyperparameterError("expansion_reach needs expansion_target='reachable', got "
+                                      f"expansion_target={self.expansion_target!r}")
         _integer("expansion_patience", self.expansion_patience, 1, allow_none=True)
         if self.expansion_patience is not None and self.safe_set_expansion is not True:
             raise HyperparameterError("expansion_patience needs safe_set_expansion=True, got "

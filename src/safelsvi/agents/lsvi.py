@@ -123,6 +123,11 @@ class OptimisticLSVI:
         # a finite state space (Discrete): candidate sets are cached per (s, h) and pi_k is
         # evaluated as a table over every state at once
         self._n_states = int(space.n) if finite else None
+        # episodes so far at each (h, s) of a finite state space (expansion_reach="visits"),
+        # and as they were at the last plan
+        self._visits = (np.zeros((self.H, self._n_states), dtype=np.int64) if finite
+                        else None)
+        self._plan_visits = self._visits
         self._candidate_cache: dict[tuple[int, int], Candidates] = {}
         # the problem declares that a row of a batch of features has the bits of the
         # action alone: phase 2 then stores the candidate set's row (_store)
@@ -225,6 +230,8 @@ class OptimisticLSVI:
         """Lines 9-11: backward over h = H..1, regress w^k_h on r + V^k_{h+1}(s')."""
         self._parameters_changed()
         self._plan_k = self.k  # expansion_target="reachable" counts the episodes left from here
+        if self._visits is not None:  # and, with expansion_reach="visits", the visits so far
+            self._plan_visits = self._visits.copy()
         # under the 2^k schedule the next plan is j episodes away (j: this plan's 1-based
         # phase-2 index), so its syncs are exact once j > d: the per-pair caches then go
         j = self.k - self.k_prime + 1
@@ -295,14 +302,22 @@ class OptimisticLSVI:
         (``expansion_target="estimated"``)."""
         return getattr(self.config, "expansion_target", "plausible") == "estimated"
 
-    def _reach(self, stack: _Stacked | None = None) -> Reach | None:
+    def _reach(self, stack: _Stacked | None = None, h: int | None = None) -> Reach | None:
         """``expansion_target="reachable"``: the probes a target may count on, K - k at the
-        last plan (the rule is decided at the plans, as the parameters are), and with the
-        sphere steps the radius r(s) of D^eps(s) of ``stack``'s states; else None."""
+        last plan (the rule is decided at the plans, as the parameters are), or with
+        ``expansion_reach="visits"`` that times the fraction of the k episodes that were at
+        each state of ``stack`` at step ``h``; and with the sphere steps the radius r(s) of
+        D^eps(s) of ``stack``'s states; else None."""
         if getattr(self.config, "expansion_target", "plausible") != "reachable":
             return None
         radius = self._sphere_radius(stack) if stack is not None and self._sphere_steps else None
-        return Reach(self.episodes - getattr(self, "_plan_k", self.k), radius)
+        k = getattr(self, "_plan_k", self.k)
+        remaining: Any = self.episodes - k
+        if getattr(self.config, "expansion_reach", "episodes") == "visits":
+            # before any episode (SLUCB-QVI's first plan) every state counts every episode
+            rate = self._plan_visits[h] / k if k > 0 else np.ones(self._n_states)
+            remaining = remaining * rate
+        return Reach(remaining, radius)
 
     def _sphere_radius(self, stack: _Stacked) -> np.ndarray:
         """r(s) = min(eps, threshold(s) / S), the radius of D^eps(s) (explore_action's), per
@@ -408,7 +423,7 @@ class OptimisticLSVI:
                           self.safe, base=base, x=stack.x, one_sided=stack.one_sided)
         best = choose(q, adm, stack.phi, stack.valid, stack.upper, stack.lower, params,
                       self._expansion, self._estimated_target,
-                      self._reach(stack) if self._expansion else None)
+                      self._reach(stack, h) if self._expansion else None)
         if self._sphere_steps:  # _probe_row ranks the same Q
             self._probe_q[h] = q
         row = self._greedy_rows[h] = (best, adm)
@@ -427,7 +442,7 @@ class OptimisticLSVI:
         radius = self._sphere_radius(stack)
         probe, direction = sphere_probe(q, adm, stack.phi, stack.valid, stack.upper,
                                         stack.lower, params, radius, self._estimated_target,
-                                        self._reach(stack))
+                                        self._reach(stack, h))
         actions = stack.actions[np.arange(len(best)), best].copy()
         for s in np.flatnonzero(probe):
             action = self.problem.exploration_action_along(int(s), h, float(radius[s]),
@@ -604,6 +619,8 @@ class OptimisticLSVI:
         counters = env_counters(p)
         cands = self._candidates(obs, 0)
         for h in range(H):
+            if self._visits is not None:
+                self._visits[h, int(obs)] += 1
             if phase == 1:
                 action, admissible, i = explore(obs, cands, h), None, None
             else:

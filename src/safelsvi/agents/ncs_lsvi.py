@@ -129,6 +129,12 @@ class NCSLSVI(OptimisticLSVI):
                 f"exploration_action_along; {type(self.problem).__name__} has "
                 + ("no finite state space" if self._n_states is None
                    else "no exploration_action_along") + " (use 'admitted')")
+        if getattr(self.config, "expansion_reach", "episodes") != "episodes" and \
+                self._n_states is None:
+            raise HyperparameterError(
+                "expansion_reach='visits' counts the visits of each state and needs a finite "
+                f"state space (a Discrete observation space); {type(self.problem).__name__} "
+                "has none")
         if self.config.expansion_patience is not None and self._n_states is None:
             raise HyperparameterError(
                 "expansion_patience needs a finite state space (a Discrete observation "

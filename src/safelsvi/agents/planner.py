@@ -44,10 +44,11 @@ class Params:
 class Reach:
     """What ``expansion_target="reachable"`` asks of a target: the probes left to admit it,
     ``remaining`` = K - k at the last plan (every remaining episode one probe at its state),
+    one number or one per state (``expansion_reach="visits"``: the visits expected there),
     and, with ``expansion_step="sphere"``, the radius r(s) of D^eps(s) per state (None:
     probes through admitted candidates only)."""
 
-    remaining: int
+    remaining: Any
     radius: np.ndarray | None = None
 
 
@@ -165,21 +166,26 @@ def reachable(x: np.ndarray, pred: np.ndarray, admissible: np.ndarray, upper: np
     any one repeated), nor the rows other states add at step h, nor the estimate's drift, so
     it may drop a target that a run of this length would admit.  It reads the estimates
     only: A^k_h(s) and safety are untouched."""
-    m = float(max(reach.remaining, 0))
+    if np.ndim(reach.remaining) == 0:
+        m: Any = float(max(reach.remaining, 0))
+        m_n, m_nn = m, m
+    else:  # one count per state (the leading axes)
+        m = np.maximum(np.asarray(reach.remaining, dtype=float), 0.0)
+        m_n, m_nn = m[..., None], m[..., None, None]
     g = p.g_inverse
     xg = x @ g if xg is None else xg  # rows x_a^T Lambda^-1, (..., N, d)
     norm2 = np.sum(xg * x, axis=-1)  # ||x||^2_{Lambda^-1}, (..., N)
     cross = xg @ np.swapaxes(x, -1, -2)  # x_a^T Lambda^-1 x_t, (..., N_a, N_t)
-    reduction = m * cross ** 2 / (1.0 + m * norm2[..., :, None])
+    reduction = m_nn * cross ** 2 / (1.0 + m_nn * norm2[..., :, None])
     best = np.max(np.where(admissible[..., :, None], reduction, 0.0), axis=-2)
     if reach.radius is not None:
         r = np.asarray(reach.radius, dtype=float)
-        shift = np.eye(g.shape[-1]) + m * r[..., None, None] ** 2 * g
+        shift = np.eye(g.shape[-1]) + m_nn * r[..., None, None] ** 2 * g
         u = np.swapaxes(np.linalg.solve(shift, np.swapaxes(xg, -1, -2)), -1, -2)  # (..., N, d)
         norm = np.sqrt(np.sum(u * u, axis=-1))
         y = r[..., None, None] * u / np.where(norm > 0, norm, 1.0)[..., None]
         yg = y @ g
-        sphere = m * np.sum(yg * x, axis=-1) ** 2 / (1.0 + m * np.sum(yg * y, axis=-1))
+        sphere = m_n * np.sum(yg * x, axis=-1) ** 2 / (1.0 + m_n * np.sum(yg * y, axis=-1))
         best = np.maximum(best, np.where((norm > 0) & (r[..., None] > 0), sphere, 0.0))
     left = p.beta_2 ** 2 * np.maximum(norm2 - best, 0.0)  # the width^2 after m probes
     with np.errstate(invalid="ignore"):  # inf - inf cannot occur: pred is finite
