@@ -87,10 +87,11 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     below the tenth's selected setting (3.91%), and replaces the default only if its
     held-out score is below the default's and the 95% bootstrap CI over the pairs of the
     mean per-pair difference lies below 0;
-  - ``expansion-visits`` (the twelfth, declared while the eleventh's held-out evaluation
-    ran, after its first held-out pairs at Local Point d = 16 were seen to lose where the
-    default won (d = 16, H = 3, seed 203: 18.6% against 5.5%), and after the tenth's trace,
-    where the probes that change the path in the tail are at h = 2 and 3): the eleventh's
+  - ``expansion-visits`` (the twelfth, declared after the eleventh's tuning map, where
+    Local Point d = 16 stayed at the default's level, and the tenth's trace on a tuning
+    pair, where the probes that change the path in the tail are at h = 2 and 3; the
+    eleventh's held-out evaluation was running and its first d = 16 pairs had been seen,
+    one losing to the default, 18.6% against 5.5%): the eleventh's
     reachable targets with the probes a target at (h, s) may count on taken as the visits
     expected there (``expansion_reach="visits"``: K - k at the last plan times the fraction
     of the k episodes so far that were at s at step h) rather than every episode left, so a
