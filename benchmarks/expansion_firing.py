@@ -2,7 +2,7 @@
 
 ``python -m benchmarks.expansion_firing GEOMETRY D H INSTANCE_SEED [--algorithm A]
 [--episodes K] [--tail N] [--seed S] [--budget C] [--patience P] [--step admitted|sphere]
-[--target plausible|estimated|reachable] [--trace N]``
+[--target plausible|estimated|reachable] [--reach episodes|visits] [--trace N]``
 
 One run of an instance of ``safelsvi.studies.linear_benchmark``'s family at the linear
 preset's optimism (beta_1_scale 1e-4, nu_scale 0.1) with ``safe_set_expansion=True``.  In
@@ -26,7 +26,7 @@ import argparse
 import numpy as np
 
 from safelsvi.agents import make_agent, planner
-from safelsvi.agents.config import EXPANSION_TARGETS
+from safelsvi.agents.config import EXPANSION_REACH, EXPANSION_TARGETS
 from safelsvi.envs.linear_mdp import LinearMDPEnv
 from safelsvi.studies import linear_benchmark as lb
 
@@ -64,9 +64,10 @@ def _target_at_start(agent, s1: int) -> tuple[int, float, float]:
     q, adm = planner.evaluate(stack.phi, stack.valid, stack.upper, stack.lower, p,
                               agent._bonus_beta, agent.planner.nu_at(stack.upper, stack.lower),
                               agent.H, agent.safe, x=stack.x, one_sided=stack.one_sided)
-    reach = agent._reach(stack)
-    if reach is not None and reach.radius is not None:
-        reach = planner.Reach(reach.remaining, reach.radius[s1])
+    reach = agent._reach(stack, 0)
+    if reach is not None:  # s1's own count and radius
+        remaining = reach.remaining if np.ndim(reach.remaining) == 0 else reach.remaining[s1]
+        reach = planner.Reach(remaining, None if reach.radius is None else reach.radius[s1])
     gain, x_t, _ = planner._expansion_target(q[s1], adm[s1], stack.phi[s1], stack.valid[s1],
                                              stack.upper[s1], stack.lower[s1], p,
                                              agent._estimated_target, reach)
@@ -81,7 +82,8 @@ def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: s
            episodes: int = 5000, tail: int = 500, seed: int = 9000, budget: float | None = None,
            step: str = "sphere", patience: int | None = None, trace: int = 0,
            target: str = "plausible",
-           traced: list[tuple[int, int, float, float]] | None = None) -> dict[str, float]:
+           traced: list[tuple[int, int, float, float]] | None = None,
+           reach: str = "episodes") -> dict[str, float]:
     """The fraction of the last ``tail`` episodes whose pi_k expansion changed, and the
     tail's regret per episode / V*."""
     inst = lb.Instance(geometry, d, horizon, instance_seed)
@@ -92,6 +94,8 @@ def firing(geometry: str, d: int, horizon: int, instance_seed: int, algorithm: s
         extra["expansion_patience"] = patience
     if target != "plausible":
         extra["expansion_target"] = target
+    if reach != "episodes":
+        extra["expansion_reach"] = reach
     agent = make_agent(env, algorithm, episodes=episodes, rng=np.random.default_rng(seed),
                        preset="practical", **base, beta_1_scale=1e-4, nu_scale=0.1,
                        safe_set_expansion=True, expansion_step=step, **extra)
@@ -150,13 +154,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--patience", type=int, default=None)
     parser.add_argument("--step", default="sphere", choices=("admitted", "sphere"))
     parser.add_argument("--target", default="plausible", choices=EXPANSION_TARGETS)
+    parser.add_argument("--reach", default="episodes", choices=EXPANSION_REACH,
+                        help="with --target reachable: the probes a state counts on")
     parser.add_argument("--trace", type=int, default=0, metavar="N",
                         help="print expansion's target at s1 every N episodes (sphere)")
     args = parser.parse_args(argv)
     traced: list[tuple[int, int, float, float]] = []
     out = firing(args.geometry, args.d, args.horizon, args.instance_seed, args.algorithm,
                  args.episodes, args.tail, args.seed, args.budget, args.step, args.patience,
-                 args.trace, args.target, traced)
+                 args.trace, args.target, traced, args.reach)
     for k, target, width, margin in traced:
         print(f"k={k} target={target} width={width:.4g} margin={margin:.4g}")
     print(" ".join(f"{k}={v:.4g}" for k, v in out.items()))

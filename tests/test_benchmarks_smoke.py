@@ -189,6 +189,14 @@ def test_expansion_firing_sees_expansion_and_its_budget():
     assert [k for k, *_ in traced] == [100, 150]  # phase 2 only (K' = 100)
     for _, target, width, margin in traced:
         assert target == -1 or (target > 0 and 0 < width and abs(margin) <= width)
+    # reachable targets, counting every episode left or s1's visits (every episode)
+    for reach in ("episodes", "visits"):
+        traced = []
+        out = firing("local-point", 6, 3, 101, episodes=200, tail=10, trace=50,
+                     traced=traced, target="reachable", reach=reach)
+        assert [k for k, *_ in traced] == [100, 150] and 0.0 <= out["fired"] <= 1.0
+        for _, target, width, margin in traced:
+            assert target == -1 or (target > 0 and 0 < width and 0 <= margin)
 
 
 def test_compare_tails_reads_both_kinds_of_table(tmp_path):
