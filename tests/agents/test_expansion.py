@@ -668,7 +668,11 @@ def test_visits_runs_are_safe_and_bad_values_are_one_line(monkeypatch):
     assert visits.config["expansion_reach"] == "visits"
     star = train(LinearMDPEnv(geometry="star", n_states=5, seed=2), "slucb-qvi", 120, seed=1,
                  expansion_reach="visits", **{k: v for k, v in kw.items() if k != "k_prime"})
-    assert star.total_violations == 0  # its first plan, at k = 0, counts every episode
+    assert star.total_violations == 0
+    # its first plan, at k = 0, has no visits to count: every state counts every episode
+    star_every = train(LinearMDPEnv(geometry="star", n_states=5, seed=2), "slucb-qvi", 120,
+                       seed=1, **{k: v for k, v in kw.items() if k != "k_prime"})
+    assert np.array_equal(star["regret"][:1], star_every["regret"][:1])
     with pytest.raises(HyperparameterError, match="expansion_reach must be one of"):
         NCSLSVI(LinearMDPEnv(), k_prime=1, episodes=10, expansion_reach="often", **{
             k: v for k, v in kw.items() if k != "k_prime"})

@@ -340,8 +340,9 @@ class NCSLSVIConfig(Hyperparameters):
     expansion_reach: str = _help(
         "with expansion_target='reachable': the probes a target at (h, s) may count on, "
         "'episodes' (one in every episode left, K - k at the last plan) or 'visits' (one "
-        "per expected visit: K - k times the fraction of the k episodes so far that were "
-        "at s at step h; finite state spaces).  It changes only where expansion steps, "
+        "per expected visit: K - k times the fraction of the k episodes before the last "
+        "plan that were at s at step h, all K - k at k = 0; finite state spaces, which "
+        "NCS-LSVI checks).  It changes only where expansion steps, "
         "never A^k_h(s), so safety is untouched", default="episodes")
     expansion_patience: int | None = _help(
         "with safe_set_expansion, on a finite state space: phase-2 episode k may expand "

@@ -305,15 +305,19 @@ class OptimisticLSVI:
     def _reach(self, stack: _Stacked | None = None, h: int | None = None) -> Reach | None:
         """``expansion_target="reachable"``: the probes a target may count on, K - k at the
         last plan (the rule is decided at the plans, as the parameters are), or with
-        ``expansion_reach="visits"`` that times the fraction of the k episodes that were at
-        each state of ``stack`` at step ``h``; and with the sphere steps the radius r(s) of
-        D^eps(s) of ``stack``'s states; else None."""
+        ``expansion_reach="visits"`` that times the fraction of the k episodes before the
+        last plan that were at each state of ``stack`` at step ``h`` (every state counts
+        them all at k = 0, before any episode); and with the sphere steps the radius r(s)
+        of D^eps(s) of ``stack``'s states; else None."""
         if getattr(self.config, "expansion_target", "plausible") != "reachable":
             return None
         radius = self._sphere_radius(stack) if stack is not None and self._sphere_steps else None
         k = getattr(self, "_plan_k", self.k)
         remaining: Any = self.episodes - k
         if getattr(self.config, "expansion_reach", "episodes") == "visits":
+            if h is None:
+                raise ValueError("expansion_reach='visits' counts the visits of step h: "
+                                 "_reach needs h")
             # before any episode (SLUCB-QVI's first plan) every state counts every episode
             rate = self._plan_visits[h] / k if k > 0 else np.ones(self._n_states)
             remaining = remaining * rate

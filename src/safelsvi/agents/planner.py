@@ -161,10 +161,12 @@ def reachable(x: np.ndarray, pred: np.ndarray, admissible: np.ndarray, upper: np
     so by Sherman-Morrison red_m = m (y^T Lambda^-1 x_t)^2 / (1 + m y^T Lambda^-1 y); y runs
     over the admitted candidates' x_a and, with ``reach.radius``, every point of norm r(s),
     the best of them along (Lambda + m r^2 I)^-1 x_t (:func:`sphere_probe`'s argument with
-    sqrt(m) r in place of r).  A projection, not a bound: it counts one probe at this state
-    in every remaining episode, but not a mix of rows (which can shrink a width faster than
-    any one repeated), nor the rows other states add at step h, nor the estimate's drift, so
-    it may drop a target that a run of this length would admit.  It reads the estimates
+    sqrt(m) r in place of r); m is one number or one per state (the leading axes).  A
+    projection, not a bound: it counts m probes at this state (every remaining episode, or
+    with ``expansion_reach="visits"`` the visits expected there), but not a mix of rows
+    (which can shrink a width faster than any one repeated), nor the rows other states add
+    at step h, nor the estimate's drift, so it may drop a target that a run of this length
+    would admit.  It reads the estimates
     only: A^k_h(s) and safety are untouched."""
     if np.ndim(reach.remaining) == 0:
         m: Any = float(max(reach.remaining, 0))
