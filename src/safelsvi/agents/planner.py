@@ -166,8 +166,7 @@ def reachable(x: np.ndarray, pred: np.ndarray, admissible: np.ndarray, upper: np
     with ``expansion_reach="visits"`` the visits expected there), but not a mix of rows
     (which can shrink a width faster than any one repeated), nor the rows other states add
     at step h, nor the estimate's drift, so it may drop a target that a run of this length
-    would admit.  It reads the estimates
-    only: A^k_h(s) and safety are untouched."""
+    would admit.  It reads the estimates only: A^k_h(s) and safety are untouched."""
     if np.ndim(reach.remaining) == 0:
         m: Any = float(max(reach.remaining, 0))
         m_n, m_nn = m, m
