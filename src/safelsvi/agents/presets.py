@@ -199,10 +199,13 @@ LINEAR_PROVENANCE: dict[str, Any] = {
          "scores": {"expansion_step='sphere', expansion_target='reachable'": 0.0317,
                     "expansion_step='sphere', expansion_target='reachable', "
                     "expansion_patience=100": 0.0316},
-         "outcome": "selected on the tuning split (3.16% against the default's 4.33%); its "
-                    "held-out evaluation was declared before its first run "
-                    "(exploration_evaluation_full_expansion_reach/protocol.json) and the "
-                    "default stays until it is read"},
+         # held out: 57 pairs, evaluation seeds 0-9 (exploration_evaluation_full_expansion_reach)
+         "held_out": {"expansion_step='sphere', expansion_target='reachable', "
+                      "expansion_patience=100": 0.0292, "linear": 0.0379,
+                      "difference_ci95": [-0.0196, 0.0017], "pairs": 57},
+         "outcome": "not adopted: the held-out difference's 95% CI holds 0 (the rule "
+                    "declared before it ran, docs/benchmarks.md); Local Point at d <= 10 "
+                    "below 1% of V* on 12 of 13 pairs, d = 16 at 14.9% against 10.6%"},
     ],
     # the default of a problem that declares linear_mdp = True (default_preset); elsewhere
     # the practical preset stays, for this reason
