@@ -206,6 +206,18 @@ LINEAR_PROVENANCE: dict[str, Any] = {
          "outcome": "not adopted: the held-out difference's 95% CI holds 0 (the rule "
                     "declared before it ran, docs/benchmarks.md); Local Point at d <= 10 "
                     "below 1% of V* on 12 of 13 pairs, d = 16 at 14.9% against 10.6%"},
+        {"study": "benchmarks/exploration_study.py --grid expansion-visits",
+         "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                    "exploration_tuning_expansion_visits --grid expansion-visits --seeds 3",
+         "scores": {"expansion_step='sphere', expansion_target='reachable', "
+                    "expansion_reach='visits'": 0.0247,
+                    "expansion_step='sphere', expansion_target='reachable', "
+                    "expansion_reach='visits', expansion_patience=100": 0.0274},
+         # held out: 57 pairs, evaluation seeds 0-9 (exploration_evaluation_full_expansion_visits),
+         # declared (its protocol.json committed before its first run) and under way
+         "held_out": "under way",
+         "outcome": "selected on the tuning instances (below the eleventh's 3.16%); the "
+                    "default stays until its held-out evaluation is read by the declared rule"},
     ],
     # the default of a problem that declares linear_mdp = True (default_preset); elsewhere
     # the practical preset stays, for this reason
