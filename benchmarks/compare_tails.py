@@ -1,7 +1,7 @@
 """One setting's held-out tails against another's, pair by pair, from committed tables.
 
 ``python -m benchmarks.compare_tails STUDY_MD SETTING --against TABLE [--against TABLE ...]
-[--setting-against NAME]``
+[--setting-against NAME]`` or ``python -m benchmarks.compare_tails STUDY_MD --map``
 
 ``STUDY_MD`` is an exploration study's ``study.md`` and ``SETTING`` one of its rows.  Each
 ``TABLE`` is a ``benchmark.md`` of ``safelsvi.studies.linear_benchmark`` (its per-pair
@@ -12,6 +12,11 @@ same objective: the mean regret per episode over the last 10% of the run, as % o
 Prints the score of each side over the pairs both hold, the mean per-pair difference
 (SETTING minus the other) with a 95% bootstrap CI over the pairs (10,000 resamples, seed
 12345), and the per-group means (Local Point, star NCS-LSVI, SLUCB-QVI by d).
+
+With ``--map`` it prints instead one Markdown row per setting of ``STUDY_MD``, the rows of
+the maps in docs/benchmarks.md: the score, the per-group means in the order of
+:data:`GROUP_ORDER` (the groups the study has), the tail classes (sublinear /
+inconclusive / plateau or not sublinear) and the tails at most 1% of V*.
 """
 
 from __future__ import annotations
@@ -25,16 +30,54 @@ import numpy as np
 PAIR = re.compile(r"(local-point|star) d=(\d+) H=(\d+) seed=(\d+) (ncs-lsvi|slucb-qvi)")
 
 
-def study_tails(path: Path, setting: str) -> dict[str, float]:
-    """{pair: tail %} of one row of a study.md."""
+#: The groups of a map's row, in the docs' column order (those a study has).
+GROUP_ORDER = tuple(f"{kind} d={d}" for kind in ("Local Point", "star NCS-LSVI", "SLUCB-QVI")
+                    for d in (6, 10, 16, 8))
+CELL = re.compile(r"([\d.]+)% \(([a-z ]+),")
+
+
+def study_rows(path: Path) -> dict[str, dict[str, str]]:
+    """{setting: {column: cell}} of every row of a study.md's map."""
     lines = path.read_text().splitlines()
-    header = [c.strip() for c in next(x for x in lines if x.startswith("| setting")).split("|")]
+    try:
+        header = [c.strip() for c in next(x for x in lines
+                                          if x.startswith("| setting")).split("|")]
+    except StopIteration:
+        raise SystemExit(f"{path}: no table with a 'setting' column") from None
+    rows = {}
     for line in lines:
         cells = [c.strip() for c in line.split("|")]
-        if len(cells) == len(header) and cells[1] == setting:
-            return {h: float(c.split("%")[0]) for h, c in zip(header, cells, strict=True)
-                    if PAIR.fullmatch(h)}
-    raise SystemExit(f"{path}: no row {setting!r}")
+        if (len(cells) == len(header) and cells[1] not in ("setting", "")
+                and not set(cells[1]) <= set("-:")):
+            rows[cells[1]] = dict(zip(header, cells, strict=True))
+    return rows
+
+
+def study_tails(path: Path, setting: str) -> dict[str, float]:
+    """{pair: tail %} of one row of a study.md."""
+    row = study_rows(path).get(setting)
+    if row is None:
+        raise SystemExit(f"{path}: no row {setting!r}")
+    return {h: float(c.split("%")[0]) for h, c in row.items() if PAIR.fullmatch(h)}
+
+
+def map_row(row: dict[str, str]) -> dict[str, object]:
+    """A study row's per-group means (% of V*), tail classes and tails at most 1%."""
+    groups: dict[str, list[float]] = {}
+    classes = {"sublinear": 0, "inconclusive": 0, "other": 0}
+    for h, c in row.items():
+        if not PAIR.fullmatch(h):
+            continue
+        m = CELL.match(c)
+        if m is None:
+            raise SystemExit(f"column {h!r}: cannot read the cell {c!r} (TAIL% (CLASS, ...))")
+        value, kind = float(m.group(1)), m.group(2)
+        groups.setdefault(group(h), []).append(value)
+        classes[kind if kind in ("sublinear", "inconclusive") else "other"] += 1
+    means = {g: float(np.mean(groups[g])) for g in GROUP_ORDER if g in groups}
+    tails = [v for vs in groups.values() for v in vs]
+    return {"groups": means, "classes": classes, "pairs": len(tails),
+            "at_most_1": int(sum(v <= 1.0 for v in tails))}
 
 
 def benchmark_tails(path: Path) -> dict[str, float]:
@@ -79,10 +122,32 @@ def compare(ours: dict[str, float], theirs: dict[str, float]) -> dict[str, objec
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.compare_tails")
     parser.add_argument("study", type=Path)
-    parser.add_argument("setting")
-    parser.add_argument("--against", type=Path, action="append", required=True)
+    parser.add_argument("setting", nargs="?")
+    parser.add_argument("--against", type=Path, action="append")
     parser.add_argument("--setting-against", default=None)
+    parser.add_argument("--map", action="store_true",
+                        help="one Markdown row per setting of STUDY: per-group means, tail "
+                             "classes, tails at most 1%% of V*")
     args = parser.parse_args(argv)
+    if args.map:
+        if args.setting or args.against:
+            parser.error("--map reads the whole study: give no SETTING and no --against")
+        rows = study_rows(args.study)
+        names = next((list(map_row(r)["groups"]) for r in rows.values()), [])
+        print("| setting | score | " + " | ".join(names) + " | tails: sublinear / "
+              "inconclusive / plateau or not sublinear | tails <= 1% |")
+        print("|---|---:|" + "---:|" * len(names) + "---|---:|")
+        for name, row in rows.items():
+            got = map_row(row)
+            c = got["classes"]
+            means = " | ".join(f"{got['groups'][g]:.2f}" for g in names)
+            score = next(c for h, c in row.items() if h.startswith("score"))
+            print(f"| {name} | {score.rstrip('%')} | {means} | "
+                  f"{c['sublinear']} / {c['inconclusive']} / {c['other']} | "
+                  f"{got['at_most_1']} / {got['pairs']} |")
+        return
+    if not args.setting or not args.against:
+        parser.error("give SETTING and at least one --against (or --map)")
     ours = study_tails(args.study, args.setting)
     theirs: dict[str, float] = {}
     for table in args.against:

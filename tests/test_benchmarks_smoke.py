@@ -225,6 +225,39 @@ def test_compare_tails_reads_both_kinds_of_table(tmp_path):
         compare(ours, {})
 
 
+def test_compare_tails_map_gives_the_docs_rows(tmp_path, capsys):
+    """--map: per-group means, tail classes and tails <= 1%, one row per setting."""
+    from benchmarks.compare_tails import main, map_row, study_rows
+    study = tmp_path / "study.md"
+    study.write_text(
+        "| setting | score (mean regret/V*, last 10%) | star d=6 H=3 seed=201 ncs-lsvi | "
+        "local-point d=6 H=3 seed=201 ncs-lsvi | local-point d=6 H=5 seed=201 ncs-lsvi | "
+        "star d=6 H=3 seed=201 slucb-qvi | violations |\n|---|---:|---:|---:|---:|---:|---:|\n"
+        "| a | 2.00% | 1.00% (sublinear, 0.5) | 3.00% (plateau, 1.0) | 0.50% (inconclusive, "
+        "0.9) | 2.50% (not sublinear, 0.95) | 0 |\n"
+        "| b | 1.00% | 0.90% (sublinear, 0.4) | 1.00% (sublinear, 0.5) | 2.00% (sublinear, "
+        "0.6) | 0.10% (sublinear, 0.3) | 0 |\n")
+    rows = study_rows(study)
+    assert list(rows) == ["a", "b"]
+    a = map_row(rows["a"])
+    assert a["groups"] == {"Local Point d=6": 1.75, "star NCS-LSVI d=6": 1.0,
+                           "SLUCB-QVI d=6": 2.5}
+    assert a["classes"] == {"sublinear": 1, "inconclusive": 1, "other": 2}
+    assert (a["pairs"], a["at_most_1"]) == (4, 2)  # 1.00 counts, 0.50 counts
+    assert map_row(rows["b"])["at_most_1"] == 3
+    main([str(study), "--map"])
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("| setting | score | Local Point d=6 | star NCS-LSVI d=6 | "
+                             "SLUCB-QVI d=6 |")
+    assert out[2] == "| a | 2.00 | 1.75 | 1.00 | 2.50 | 1 / 1 / 2 | 2 / 4 |"
+    with pytest.raises(SystemExit):
+        main([str(study), "a", "--map"])
+    bad = tmp_path / "bad.md"
+    bad.write_text(study.read_text().replace("3.00% (plateau, 1.0)", "n/a"))
+    with pytest.raises(SystemExit, match="cannot read the cell 'n/a'"):
+        main([str(bad), "--map"])
+
+
 def test_phase_one_linear_grid_is_a_two_by_two_at_the_linear_optimism():
     """The eighth study: K' x phase 1 at nu_scale 0.1; SLUCB-QVI (no phase 1) runs once."""
     from benchmarks import exploration_study as es
