@@ -47,8 +47,8 @@ def study_rows(path: Path) -> dict[str, dict[str, str]]:
     rows = {}
     for line in lines:
         cells = [c.strip() for c in line.split("|")]
-        if (len(cells) == len(header) and cells[1] not in ("setting", "")
-                and not set(cells[1]) <= set("-:")):
+        # a data row: not the header, not the |---| line under it
+        if len(cells) == len(header) and cells[1] != "setting" and not set(cells[1]) <= set("-:"):
             rows[cells[1]] = dict(zip(header, cells, strict=True))
     return rows
 
@@ -133,17 +133,17 @@ def main(argv: list[str] | None = None) -> None:
         if args.setting or args.against:
             parser.error("--map reads the whole study: give no SETTING and no --against")
         rows = study_rows(args.study)
-        names = next((list(map_row(r)["groups"]) for r in rows.values()), [])
+        maps = {name: map_row(row) for name, row in rows.items()}
+        names = next((list(got["groups"]) for got in maps.values()), [])
         print("| setting | score | " + " | ".join(names) + " | tails: sublinear / "
               "inconclusive / plateau or not sublinear | tails <= 1% |")
         print("|---|---:|" + "---:|" * len(names) + "---|---:|")
-        for name, row in rows.items():
-            got = map_row(row)
-            c = got["classes"]
+        for name, got in maps.items():
+            kinds = got["classes"]
             means = " | ".join(f"{got['groups'][g]:.2f}" for g in names)
-            score = next(c for h, c in row.items() if h.startswith("score"))
+            score = next(cell for h, cell in rows[name].items() if h.startswith("score"))
             print(f"| {name} | {score.rstrip('%')} | {means} | "
-                  f"{c['sublinear']} / {c['inconclusive']} / {c['other']} | "
+                  f"{kinds['sublinear']} / {kinds['inconclusive']} / {kinds['other']} | "
                   f"{got['at_most_1']} / {got['pairs']} |")
         return
     if not args.setting or not args.against:
