@@ -3,6 +3,10 @@
 ``python -m benchmarks.exploration_study OUT [--grid GRID] [--episodes N] [--quick] [--seeds N]``
 ``python -m benchmarks.exploration_study OUT --evaluate SETTING [--evaluate SETTING] ...``
 
+``--declare`` writes ``OUT/protocol.json`` and stops, so that the protocol can be
+committed before the first run; the same command without it then runs the study (and
+refuses a folder whose ``protocol.json`` declares another protocol).
+
 Protocol (written to ``OUT/protocol.json`` before the first run):
 
 * problems: the tuning instances of ``safelsvi.studies.linear_benchmark`` (instance
@@ -407,6 +411,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="evaluate these settings (names as in study.md, or K'=auto) on "
                              "the evaluation instances and the problems of another shape, "
                              "with the evaluation seeds, instead of tuning")
+    parser.add_argument("--declare", action="store_true",
+                        help="write OUT/protocol.json and stop, so the protocol can be "
+                             "committed before the first run")
     args = parser.parse_args(argv)
     split = "evaluation" if args.evaluate else "tuning"
     known = named_settings()
@@ -436,6 +443,10 @@ def main(argv: list[str] | None = None) -> None:
         path.write_text(json.dumps(protocol, indent=1))
     elif json.loads(path.read_text()) != json.loads(json.dumps(protocol)):
         sys.exit(f"{path} declares another protocol")
+    if args.declare:
+        print(f"declared: {path} ({len(spec(args.quick, args.episodes, split, chosen, seeds).runs)}"
+              " runs); run the same command without --declare to start them")
+        return
     run_experiment(spec(args.quick, args.episodes, split, chosen, seeds), args.out / "results",
                    backend="local", quiet=True)
     print(report(args.out, protocol))

@@ -310,3 +310,19 @@ def test_expansion_patience_grid_tells_its_settings_apart():
                for h in twelfth.values())
     signatures |= {es._signature(h) for h in twelfth.values()}
     assert len(signatures) == 9
+
+
+def test_exploration_study_declare_writes_the_protocol_and_runs_nothing(tmp_path, capsys):
+    """--declare: protocol.json before any run, so it can be committed first; the same
+    command then refuses another protocol in that folder."""
+    from benchmarks import exploration_study as es
+    out = tmp_path / "study"
+    es.main([str(out), "--quick", "--grid", "nu", "--declare"])
+    protocol = json.loads((out / "protocol.json").read_text())
+    assert protocol["split"] == "tuning" and protocol["seeds"] == [1000, 1001, 1002]
+    assert list(protocol["settings"]) == [n for n, _ in es.settings("nu")]
+    assert not (out / "results").exists()
+    runs = len(es.spec(True, 5000, "tuning", dict(es.settings("nu")), (1000, 1001, 1002)).runs)
+    assert f"({runs} runs)" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="declares another protocol"):
+        es.main([str(out), "--quick", "--grid", "beta_1", "--declare"])
