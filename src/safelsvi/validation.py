@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
+import sys
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -42,6 +44,7 @@ __all__ = [
     "is_real",
     "json_value",
     "suggest",
+    "user_stacklevel",
 ]
 
 
@@ -186,3 +189,21 @@ def first_nested_difference(a: Any, b: Any, where: str, style: DiffStyle) -> str
                 return diff
         return None
     return style.leaf(where, a, b)
+
+
+def user_stacklevel() -> int:
+    """The ``stacklevel`` for :func:`warnings.warn`, called in the caller of this function,
+    that names the first frame outside this package: the user's line, however deep inside
+    the library the warning is raised (``train``, ``make_agent`` or a constructor)."""
+    package = os.path.dirname(os.path.abspath(__file__)) + os.sep
+
+    def inside(frame: Any) -> bool:
+        name = frame.f_code.co_filename
+        if name == "<string>":  # generated code (a dataclass's __init__) that the package ran
+            return frame.f_back is not None and inside(frame.f_back)
+        return os.path.abspath(name).startswith(package)
+
+    frame, level = sys._getframe(1), 1
+    while frame is not None and inside(frame):
+        frame, level = frame.f_back, level + 1
+    return level

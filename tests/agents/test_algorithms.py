@@ -8,6 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
+from gymnasium import spaces
 from reference import ReferencePlanner, TransitionLog
 
 import safelsvi
@@ -24,6 +25,7 @@ from safelsvi.agents import (
     make_agent,
     train,
 )
+from safelsvi.agents.presets import PRESETS
 from safelsvi.envs.linear_mdp import LinearMDPEnv
 from safelsvi.envs.merge import MergeEnv
 
@@ -38,10 +40,13 @@ def _run(agent, env, episodes):
 @pytest.mark.parametrize(
     ("make_env", "algo", "kw"),
     [
+        # the reference is Algorithm 1's line 13: expansion (on under these linear MDPs'
+        # default, linear-expansion) has its own per-state loops in test_expansion.py
         (lambda: LinearMDPEnv(n_states=4, d=4, horizon=3, n_actions=5, seed=1), NCSLSVI,
-         {"k_prime": 5, **FAST}),
+         {"k_prime": 5, "safe_set_expansion": False, **FAST}),
         (lambda: LinearMDPEnv(n_states=4, d=5, horizon=2, n_actions=4, seed=2,
-                              geometry="star", safe_action_cost=0.05), SLUCBQVI, FAST),
+                              geometry="star", safe_action_cost=0.05), SLUCBQVI,
+         {"safe_set_expansion": False, **FAST}),
         (lambda: LinearMDPEnv(n_states=3, d=4, horizon=3, n_actions=4, seed=3), LSVIUCB,
          {"beta_1_scale": 0.05}),
         (lambda: MergeEnv(grid_step=0.5), NCSLSVI, {"k_prime": 4, "beta_1_scale": 0.05}),
@@ -425,32 +430,92 @@ def test_practical_preset_scales_the_theory_formulas_and_keeps_beta_2():
 
 
 def test_the_default_preset_follows_what_the_problem_says_it_is():
-    """preset=None: 'linear' on a problem that declares linear_mdp = True, 'practical' on
-    one that says it is not or says nothing; the same safety side, nu_scale apart."""
-    from safelsvi.agents.presets import PRESETS, default_preset
+    """preset=None: 'linear-expansion' on a problem that declares linear_mdp = True and can
+    take its sphere expansion, 'linear' on one that declares it and cannot, 'practical' on
+    one that says it is not or says nothing; the same safety side throughout."""
+    from safelsvi.agents.presets import EXPANSION_FIELDS, PRESETS, default_preset
 
     config = NCSLSVIConfig(lam=0.5)
     assert config.preset is None and config.beta_1_scale is None  # unbound: nothing filled
+    assert config.safe_set_expansion is None
     lmdp, merge = LinearMDPEnv(), MergeEnv()
-    assert default_preset(lmdp) == "linear" and default_preset(merge) == "practical"
+    assert default_preset(lmdp) == "linear-expansion" and default_preset(merge) == "practical"
+    assert default_preset(LinearMDPEnv) == "linear-expansion"  # the class says enough
 
     class Silent:  # a problem that says nothing about Assumption 2.1
         pass
 
     assert default_preset(Silent()) == "practical"
+    hidden = LinearMDPEnv()
+    hidden.observation_space = spaces.Box(0.0, 10.0, shape=(1,))  # no finite state space
+    assert default_preset(hidden) == "linear"
     # the agent resolves it against its problem; an explicit field still wins
-    agent = NCSLSVI(lmdp, config, rng=np.random.default_rng(0))
-    assert agent.config.preset == "linear" and agent.config.lam == 0.5
+    agent = NCSLSVI(lmdp, config, rng=np.random.default_rng(0), episodes=50)
+    assert agent.config.preset == "linear-expansion" and agent.config.lam == 0.5
     assert agent.config.nu_scale == PRESETS["linear"].values["nu_scale"] == 0.1
+    assert (agent.config.safe_set_expansion, agent.config.expansion_step,
+            agent.config.expansion_target, agent.config.expansion_reach,
+            agent.config.expansion_patience) == (True, "sphere", "reachable", "visits", None)
     assert NCSLSVI(merge, config).config.nu_scale == PRESETS["practical"].values["nu_scale"]
-    # the two defaults share the safety side: only nu_scale tells them apart
-    lin, prac = PRESETS["linear"].values, PRESETS["practical"].values
+    assert NCSLSVI(merge, config).config.safe_set_expansion is False
+    # every default shares the safety side: only nu_scale and expansion tell them apart
+    lin, exp, prac = (PRESETS[n].values for n in ("linear", "linear-expansion", "practical"))
     assert {k for k in lin if lin[k] != prac[k]} == {"nu_scale"}
+    assert {k for k in exp if exp[k] != lin.get(k)} == {
+        "safe_set_expansion", "expansion_step", "expansion_target", "expansion_reach"}
+    assert set(exp) - set(lin) <= {"safe_set_expansion", *EXPANSION_FIELDS}
     # an explicit preset wins over the problem's default, and runs record what they used
     assert NCSLSVI(lmdp, preset="practical").config.preset == "practical"
     rec = train("LinearMDP-v0", "ncs-lsvi", episodes=2, seed=0, k_prime=1)
-    assert rec.config["preset"] == "linear"
-    assert train("LinearMDP-v0", "lsvi-ucb", episodes=2, seed=0).config["preset"] == "linear"
+    assert rec.config["preset"] == "linear-expansion" and rec.config["safe_set_expansion"]
+    lsvi_ucb = train("LinearMDP-v0", "lsvi-ucb", episodes=2, seed=0).config
+    assert lsvi_ucb["preset"] == "linear-expansion" and "safe_set_expansion" not in lsvi_ucb
+
+
+def test_the_presets_expansion_is_a_group_and_off_where_it_cannot_run():
+    """safe_set_expansion=None takes the preset's expansion with all its options, or none;
+    an option set without safe_set_expansion is an error; without episodes (the episodes
+    left of expansion_target='reachable') or without a finite state space the preset's
+    expansion is off, with a warning, and the run is line 13 without expansion."""
+    kw = {"k_prime": 3}
+    assert NCSLSVI(LinearMDPEnv(), episodes=20, safe_set_expansion=False,
+                   **kw).config.expansion_step == "admitted"
+    mine = NCSLSVI(LinearMDPEnv(), episodes=20, safe_set_expansion=True, **kw).config
+    assert (mine.expansion_step, mine.expansion_target, mine.expansion_patience) == (
+        "admitted", "plausible", None)  # the user's expansion: the options' own defaults
+    with pytest.raises(HyperparameterError, match="expansion_patience needs "
+                                                  "safe_set_expansion=True, got "
+                                                  "safe_set_expansion=False"):
+        NCSLSVI(LinearMDPEnv(), episodes=20, expansion_patience=5, **kw)
+    with pytest.raises(HyperparameterError, match="expansion_reach needs "
+                                                  "expansion_target='reachable'"):
+        NCSLSVI(LinearMDPEnv(), episodes=20, expansion_reach="visits", **kw)
+    with pytest.warns(UserWarning, match="needs episodes"):
+        off = NCSLSVI(LinearMDPEnv(), **kw)
+    assert off.config.safe_set_expansion is False and off.config.expansion_step == "admitted"
+    hidden = LinearMDPEnv()
+    hidden.observation_space = spaces.Box(0.0, 10.0, shape=(1,))
+    with pytest.warns(UserWarning, match="needs a finite state space"):
+        agent = NCSLSVI(hidden, preset="linear-expansion", episodes=20, **kw)
+    assert agent.config.safe_set_expansion is False and agent.config.preset == \
+        "linear-expansion"
+    # replace() fills the preset's fields anew, the expansion group included
+    cfg = NCSLSVI(LinearMDPEnv(), episodes=20, **kw).config
+    prac = cfg.replace(preset="practical")
+    assert (prac.safe_set_expansion, prac.expansion_step, prac.expansion_target,
+            prac.expansion_patience, prac.nu_scale) == (False, "admitted", "plausible", None,
+                                                        PRESETS["practical"].values["nu_scale"])
+    assert prac.replace(preset="linear-expansion").expansion_target == "reachable"
+    assert (prac.expansion_reach, prac.replace(preset="linear-expansion").expansion_reach) == (
+        "episodes", "visits")
+    # under the preset, the runs are those of the same options set by hand
+    a = train(LinearMDPEnv(seed=2, n_states=5), "ncs-lsvi", 60, seed=1, k_prime=10,
+              update_schedule="doubling")
+    b = train(LinearMDPEnv(seed=2, n_states=5), "ncs-lsvi", 60, seed=1, k_prime=10,
+              update_schedule="doubling", preset="practical", nu_scale=0.1,
+              safe_set_expansion=True, expansion_step="sphere",
+              expansion_target="reachable", expansion_reach="visits")
+    assert np.array_equal(a["regret"], b["regret"]) and a.total_violations == 0
 
 
 def test_k_prime_lower_bound_closed_form():

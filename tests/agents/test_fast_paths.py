@@ -34,10 +34,14 @@ def _hidden(env: LinearMDPEnv) -> LinearMDPEnv:
 
 
 @pytest.mark.parametrize(("kwargs", "algorithm", "hyper"), [
-    ({"seed": 2}, "ncs-lsvi", {"k_prime": 15, "update_schedule": "doubling"}),
-    ({"seed": 5, "geometry": "star", "n_states": 6}, "slucb-qvi", {}),
+    # expansion off: the preset's sphere expansion needs the finite state space that the
+    # plain path hides (test_expansion.py compares expansion's two paths)
+    ({"seed": 2}, "ncs-lsvi", {"k_prime": 15, "update_schedule": "doubling",
+                               "safe_set_expansion": False}),
+    ({"seed": 5, "geometry": "star", "n_states": 6}, "slucb-qvi",
+     {"safe_set_expansion": False}),
     ({"seed": 1, "d": 8, "n_actions": 30, "horizon": 4, "safe_action_cost": 0.01},
-     "ncs-lsvi", {"k_prime": 10, "nu_form": "per-state"}),
+     "ncs-lsvi", {"k_prime": 10, "nu_form": "per-state", "safe_set_expansion": False}),
     ({"seed": 3}, "lsvi-ucb", {"update_schedule": "doubling"}),
 ])
 def test_the_finite_state_fast_path_gives_the_plain_paths_record(kwargs, algorithm, hyper):

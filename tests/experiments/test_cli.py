@@ -74,7 +74,7 @@ def test_run_end_to_end_and_resume(capsys, tmp_path):
     run = config["runs"][0]
     # LinearMDP-v0's default preset is recorded with the run: it is part of its identity
     assert run["hyperparameters"] == {"beta_2_form": "logdet", "lam": 0.5, "k_prime": 4,
-                                      "preset": "linear"}
+                                      "preset": "linear-expansion"}
     assert run["env_kwargs"] == {"n_states": 5} and run["episodes"] == 15
     (entry,) = json.loads((out / SUMMARY_FILE).read_text())
     assert entry["k_prime"] == 4 and entry["n_seeds"] == 2 and entry["episodes"] == 15

@@ -52,10 +52,10 @@ def test_a_flag_is_the_same_as_set():
     run = by_flags.runs[0]
     # LinearMDP-v0's default preset (linear, not practical) is part of the run's identity
     assert run.hyperparameters == {"lam": 0.5, "beta_2_form": "logdet", "k_prime": 3,
-                                   "beta_1": None, "preset": "linear"}
+                                   "beta_1": None, "preset": "linear-expansion"}
     assert run.config.lam == 0.5 and run.config.k_prime == 3
     # flags not given leave the hyperparameters (and so the fingerprint) as before
-    assert _spec().runs[0].hyperparameters == {"preset": "linear"}
+    assert _spec().runs[0].hyperparameters == {"preset": "linear-expansion"}
 
 
 @pytest.mark.parametrize(

@@ -42,10 +42,10 @@ def test_the_table_reads_the_runs(tmp_path):
         assert r["tail_class"] in statistics.TAIL_CLASSES
     assert np.isclose(sum(table["violations"]), 0)
     assert (out / "figures" / "benchmark_regret.png").exists()
-    # nothing set but K' and the schedule: the default of these linear MDPs, linear
-    assert {r["config"]["preset"] for r in rows} == {"linear"}
-    assert "the library's defaults, here the `linear` preset" in text
-    assert spec.fingerprint == lb.benchmark_spec("tuning", quick=True, episodes=130,
-                                                 seeds=[0, 1], preset="linear").fingerprint
+    # nothing set but K' and the schedule: the default of these linear MDPs, linear-expansion
+    assert {r["config"]["preset"] for r in rows} == {"linear-expansion"}
+    assert "the library's defaults, here the `linear-expansion` preset" in text
+    assert spec.fingerprint == lb.benchmark_spec("tuning", quick=True, episodes=130, seeds=[0, 1],
+                                                 preset="linear-expansion").fingerprint
     assert spec.fingerprint != lb.benchmark_spec("tuning", quick=True, episodes=130,
                                                  seeds=[0, 1], preset="practical").fingerprint

@@ -72,7 +72,7 @@ def test_spec_settings_fingerprint_and_seeding(tiny_spec, tiny_data):
     assert spec.swept_hyperparameters == ["k_prime", "lam", "preset"]
     assert spec.settings == (["k_prime=1,lam=0.5,preset=practical"] * 2
                              + ["k_prime=5,lam=0.5,preset=practical"] * 2
-                             + ["lam=0.05,preset=linear"] * 2 + ["default"] * 2)
+                             + ["lam=0.05,preset=linear-expansion"] * 2 + ["default"] * 2)
     again = spec_from_dict(json.loads(json.dumps(tiny_data)), "again")
     assert again.fingerprint == spec.fingerprint == ExperimentSpec.from_dict(
         spec.to_dict()).fingerprint
@@ -221,7 +221,7 @@ def test_summary_recomputed(reference_dir):
     assert [(e["env"], e["algorithm"], e["setting"]) for e in summary] == [
         ("Merge-v0", "ncs-lsvi", "k_prime=1,lam=0.5,preset=practical"),
         ("Merge-v0", "ncs-lsvi", "k_prime=5,lam=0.5,preset=practical"),
-        ("LinearMDP-v0", "lsvi-ucb", "lam=0.05,preset=linear"),
+        ("LinearMDP-v0", "lsvi-ucb", "lam=0.05,preset=linear-expansion"),
         ("LinearMDP-v0", "safe-baseline", "default")]
     configs = [json.loads(p.read_text()) for p in (reference_dir / RUNS_DIR).glob("*.json")]
     for entry in summary:

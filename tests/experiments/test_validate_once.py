@@ -41,11 +41,12 @@ def test_one_run_validates_once_and_builds_its_environment_once(counts, tmp_path
     assert isinstance(run.config, NCSLSVIConfig)
     assert run.config.k_prime == 2 and run.config.episodes == 4
     # the problem's default preset, known from the class: no environment built for it
-    assert run.config.preset == "linear" and run.effective_hyperparameters()["preset"] == "linear"
+    assert run.config.preset == "linear-expansion"
+    assert run.effective_hyperparameters()["preset"] == "linear-expansion"
     # a default other than practical is part of the run's identity
-    assert run.hyperparameters["preset"] == "linear" and counts["env"] == 0
+    assert run.hyperparameters["preset"] == "linear-expansion" and counts["env"] == 0
     assert run.run_id == RunSpec("LinearMDP-v0", {}, "ncs-lsvi", {"k_prime": 2,
-                                 "preset": "linear"}, 0, 4).run_id
+                                 "preset": "linear-expansion"}, 0, 4).run_id
     counts["validate"] -= 1  # that run's own validation
     assert RunSpec("LinearMDP-v0", {}, "ncs-lsvi", {"k_prime": 2, "preset": "practical"}, 0,
                    4).config.nu_scale == PRESETS["practical"].values["nu_scale"]
@@ -138,7 +139,7 @@ def test_a_run_and_train_pick_the_same_default_preset(tmp_path, monkeypatch):
         env_id = f"presetmod:{name}"
         run = RunSpec(env_id, {}, "ncs-lsvi", {"k_prime": 1}, 0, 2)
         record = train(env_id, "ncs-lsvi", episodes=2, seed=0, k_prime=1)
-        assert run.config.preset == record.config["preset"] == "linear", name
-        assert run.config.nu_scale == PRESETS["linear"].values["nu_scale"]
+        assert run.config.preset == record.config["preset"] == "linear-expansion", name
+        assert run.config.nu_scale == PRESETS["linear-expansion"].values["nu_scale"]
     merge = RunSpec("Merge-v0", {}, "ncs-lsvi", {"k_prime": 1}, 0, 2)
     assert merge.config.preset == "practical" and "preset" not in merge.hyperparameters

@@ -9,13 +9,21 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from safelsvi.agents.presets import PRESET_FIELDS, PRESETS
-from safelsvi.validation import check_int, check_positive, check_probability, is_real, suggest
+from safelsvi.agents.presets import EXPANSION_FIELDS, PRESET_FIELDS, PRESETS
+from safelsvi.validation import (
+    check_int,
+    check_positive,
+    check_probability,
+    is_real,
+    suggest,
+    user_stacklevel,
+)
 
 __all__ = [
     "EXPANSION_STEPS",
@@ -93,9 +101,41 @@ class Hyperparameters:
                 if name in preset.values and getattr(self, name, 0) is None:
                     setattr(self, name, preset.values[name])
                     filled.append(name)
+            filled += self._expansion_from(preset)
         self._from_preset = tuple(filled)
         self._checked_validate()
         object.__setattr__(self, "_built", True)
+
+    def _expansion_from(self, preset: Any) -> list[str]:
+        """safe_set_expansion left unset (None): the preset's expansion, its options as a
+        group (EXPANSION_FIELDS), or off.  Options set away from their defaults need
+        safe_set_expansion set as well (validate says so), so the preset never mixes its
+        options with a user's.  A preset whose expansion counts the episodes left
+        (expansion_target='reachable') turns it off, with a warning, where episodes (K) is
+        not known."""
+        if not hasattr(self, "safe_set_expansion") or self.safe_set_expansion is not None:
+            return []
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        if any(getattr(self, name) != defaults[name] for name in EXPANSION_FIELDS):
+            # an option set without safe_set_expansion: off, as before the presets could
+            # turn it on (validate reports the options that need it)
+            self.safe_set_expansion = False
+            return ["safe_set_expansion"]
+        on = preset.values.get("safe_set_expansion", False) is True
+        if (on and preset.values.get("expansion_target") == "reachable"
+                and getattr(self, "episodes", None) is None):
+            warnings.warn(f"preset {preset.name!r}: its safe-set expansion counts the episodes "
+                          "left (expansion_target='reachable') and needs episodes (K); "
+                          "without it this agent runs without expansion", UserWarning,
+                          stacklevel=user_stacklevel())
+            on = False
+        self.safe_set_expansion = on
+        if not on:
+            return ["safe_set_expansion"]
+        for name in EXPANSION_FIELDS:
+            if name in preset.values:
+                setattr(self, name, preset.values[name])
+        return ["safe_set_expansion", *EXPANSION_FIELDS]
 
     def _checked_validate(self) -> None:
         object.__setattr__(self, "_validating", True)
@@ -143,9 +183,10 @@ class Hyperparameters:
     def replace(self, **overrides: Any) -> Hyperparameters:
         """A copy with some fields changed, validated (the original is unchanged)."""
         merged = {**dataclasses.asdict(self), **overrides}
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
         for name in getattr(self, "_from_preset", ()):
-            if name not in overrides:
-                merged[name] = None  # filled by the (possibly new) preset again
+            if name not in overrides:  # filled by the (possibly new) preset again
+                merged[name] = defaults[name] if name in EXPANSION_FIELDS else None
         return type(self).from_overrides(**merged)
 
     def to_dict(self) -> dict[str, Any]:
@@ -306,11 +347,13 @@ class NCSLSVIConfig(Hyperparameters):
     phe_samples: int = _help("M, the perturbed fits of exploration='phe' (>= 1)", default=8)
     phe_scale: float = _help(
         "the draws' standard deviation in units of beta_1 for exploration='phe'", default=1.0)
-    safe_set_expansion: bool = _help(
+    safe_set_expansion: bool | None = _help(
         "line 13 in phase 2: where a plausibly safe candidate outside A^k_h(s) (its lower "
         "confidence bound within the bounds) has a larger Q than every admitted action, play "
         "the admitted action that most shrinks its width (planner.choose) instead of the "
-        "argmax. The action stays in A^k_h(s) ∪ {a0}: safety is untouched", default=False)
+        "argmax. The action stays in A^k_h(s) ∪ {a0}: safety is untouched.  None: the "
+        "preset's, with its expansion options (on under 'linear-expansion', off under the "
+        "others); set it to choose the options yourself", default=None)
     expansion_step: str = _help(
         "with safe_set_expansion: 'admitted' (the admitted action above) or 'sphere' (that, "
         "or the point of D^eps(s) along (Lambda^gamma_h)^-1 x_t, whichever shrinks the "
@@ -423,6 +466,8 @@ class NCSLSVIConfig(Hyperparameters):
             raise HyperparameterError(f"phase_one_mix must be a number in [0, 1], got "
                                       f"{self.phase_one_mix!r}")
         for flag in ("safe_set_expansion", "record_certificate"):
+            if getattr(self, flag) is None and flag == "safe_set_expansion":
+                continue  # the preset's, filled once the preset is known
             if not isinstance(getattr(self, flag), bool):
                 raise HyperparameterError(f"{flag} must be true or false, got "
                                           f"{getattr(self, flag)!r}")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -46,9 +47,10 @@ from safelsvi.agents.planner import (
     safety_width,
     sphere_probe,
 )
-from safelsvi.agents.presets import default_preset
+from safelsvi.agents.presets import default_preset, sphere_steps_possible
 from safelsvi.agents.storage import StepData
 from safelsvi.problem import SafeLinearMDP, TabularPolicy, is_exact
+from safelsvi.validation import user_stacklevel
 
 __all__ = ["OptimisticLSVI"]
 
@@ -103,6 +105,7 @@ class OptimisticLSVI:
         if given is None and (config is None or isinstance(config, type(self).Config)):
             overrides = {**overrides, "preset": default_preset(self.problem)}
         self.config = configure(type(self), config, overrides)
+        self._fit_preset_expansion()
         self.rng = rng if rng is not None else np.random.default_rng(0)
         p = self.problem
         self.H, self.d, self.m = int(p.horizon), int(p.feature_dim), len(p.constraints)
@@ -295,6 +298,21 @@ class OptimisticLSVI:
                 ever |= new
                 grew = True
         return grew
+
+    def _fit_preset_expansion(self) -> None:
+        """A preset's sphere expansion (``linear-expansion``) on a problem that cannot take
+        it (no finite state space, or no exploration_action_along) is turned off, with a
+        warning; expansion the user set is left to the checks that name what it needs."""
+        cfg = self.config
+        if ("safe_set_expansion" not in getattr(cfg, "_from_preset", ())
+                or not cfg.safe_set_expansion or sphere_steps_possible(self.problem)):
+            return
+        warnings.warn(f"preset {cfg.preset!r}: its safe-set expansion steps on D^eps(s) and "
+                      f"needs a finite state space and exploration_action_along, which "
+                      f"{type(getattr(self.problem, 'unwrapped', self.problem)).__name__} "
+                      "lacks; this agent runs without expansion", UserWarning,
+                      stacklevel=user_stacklevel())
+        self.config = cfg.replace(safe_set_expansion=False)
 
     @property
     def _estimated_target(self) -> bool:

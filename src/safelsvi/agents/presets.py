@@ -36,10 +36,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from gymnasium import spaces
+
 from safelsvi.problem import is_linear_mdp
 
 __all__ = [
     "DEFAULT_PRESET",
+    "EXPANSION_FIELDS",
+    "EXPANSION_PROVENANCE",
     "LINEAR_MDP_PRESET",
     "LINEAR_PROVENANCE",
     "PRACTICAL_PROVENANCE",
@@ -48,10 +52,16 @@ __all__ = [
     "TUNING_SEEDS",
     "Preset",
     "default_preset",
+    "sphere_steps_possible",
 ]
 
 #: The config fields a preset fills when they are left unset (None).
 PRESET_FIELDS = ("beta_2_form", "lam", "beta_1_scale", "nu_scale")
+#: The expansion options a preset sets as a group, with ``safe_set_expansion``, when that
+#: is left unset (None); a preset that does not turn expansion on leaves them at their
+#: defaults (``Hyperparameters.__post_init__``).
+EXPANSION_FIELDS = ("expansion_step", "expansion_target", "expansion_patience",
+                    "expansion_reach", "expansion_budget")
 
 
 @dataclass(frozen=True)
@@ -214,10 +224,16 @@ LINEAR_PROVENANCE: dict[str, Any] = {
                     "expansion_step='sphere', expansion_target='reachable', "
                     "expansion_reach='visits', expansion_patience=100": 0.0274},
          # held out: 57 pairs, evaluation seeds 0-9 (exploration_evaluation_full_expansion_visits),
-         # declared (its protocol.json committed before its first run) and under way
-         "held_out": "under way",
-         "outcome": "selected on the tuning instances (below the eleventh's 3.16%); the "
-                    "default stays until its held-out evaluation is read by the declared rule"},
+         # declared (its protocol.json committed before its first run)
+         "held_out": {"expansion_step='sphere', expansion_target='reachable', "
+                      "expansion_reach='visits'": 0.0188,
+                      "linear": 0.0379,
+                      "difference_ci95": [-0.0290, -0.0107],
+                      "pairs": 57},
+         "outcome": "adopted as the linear-expansion preset, the default on a finite linear "
+                    "MDP (EXPANSION_PROVENANCE): the held-out difference's 95% CI lies below "
+                    "0; Local Point d = 6 / 10 / 16 at 0.22 / 0.69 / 5.09% of V* against "
+                    "5.28 / 6.71 / 10.60%"},
     ],
     # the default of a problem that declares linear_mdp = True (default_preset); elsewhere
     # the practical preset stays, for this reason
@@ -228,7 +244,51 @@ LINEAR_PROVENANCE: dict[str, Any] = {
         "10^-2.25 against 0.276 at 10^-1.5 and 0.320 at 10^-0.75 (beta_1_scale 1e-4)"),
 }
 
-#: The presets by name: ``theory``, ``practical`` and ``linear``.
+#: How the linear-expansion preset was selected: the twelfth declared study on the whole
+#: tuning split, then held out on the whole evaluation split and the problems of another
+#: shape, by rules written before either ran (docs/benchmarks.md).
+EXPANSION_PROVENANCE: dict[str, Any] = {
+    "study": "benchmarks/exploration_study.py --grid expansion-visits",
+    "command": "python -m benchmarks.exploration_study benchmarks/results/"
+               "exploration_tuning_expansion_visits --grid expansion-visits --seeds 3",
+    "problems": "the whole tuning split of safelsvi.studies.linear_benchmark (instance seeds "
+                "101, 102, d in {6, 10, 16}, H in {3, 5}, both geometries: 36 (instance, "
+                "algorithm) pairs), never its evaluation instances",
+    "grid": {"expansion_patience": [None, 100]},
+    "fixed": {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 1e-4, "nu_scale": 0.1,
+              "safe_set_expansion": True, "expansion_step": "sphere",
+              "expansion_target": "reachable", "expansion_reach": "visits",
+              "update_schedule": "doubling"},
+    "tuning_seeds": list(TUNING_SEEDS[:3]),
+    "episodes": 5000,
+    "objective": LINEAR_PROVENANCE["objective"],
+    "rule": "the smallest score among settings with 0 violations; ties to the earlier one; "
+            "evaluated held out only if below 3.16% (the eleventh study's selected score)",
+    "selected": {"expansion_patience": None},
+    "selected_score": 0.0247,
+    "scores": {"expansion_patience=None": 0.0247, "expansion_patience=100": 0.0274,
+               "linear": 0.0433},
+    "held_out": {
+        "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                   "exploration_evaluation_full_expansion_visits --seeds 10 --evaluate "
+                   "'ucb beta_1_scale=0.0001 nu_scale=0.1 expansion sphere reachable visits'",
+        "problems": "the whole evaluation split (instance seeds 201-203, d in {6, 10, 16}, "
+                    "H in {3, 5}) and the two problems of another shape (d = 8, H = 4, "
+                    "30 actions): 57 (instance, algorithm) pairs",
+        "seeds": list(range(10)),
+        "linear-expansion": 0.0188,
+        "linear": 0.0379,
+        "difference_ci95": [-0.0290, -0.0107],
+        "pairs": 57,
+        "violations": 0,
+        "rule": "replace the default in force (linear, 3.79% held out) only if below it and "
+                "the 95% bootstrap CI of the mean per-pair difference lies below 0",
+        "outcome": "adopted: 1.88% against 3.79%, CI of the difference below 0",
+    },
+}
+
+
+#: The presets by name: ``theory``, ``practical``, ``linear`` and ``linear-expansion``.
 PRESETS: dict[str, Preset] = {
     "theory": Preset("theory", {"beta_2_form": "paper", "lam": 1.0, "beta_1_scale": 1.0,
                                 "nu_scale": 1.0},
@@ -239,6 +299,12 @@ PRESETS: dict[str, Preset] = {
     "linear": Preset("linear", {"beta_2_form": "logdet", "lam": 0.05,
                                 "beta_1_scale": 1e-4, "nu_scale": 0.1},
                      LINEAR_PROVENANCE),
+    "linear-expansion": Preset("linear-expansion",
+                               {"beta_2_form": "logdet", "lam": 0.05, "beta_1_scale": 1e-4,
+                                "nu_scale": 0.1, "safe_set_expansion": True,
+                                "expansion_step": "sphere", "expansion_target": "reachable",
+                                "expansion_reach": "visits"},
+                               EXPANSION_PROVENANCE),
 }
 
 #: The default of a problem that does not say it is a linear MDP: the practical preset
@@ -248,12 +314,30 @@ DEFAULT_PRESET = "practical"
 #: The default of a problem that says it is a linear MDP (``linear_mdp = True``, Assumption
 #: 2.1): the preset selected on the tuning instances of exact linear MDPs, ahead of the
 #: practical one on every group of the held-out ones (``LINEAR_PROVENANCE["evaluation"]``)
-LINEAR_MDP_PRESET = "linear"
+LINEAR_MDP_PRESET = "linear-expansion"
+
+
+def sphere_steps_possible(problem: Any) -> bool | None:
+    """Whether ``problem`` can take sphere expansion (``expansion_step="sphere"``): a finite
+    state space (``Discrete`` from 0) and ``exploration_action_along``; None where an
+    environment class does not say (its observation space is made when it is built)."""
+    base = problem if isinstance(problem, type) else getattr(problem, "unwrapped", problem)
+    if not callable(getattr(base, "exploration_action_along", None)):
+        return False
+    space = getattr(base, "observation_space", None)
+    if not isinstance(space, spaces.Space):
+        return None
+    return isinstance(space, spaces.Discrete) and int(space.start) == 0
 
 
 def default_preset(problem: Any) -> str:
-    """The preset a run uses when none is set (``preset=None``): :data:`LINEAR_MDP_PRESET`
-    where ``problem`` says it is a linear MDP (:func:`safelsvi.problem.is_linear_mdp`),
-    else :data:`DEFAULT_PRESET`.  Both have the same safety side (beta_2 log-det, lambda =
-    0.05); they differ in nu_scale only, which does not enter the safe set."""
-    return LINEAR_MDP_PRESET if is_linear_mdp(problem) else DEFAULT_PRESET
+    """The preset a run uses when none is set (``preset=None``): where ``problem`` says it
+    is a linear MDP (:func:`safelsvi.problem.is_linear_mdp`), :data:`LINEAR_MDP_PRESET` if
+    it can take that preset's sphere expansion (:func:`sphere_steps_possible`; an
+    environment class that does not say gets it, and the agent turns expansion off with a
+    warning if the instance cannot), else ``linear``; on every other problem
+    :data:`DEFAULT_PRESET`.  All three have the same safety side (beta_2 log-det, lambda =
+    0.05); they differ in nu_scale and expansion, neither of which enters the safe set."""
+    if not is_linear_mdp(problem):
+        return DEFAULT_PRESET
+    return LINEAR_MDP_PRESET if sphere_steps_possible(problem) is not False else "linear"
