@@ -105,6 +105,17 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     replaces the default on linear MDPs (the one in force when its held-out evaluation
     ends) only if its held-out score is below that default's and the 95% bootstrap CI over
     the pairs of the mean per-pair difference lies below 0;
+  - ``beta_1-expansion`` (the thirteenth, declared after the twelfth's held-out result,
+    which made its setting the default on a finite linear MDP, ``linear-expansion``, at
+    1.88% of V*, with the star-convex groups at d = 16 near 3% and barely moved by
+    expansion; under ``linear`` the decomposition put most of their tail on the cost of
+    learning Q, not the price of the safe set, and beta_1_scale at nu_scale 0.1 had been
+    varied only on the quick split, d <= 10, H = 3): the new default with beta_1_scale in
+    ``GRID13_BETA_1``, on the sixth's problems and seeds; its first setting is the default
+    (the twelfth's selected setting, so its row must repeat the twelfth's 2.47%); another
+    setting selected by the rule is evaluated held out, and it replaces the default only if
+    its held-out score is below the default's (1.88%) and the 95% bootstrap CI over the pairs
+    of the mean per-pair difference lies below 0;
   - ``expansion-step`` (the sixth, declared after the information floor of
     ``safelsvi.studies.diagnostics --family floor`` had shown the safety radius alone
     forcing no price above 1% at 5000 episodes on the evaluation split, and a single
@@ -185,6 +196,9 @@ GRID11_PATIENCE = (None, 100)
 #: the twelfth study: the eleventh's two limits, its reachable targets counting the visits
 #: expected at each state (expansion_reach="visits") rather than every episode left
 GRID12_PATIENCE = (None, 100)
+#: the thirteenth study: beta_1_scale at the linear-expansion preset (the default on a
+#: finite linear MDP since the twelfth), from its 1e-4 up two decades
+GRID13_BETA_1 = (1e-4, 1e-3, 1e-2)
 #: the linear preset's optimism (the default on a linear MDP), the sixth to twelfth studies'
 LINEAR_OPTIMISM = {"beta_1_scale": 1e-4, "nu_scale": 0.1}
 LINEAR_NAME = f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g}"
@@ -192,7 +206,7 @@ LINEAR_NAME = f"ucb beta_1_scale={1e-4:g} nu_scale={0.1:.3g}"
 SPHERE = {"safe_set_expansion": True, "expansion_step": "sphere"}
 GRIDS = ("beta_1", "beta_1-nu", "expansion", "nu", "phase-one", "expansion-step",
          "expansion-budget", "phase-one-linear", "expansion-patience", "expansion-target",
-         "expansion-reach", "expansion-visits")
+         "expansion-reach", "expansion-visits", "beta_1-expansion")
 #: hyperparameters of NCS-LSVI's phase 1, which SLUCB-QVI (K' = 0) does not have
 PHASE_ONE_KEYS = ("k_prime", "phase_one", "phase_one_mix")
 #: NCS-LSVI with K' = "auto" (evaluation only: the paper's rule, nothing to select)
@@ -273,6 +287,11 @@ def settings(grid: str = "beta_1") -> list[tuple[str, dict[str, Any]]]:
                   "expansion_reach": "visits",
                   **({} if n is None else {"expansion_patience": n})})
                 for n in GRID12_PATIENCE]
+    if grid == "beta_1-expansion":
+        return [(f"ucb beta_1_scale={b:g} nu_scale={0.1:.3g} expansion sphere reachable visits",
+                 {**LINEAR_OPTIMISM, "beta_1_scale": b, **SPHERE,
+                  "expansion_target": "reachable", "expansion_reach": "visits"})
+                for b in GRID13_BETA_1]
     raise ValueError(f"grid must be one of {GRIDS}, got {grid!r}")
 
 

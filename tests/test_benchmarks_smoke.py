@@ -326,3 +326,21 @@ def test_exploration_study_declare_writes_the_protocol_and_runs_nothing(tmp_path
     assert f"({runs} runs)" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="declares another protocol"):
         es.main([str(out), "--quick", "--grid", "beta_1", "--declare"])
+
+
+def test_beta_1_expansion_grid_varies_beta_1_at_the_default_on_a_finite_linear_mdp():
+    """The thirteenth study: its first setting is the twelfth's selected one, which is the
+    linear-expansion preset; the others change beta_1_scale only."""
+    from benchmarks import exploration_study as es
+
+    from safelsvi.agents.presets import PRESETS
+    grid = list(es.settings("beta_1-expansion"))
+    assert grid[0] == es.settings("expansion-visits")[0]
+    preset = {k: v for k, v in PRESETS["linear-expansion"].values.items()
+              if k not in ("beta_2_form", "lam")}
+    assert grid[0][1] == preset
+    assert [h["beta_1_scale"] for _, h in grid] == list(es.GRID13_BETA_1)
+    assert all({k: v for k, v in h.items() if k != "beta_1_scale"}
+               == {k: v for k, v in preset.items() if k != "beta_1_scale"} for _, h in grid)
+    runs = es.spec(False, 10, "tuning", dict(grid), (1000, 1001, 1002)).runs
+    assert len(runs) == 3 * 36 * 3  # every algorithm expands: no setting shares a run
