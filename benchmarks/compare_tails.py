@@ -36,9 +36,17 @@ GROUP_ORDER = tuple(f"{kind} d={d}" for kind in ("Local Point", "star NCS-LSVI",
 CELL = re.compile(r"([\d.]+)% \(([a-z ]+),")
 
 
+def _read(path: Path) -> list[str]:
+    """The lines of a committed table, or a one-line error that names the missing file."""
+    if not path.is_file():
+        raise SystemExit(f"{path}: no such file (a study writes its study.md when its last "
+                         "run ends)")
+    return path.read_text().splitlines()
+
+
 def study_rows(path: Path) -> dict[str, dict[str, str]]:
     """{setting: {column: cell}} of every row of a study.md's map."""
-    lines = path.read_text().splitlines()
+    lines = _read(path)
     try:
         header = [c.strip() for c in next(x for x in lines
                                           if x.startswith("| setting")).split("|")]
@@ -83,7 +91,7 @@ def map_row(row: dict[str, str]) -> dict[str, object]:
 def benchmark_tails(path: Path) -> dict[str, float]:
     """{pair: tail %} of a linear_benchmark benchmark.md."""
     out = {}
-    for line in path.read_text().splitlines():
+    for line in _read(path):
         cells = [c.strip() for c in line.split("|")]
         if len(cells) > 5 and PAIR.fullmatch(f"{cells[1]} {cells[2]}"):
             out[f"{cells[1]} {cells[2]}"] = float(cells[4].split()[0])

@@ -223,6 +223,11 @@ def test_compare_tails_reads_both_kinds_of_table(tmp_path):
     assert lone["unmatched"] == ["star d=10 H=3 seed=201 ncs-lsvi"] and lone["pairs"] == 2
     with pytest.raises(SystemExit, match="share no"):
         compare(ours, {})
+    # a study still running has no study.md yet: a one-line error naming the file
+    with pytest.raises(SystemExit, match=r"missing\.md: no such file"):
+        study_tails(tmp_path / "missing.md", "a")
+    with pytest.raises(SystemExit, match="no such file"):
+        benchmark_tails(tmp_path / "benchmark_missing.md")
 
 
 def test_compare_tails_map_gives_the_docs_rows(tmp_path, capsys):
