@@ -107,8 +107,8 @@ Protocol (written to ``OUT/protocol.json`` before the first run):
     the pairs of the mean per-pair difference lies below 0;
   - ``beta_1-expansion`` (the thirteenth, declared after the twelfth's held-out result,
     which made its setting the default on a finite linear MDP, ``linear-expansion``, at
-    1.88% of V*, with the star-convex groups at d = 16 near 3% and barely moved by
-    expansion; under ``linear`` the decomposition put most of their tail on the cost of
+    1.88% of V*, with the star-convex groups at d = 16 at 3.0%, as under the eleventh's
+    setting; under ``linear`` the decomposition put most of their tail on the cost of
     learning Q, not the price of the safe set, and beta_1_scale at nu_scale 0.1 had been
     varied only on the quick split, d <= 10, H = 3): the new default with beta_1_scale in
     ``GRID13_BETA_1``, on the sixth's problems and seeds; its first setting is the default
