@@ -78,6 +78,12 @@ def _plain(value: Any) -> Any:
     return value
 
 
+
+@functools.cache
+def _field_defaults(cls: type) -> dict[str, Any]:
+    """{field: default} of a config class (computed once per class)."""
+    return {f.name: f.default for f in dataclasses.fields(cls)}
+
 @dataclass
 class Hyperparameters:
     """Base class: validation at construction, overrides with did-you-mean, a description.
@@ -115,7 +121,7 @@ class Hyperparameters:
         not known."""
         if not hasattr(self, "safe_set_expansion") or self.safe_set_expansion is not None:
             return []
-        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        defaults = _field_defaults(type(self))
         if any(getattr(self, name) != defaults[name] for name in EXPANSION_FIELDS):
             # an option set without safe_set_expansion: off, as before the presets could
             # turn it on (validate reports the options that need it)
@@ -183,7 +189,7 @@ class Hyperparameters:
     def replace(self, **overrides: Any) -> Hyperparameters:
         """A copy with some fields changed, validated (the original is unchanged)."""
         merged = {**dataclasses.asdict(self), **overrides}
-        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        defaults = _field_defaults(type(self))
         for name in getattr(self, "_from_preset", ()):
             if name not in overrides:  # filled by the (possibly new) preset again
                 merged[name] = defaults[name] if name in EXPANSION_FIELDS else None
