@@ -78,11 +78,11 @@ def _plain(value: Any) -> Any:
     return value
 
 
-
 @functools.cache
 def _field_defaults(cls: type) -> dict[str, Any]:
     """{field: default} of a config class (computed once per class)."""
     return {f.name: f.default for f in dataclasses.fields(cls)}
+
 
 @dataclass
 class Hyperparameters:
