@@ -107,6 +107,37 @@ def test_evaluation_split_decomposition_rows_and_page_agree_with_the_direct_call
     assert "| practical | local-point, ncs-lsvi | 6 | 1 | " in page
     assert f"| {want:.2f} |" in page
     assert "at episodes 30, 49 of 50" in page
+    assert "the presets `practical`." in page
+
+
+def test_evaluation_cases_follow_the_presets_asked_for():
+    """``--preset``: one case per (evaluation instance, algorithm) for each preset asked
+    for, in that order, each run under its preset; by default the three presets."""
+    from safelsvi.studies import diagnostics as dg
+    from safelsvi.studies import linear_benchmark as lb
+
+    per_preset = sum(len(lb._algorithms(i.geometry)) for i in lb.instances("evaluation"))
+    cases = dg._evaluation_cases(("linear-expansion", "practical"))
+    assert len(cases) == 2 * per_preset
+    assert [c[3] for c in cases[::per_preset]] == ["linear-expansion", "practical"]
+    assert all(c[4]["preset"] == c[3] for c in cases)
+    assert len(dg._evaluation_cases()) == len(dg.EVALUATION_PRESETS) * per_preset
+    assert "linear-expansion" in dg.EVALUATION_PRESETS
+
+
+def test_preset_with_another_family_is_a_one_line_error(tmp_path, capsys):
+    """--preset chooses --family evaluation's presets; with another family it is refused
+    before any run, and an unknown preset is refused by name."""
+    from safelsvi.studies import diagnostics as dg
+
+    with pytest.raises(SystemExit) as exc:
+        dg.main(["--out", str(tmp_path / "out"), "--family", "floor", "--preset", "linear"])
+    assert exc.value.code == 2
+    assert "--preset applies to --family evaluation only, not floor" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        dg.main(["--out", str(tmp_path / "out"), "--family", "evaluation", "--preset", "lin"])
+    assert "invalid choice: 'lin'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_workers_with_another_family_is_a_one_line_error(tmp_path, capsys):

@@ -27,8 +27,8 @@ practical preset and under the second exploration study's pick (nu_scale = 0.1),
 K' = 100 (``DIR/learning_linear.md``, ``DIR/decomposition_linear.png``); with
 ``--family evaluation``, at the tail of the run (episodes 4500, 4750 and 4999 of 5000, the
 window of the benchmark's tail) on every *evaluation* instance of the whole split, under
-the ``practical`` preset and the ``linear`` one, the default on a linear MDP
-(``DIR/learning_evaluation.md`` and
+the ``practical``, ``linear`` and ``linear-expansion`` presets (the last the default on a
+linear MDP; ``--preset`` chooses among them) (``DIR/learning_evaluation.md`` and
 ``DIR/decomposition_evaluation.json``): what limits each tail, measured where the
 benchmark's frontier was measured.  A measurement, not a selection: nothing is chosen
 from it.
@@ -368,14 +368,17 @@ def _linear_cases() -> list[tuple[str, Any, str, dict[str, Any], int]]:
 #: the tail window of the benchmark (the last 10% of 5000 episodes), where the split is read
 EVALUATION_EPISODES = 5000
 EVALUATION_CHECKPOINTS = (4500, 4750, 4999)
-EVALUATION_PRESETS = ("practical", "linear")
+#: ``--family evaluation``'s presets: ``practical``, ``linear`` (the default on a linear MDP
+#: until the twelfth exploration study) and ``linear-expansion`` (the default since)
+EVALUATION_PRESETS = ("practical", "linear", "linear-expansion")
 
 
-def _evaluation_cases() -> list[tuple[str, dict[str, Any], str, str, dict[str, Any]]]:
+def _evaluation_cases(presets: Sequence[str] = EVALUATION_PRESETS
+                      ) -> list[tuple[str, dict[str, Any], str, str, dict[str, Any]]]:
     """(instance label, env kwargs, algorithm, preset, hyperparameters) over the whole
-    evaluation split, both presets (the benchmark's algorithms, K' and schedule)."""
+    evaluation split, for each preset (the benchmark's algorithms, K' and schedule)."""
     out = []
-    for preset in EVALUATION_PRESETS:
+    for preset in presets:
         for inst in lb.instances("evaluation"):
             for algorithm, base in lb._algorithms(inst.geometry):
                 out.append((inst.name, inst.env_kwargs, algorithm, preset,
@@ -398,13 +401,14 @@ def _evaluation_run(task: tuple[Any, ...]) -> dict[str, Any]:
 
 def evaluation_decomposition(seeds: int = 2, workers: int = 2,
                              cases: Sequence[tuple[Any, ...]] | None = None,
+                             presets: Sequence[str] = EVALUATION_PRESETS,
                              episodes: int = EVALUATION_EPISODES,
                              checkpoints: Sequence[int] = EVALUATION_CHECKPOINTS
                              ) -> list[dict[str, Any]]:
-    """:func:`regret_decomposition` at the tail of every evaluation instance and preset
-    (or of ``cases``), seeds 9000, 9001, ... (apart from tuning and evaluation seeds), on
-    ``workers`` processes; one row per (case, seed)."""
-    cases = _evaluation_cases() if cases is None else cases
+    """:func:`regret_decomposition` at the tail of every evaluation instance under each of
+    ``presets`` (or of ``cases``), seeds 9000, 9001, ... (apart from tuning and evaluation
+    seeds), on ``workers`` processes; one row per (case, seed)."""
+    cases = _evaluation_cases(presets) if cases is None else cases
     tasks = [(case, 9000 + s, episodes, tuple(checkpoints)) for case in cases
              for s in range(seeds)]
     if workers <= 1:
@@ -416,6 +420,7 @@ def evaluation_decomposition(seeds: int = 2, workers: int = 2,
 
 def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
     """The tail split per instance and its means per (geometry, algorithm, d), in % of V*."""
+    presets = list(dict.fromkeys(r["preset"] for r in rows))
     cases: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in rows:
         cases.setdefault((r["preset"], r["instance"], r["algorithm"]), []).append(r)
@@ -431,9 +436,13 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
              f"{rows[0]['episodes']} (the benchmark's tail window), averaged over them and "
              "over the seeds 9000+ (apart from tuning and evaluation seeds), in % of V*. "
              "Every evaluation instance; the benchmark's algorithms, K' and schedule; the "
-             "practical preset and the linear one (the default on a linear MDP). A "
-             "measurement: nothing is "
+             f"presets {', '.join(f'`{p}`' for p in presets)}. A measurement: nothing is "
              "selected from it.", ""]
+    if "linear-expansion" in presets:
+        lines += ["Under `linear-expansion` pi_k is the policy the episode plays, its "
+                  "D^eps(s) steps included (safe by phase 1's Cauchy-Schwarz argument); such "
+                  "a step is not a candidate of A^k, so the cost of learning Q can be below "
+                  "0 where the steps do better than the best policy inside the safe sets.", ""]
     groups: dict[tuple[str, str, str, int], list[tuple[float, float, float]]] = {}
     for (preset, label, algorithm), rs in cases.items():
         geometry, d = label.split()[0], int(label.split()[1].removeprefix("d="))
@@ -551,9 +560,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                              "the information floor of that split (no runs)")
     parser.add_argument("--workers", type=int, default=None,
                         help="processes for --family evaluation (default 2)")
+    parser.add_argument("--preset", action="append", choices=EVALUATION_PRESETS,
+                        dest="presets", default=None,
+                        help="a preset of --family evaluation, repeatable (default: "
+                             + ", ".join(EVALUATION_PRESETS) + ")")
     args = parser.parse_args(argv)
-    if args.workers is not None and args.family != "evaluation":
-        parser.error(f"--workers applies to --family evaluation only, not {args.family}")
+    for flag, value in (("--workers", args.workers), ("--preset", args.presets)):
+        if value is not None and args.family != "evaluation":
+            parser.error(f"{flag} applies to --family evaluation only, not {args.family}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.family == "floor":
@@ -566,10 +580,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             "\n".join(_floor_page(rows, measured, command)) + "\n")
         return 0
     if args.family == "evaluation":
-        rows = evaluation_decomposition(args.seeds, 2 if args.workers is None else args.workers)
+        presets = tuple(dict.fromkeys(args.presets or EVALUATION_PRESETS))
+        rows = evaluation_decomposition(args.seeds, 2 if args.workers is None else args.workers,
+                                        presets=presets)
         (out / "decomposition_evaluation.json").write_text(json.dumps(rows, indent=1) + "\n")
+        chosen = ("" if presets == EVALUATION_PRESETS
+                  else "".join(f" --preset {p}" for p in presets))
         command = (f"python -m safelsvi.studies.diagnostics --out {args.out} --seeds "
-                   f"{args.seeds} --family evaluation")
+                   f"{args.seeds} --family evaluation{chosen}")
         (out / "learning_evaluation.md").write_text(
             "\n".join(_evaluation_page(rows, command)) + "\n")
         return 0
