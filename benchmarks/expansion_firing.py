@@ -68,7 +68,7 @@ def _target_at_start(agent, s1: int) -> tuple[int, float, float]:
     if reach is not None:  # s1's own count and radius
         remaining = reach.remaining if np.ndim(reach.remaining) == 0 else reach.remaining[s1]
         reach = planner.Reach(remaining, None if reach.radius is None else reach.radius[s1])
-    gain, x_t, _ = planner._expansion_target(q[s1], adm[s1], stack.phi[s1], stack.valid[s1],
+    gain, x_t, _ = planner.expansion_targets(q[s1], adm[s1], stack.phi[s1], stack.valid[s1],
                                              stack.upper[s1], stack.lower[s1], p,
                                              agent._estimated_target, reach)
     if not gain:

@@ -23,7 +23,11 @@ Cases (``CASES``):
   updates, the theory preset (the paper's largest configuration);
 * ``merge1e5``: Merge-v0, NCS-LSVI K' = 300, 2^k schedule, 10^5 episodes;
 * ``study``: 20 seeds x 10^4 episodes of LinearMDP-v0 (NCS-LSVI K' = 100, 2^k schedule)
-  through ``safelsvi run`` on the local pool, two workers.
+  through ``safelsvi run`` on the local pool, two workers;
+* ``expansion``: the default on a finite linear MDP, the ``linear-expansion`` preset (no
+  preset set), on an evaluation instance where its safe-set expansion works hardest
+  (LinearMDP-v0 local-point d = 16, H = 5, instance seed 201), NCS-LSVI K' = 100, 2^k
+  schedule, 2000 episodes; compare with commits since the preset became the default.
 """
 
 from __future__ import annotations
@@ -62,6 +66,10 @@ CASES: dict[str, dict[str, Any]] = {
               "seeds": "0-19", "workers": 2,
               "hyperparameters": {"k_prime": 100, "update_schedule": "doubling",
                                   "preset": "practical"}},
+    "expansion": {"env": "LinearMDP-v0", "algorithm": "ncs-lsvi", "episodes": 2000,
+                  "env_kwargs": {"geometry": "local-point", "d": 16, "horizon": 5,
+                                 "n_actions": 20, "seed": 201},
+                  "hyperparameters": {"k_prime": 100, "update_schedule": "doubling"}},
 }
 FIELDS = ["date", "commit", "case", "wall_s", "maxrss_mib", "ratio_to", "ratio_wall",
           "ratio_rss", "note"]
@@ -98,8 +106,9 @@ def worker(case: str) -> dict[str, Any]:
             raise
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        record = safelsvi.train(spec["env"], spec["algorithm"], spec["episodes"], seed=0,
-                                **hyper)
+        env = (safelsvi.make(spec["env"], **spec["env_kwargs"]) if "env_kwargs" in spec
+               else spec["env"])
+        record = safelsvi.train(env, spec["algorithm"], spec["episodes"], seed=0, **hyper)
     return {"wall_s": time.perf_counter() - start, "maxrss_mib": _maxrss_mib(),
             "final_regret": float(record["cumulative_regret"][-1]),
             "source": str(Path(safelsvi.__file__).parent),

@@ -509,6 +509,54 @@ def test_reachable_targets_match_the_per_state_loop():
     assert differ > 5  # reachability does change the choice on these batches
 
 
+def test_shared_targets_and_reachable_at_plausible_states_change_no_bit():
+    """The agent computes expansion_targets once for line 13 and the sphere probes (the
+    ``target=`` of choose and sphere_probe), and reachable only at states with a plausible
+    target: every index, probe, direction and reachable flag is bit for bit the one of the
+    whole batch, per-state counts and radii included."""
+    from safelsvi.agents.planner import (
+        Reach,
+        _reachable_where,
+        expansion_targets,
+        reachable,
+        sphere_probe,
+    )
+    rng = np.random.default_rng(29)
+    d, n, m, states = 5, 11, 2, 300
+    skipped = 0
+    for two_sided in (False, True):
+        p, phi, valid, upper, lower = _batch(rng, states, n, d, m, two_sided)
+        q, adm = evaluate(phi, valid, upper, lower, p, 0.3, 0.1, 3, True,
+                          one_sided=not two_sided)
+        x = phi - phi[:, :1, :]
+        pred = x @ p.gamma
+        radius = rng.uniform(0.0, 1.0, size=states)
+        for remaining in (3, rng.uniform(0.0, 300.0, size=states)):
+            reach = Reach(remaining, radius)
+            plausible = valid & ~adm & (rng.random((states, n)) < 0.05)
+            where = _reachable_where(plausible, x, pred, adm, upper, lower, p, reach,
+                                     x @ p.g_inverse)
+            full = reachable(x, pred, adm, upper, lower, p, reach)
+            rows = plausible.any(axis=-1)
+            assert np.array_equal(where[rows], full[rows]) and not where[~rows].any()
+            skipped += int((~rows).sum())
+            target = expansion_targets(q, adm, phi, valid, upper, lower, p, True, reach)
+            assert np.array_equal(choose(q, adm, phi, valid, upper, lower, p, True, True,
+                                         reach, target),
+                                  choose(q, adm, phi, valid, upper, lower, p, True, True,
+                                         reach))
+            shared = sphere_probe(q, adm, phi, valid, upper, lower, p, radius, True, reach,
+                                  target)
+            alone = sphere_probe(q, adm, phi, valid, upper, lower, p, radius, True, reach)
+            assert all(np.array_equal(a, b) for a, b in zip(shared, alone, strict=True))
+            one = _reachable_where(plausible[0], x[0], pred[0], adm[0], upper[0], lower[0],
+                                   p, Reach(3, radius[0]), x[0] @ p.g_inverse)
+            assert np.array_equal(one, reachable(x[0], pred[0], adm[0], upper[0], lower[0],
+                                                 p, Reach(3, radius[0]))
+                                  if plausible[0].any() else np.zeros(n, dtype=bool))
+    assert skipped > 100  # the batches do leave states out
+
+
 def test_the_agents_rows_take_the_reachable_targets_of_the_per_state_loop():
     """Under expansion_target="reachable" with the sphere steps, the agent's line-13 row and
     its sphere probes at every (h, s) are the per-state loop's, with m = K - k of the last
@@ -530,7 +578,8 @@ def test_the_agents_rows_take_the_reachable_targets_of_the_per_state_loop():
                 for h in range(env.horizon):
                     best, adm = agent._greedy_row(h)
                     probe = agent._probe_row(h)[0]
-                    stack, p, q = agent._stacked_candidates(h), agent._params(h), agent._probe_q[h]
+                    stack, p = agent._stacked_candidates(h), agent._params(h)
+                    q = agent._probe_q[h][0]
                     slack = np.min(np.minimum(stack.upper, -stack.lower), axis=-1)
                     radius = np.maximum(np.minimum(agent.epsilon, slack / agent.S), 0.0)
                     x = stack.phi - stack.phi[:, :1, :]
@@ -631,7 +680,8 @@ def test_the_agents_rows_under_visits_take_the_per_state_loop_with_each_states_v
                     assert np.allclose(agent._reach(stack, h).remaining, m, rtol=1e-12, atol=0)
                     best, adm = agent._greedy_row(h)
                     probe = agent._probe_row(h)[0]
-                    stack, p, q = agent._stacked_candidates(h), agent._params(h), agent._probe_q[h]
+                    stack, p = agent._stacked_candidates(h), agent._params(h)
+                    q = agent._probe_q[h][0]
                     slack = np.min(np.minimum(stack.upper, -stack.lower), axis=-1)
                     radius = np.maximum(np.minimum(agent.epsilon, slack / agent.S), 0.0)
                     x = stack.phi - stack.phi[:, :1, :]

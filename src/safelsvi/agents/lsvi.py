@@ -41,6 +41,7 @@ from safelsvi.agents.planner import (
     SafeSet,
     choose,
     evaluate,
+    expansion_targets,
     q_base,
     q_bonus,
     safety_bonus,
@@ -145,7 +146,8 @@ class OptimisticLSVI:
         # finite states, per h, with expansion_step="sphere": where pi_k steps on D^eps(s)
         # instead, and that action (mask (S,), actions (S, ...)); kept as _greedy_rows
         self._probes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._probe_q: dict[int, np.ndarray] = {}  # ... and the Q^k_h they were chosen by
+        # ... and the Q^k_h and expansion targets (planner.expansion_targets) they came from
+        self._probe_q: dict[int, tuple[np.ndarray, tuple[np.ndarray, ...]]] = {}
         # expansion_budget: whether this episode may expand, and the episodes that did
         self._expansion_on = True
         self._expansion_for: int | None = None  # the episode k it was decided for
@@ -443,11 +445,14 @@ class OptimisticLSVI:
         q, adm = evaluate(stack.phi, stack.valid, stack.upper, stack.lower, params,
                           self._bonus_beta, self.planner.nu_at(stack.upper, stack.lower), self.H,
                           self.safe, base=base, x=stack.x, one_sided=stack.one_sided)
+        reach = self._reach(stack, h) if self._expansion else None
+        target = None
+        if self._sphere_steps:  # _probe_row ranks the same Q, towards the same targets
+            target = expansion_targets(q, adm, stack.phi, stack.valid, stack.upper,
+                                       stack.lower, params, self._estimated_target, reach)
+            self._probe_q[h] = (q, target)
         best = choose(q, adm, stack.phi, stack.valid, stack.upper, stack.lower, params,
-                      self._expansion, self._estimated_target,
-                      self._reach(stack, h) if self._expansion else None)
-        if self._sphere_steps:  # _probe_row ranks the same Q
-            self._probe_q[h] = q
+                      self._expansion, self._estimated_target, reach, target)
         row = self._greedy_rows[h] = (best, adm)
         return row
 
@@ -460,11 +465,12 @@ class OptimisticLSVI:
         best, adm = self._greedy_row(h)
         stack = self._stacked_candidates(h)
         params = self._params(h)
-        q = self._probe_q[h]  # Q^k_h of every candidate, as _greedy_row computed it
+        # Q^k_h of every candidate and the expansion targets, as _greedy_row computed them
+        q, target = self._probe_q[h]
         radius = self._sphere_radius(stack)
         probe, direction = sphere_probe(q, adm, stack.phi, stack.valid, stack.upper,
                                         stack.lower, params, radius, self._estimated_target,
-                                        self._reach(stack, h))
+                                        self._reach(stack, h), target)
         actions = stack.actions[np.arange(len(best)), best].copy()
         for s in np.flatnonzero(probe):
             action = self.problem.exploration_action_along(int(s), h, float(radius[s]),

@@ -25,8 +25,8 @@ import numpy as np
 from safelsvi import kernels
 from safelsvi.agents.storage import StepData, quad
 
-__all__ = ["Params", "Planner", "Reach", "SafeSet", "choose", "evaluate", "q_base",
-           "q_bonus", "reachable", "safety_bonus", "safety_width", "sphere_probe"]
+__all__ = ["Params", "Planner", "Reach", "SafeSet", "choose", "evaluate", "expansion_targets",
+           "q_base", "q_bonus", "reachable", "safety_bonus", "safety_width", "sphere_probe"]
 
 
 @dataclass
@@ -116,7 +116,7 @@ def evaluate(phi: np.ndarray, valid: np.ndarray, upper: np.ndarray, lower: np.nd
     return q, admissible
 
 
-def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
+def expansion_targets(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
                       valid: np.ndarray, upper: np.ndarray, lower: np.ndarray, p: Params,
                       estimated: bool = False, reach: Reach | None = None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -140,7 +140,8 @@ def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
                             axis=-1)
     xg = x @ p.g_inverse  # rows x_a^T Lambda^-1, shared with reachable
     if reach is not None:
-        plausible &= reachable(x, pred, admissible, upper, lower, p, reach, xg)
+        plausible &= _reachable_where(plausible, x, pred, admissible, upper, lower, p, reach,
+                                      xg)
     q_target = np.where(plausible, q, -np.inf)
     target = np.argmax(q_target, axis=-1)
     gain = (np.take_along_axis(q_target, target[..., None], axis=-1)[..., 0]
@@ -148,6 +149,27 @@ def _expansion_target(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray,
     x_t = np.take_along_axis(x, target[..., None, None], axis=-2)[..., 0, :]  # (..., d)
     info = np.sum(xg * x_t[..., None, :], axis=-1) ** 2 / (1.0 + np.sum(xg * x, axis=-1))
     return gain, x_t, info
+
+
+def _reachable_where(plausible: np.ndarray, x: np.ndarray, pred: np.ndarray,
+                     admissible: np.ndarray, upper: np.ndarray, lower: np.ndarray, p: Params,
+                     reach: Reach, xg: np.ndarray) -> np.ndarray:
+    """:func:`reachable`, computed only at the states (leading positions) with a plausible
+    target, False elsewhere: only there can it change ``plausible``.  Each state's numbers
+    are those of the whole batch (every operation is per state)."""
+    rows = np.any(plausible, axis=-1)
+    out = np.zeros(plausible.shape, dtype=bool)
+    if not rows.any():
+        return out
+    if plausible.ndim == 1:  # one state, no leading axes
+        return reachable(x, pred, admissible, upper, lower, p, reach, xg)
+
+    def at(value: Any) -> Any:  # one number, or one per state
+        return value if value is None or np.ndim(value) == 0 else np.asarray(value)[rows]
+
+    out[rows] = reachable(x[rows], pred[rows], admissible[rows], upper[rows], lower[rows], p,
+                          Reach(at(reach.remaining), at(reach.radius)), xg[rows])
+    return out
 
 
 def reachable(x: np.ndarray, pred: np.ndarray, admissible: np.ndarray, upper: np.ndarray,
@@ -197,7 +219,8 @@ def reachable(x: np.ndarray, pred: np.ndarray, admissible: np.ndarray, upper: np
 
 def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.ndarray,
            upper: np.ndarray, lower: np.ndarray, p: Params, expansion: bool,
-           estimated: bool = False, reach: Reach | None = None) -> np.ndarray:
+           estimated: bool = False, reach: Reach | None = None,
+           target: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Line 13: the index of argmax over A^k_h(s) ∪ {a0} of Q^k_h(s, .), shape (...).
 
     With ``expansion`` (``safe_set_expansion=True``), where the best *plausibly safe*
@@ -212,13 +235,15 @@ def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.nda
     above tau - tau0) or no better than the admitted ones.  With ``estimated``
     (``expansion_target="estimated"``) the target must also have its point estimate
     <x, gamma^k> within the bounds, and with ``reach`` (``expansion_target="reachable"``)
-    :func:`reachable` too (:func:`_expansion_target`).
+    :func:`reachable` too (:func:`expansion_targets`).  ``target``: that function's
+    result for these arguments, where the caller computed it already (it is shared with
+    :func:`sphere_probe`).
     """
     best = np.argmax(np.where(admissible, q, -np.inf), axis=-1)
     if not expansion:
         return best
-    gain, _, info = _expansion_target(q, admissible, phi, valid, upper, lower, p, estimated,
-                                      reach)
+    gain, _, info = (expansion_targets(q, admissible, phi, valid, upper, lower, p, estimated,
+                                       reach) if target is None else target)
     info = np.where(admissible, info, -np.inf)
     expander = np.argmax(info, axis=-1)
     useful = np.take_along_axis(info, expander[..., None], axis=-1)[..., 0] > 0.0
@@ -227,7 +252,8 @@ def choose(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.nda
 
 def sphere_probe(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: np.ndarray,
                  upper: np.ndarray, lower: np.ndarray, p: Params,
-                 radius: np.ndarray, estimated: bool = False, reach: Reach | None = None
+                 radius: np.ndarray, estimated: bool = False, reach: Reach | None = None,
+                 target: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Where the expansion of :func:`choose` should step on D^eps(s) instead
     (``expansion_step="sphere"``), and the direction, batched over states.
@@ -244,9 +270,11 @@ def sphere_probe(q: np.ndarray, admissible: np.ndarray, phi: np.ndarray, valid: 
     Lambda^-1)^-1 a); the step is taken where it beats the best admitted candidate's.
     Returns (probe (...,), direction (..., d)).  Every such step has ||x|| <= r(s), so it
     is safe by phase 1's argument (Cauchy-Schwarz, Section 4), whatever its direction.
+    ``target``: :func:`expansion_targets`'s result for these arguments, as in
+    :func:`choose`.
     """
-    gain, x_t, info = _expansion_target(q, admissible, phi, valid, upper, lower, p, estimated,
-                                        reach)
+    gain, x_t, info = (expansion_targets(q, admissible, phi, valid, upper, lower, p,
+                                         estimated, reach) if target is None else target)
     helper = np.max(np.where(admissible, info, -np.inf), axis=-1)
     g = p.g_inverse
     a = x_t @ g  # Lambda^-1 x_t (symmetric inverse)
