@@ -627,6 +627,28 @@ def _selected_on_page(name: str) -> tuple[float, float, float, str]:
     return float(found.group(1)), float(found.group(2)), float(found.group(3)), page
 
 
+def test_expansion_preset_challenges_match_their_committed_pages():
+    """EXPANSION_PROVENANCE's challengers: each setting's score is its row of the study's
+    committed page, and the page selects the preset's own beta_1_scale."""
+    import re
+    from pathlib import Path
+
+    from safelsvi.agents.presets import EXPANSION_PROVENANCE, PRESETS
+
+    (thirteenth,) = EXPANSION_PROVENANCE["challenged"]
+    page = (Path(__file__).resolve().parents[2] / "benchmarks" / "results"
+            / "exploration_tuning_beta_1_expansion" / "study.md").read_text()
+    for key, score in thirteenth["scores"].items():
+        value = key.split("=")[1]
+        row = re.search(rf"\| ucb beta_1_scale={re.escape(value)} nu_scale=0.1 expansion "
+                        rf"sphere reachable visits \| ([\d.]+)%", page)
+        assert row is not None, key
+        assert float(row.group(1)) / 100 == pytest.approx(score, abs=5e-5)
+    selected = re.search(r"\*\*Selected: ucb beta_1_scale=([\d.e-]+) ", page)
+    assert float(selected.group(1)) == PRESETS["linear-expansion"].values["beta_1_scale"]
+    assert min(thirteenth["scores"].values()) == EXPANSION_PROVENANCE["selected_score"]
+
+
 def test_linear_preset_keeps_the_safety_side_and_matches_its_study():
     """The linear preset differs from the practical one in the optimism multipliers only, and
     its provenance names the winner its committed study pages report (the study that

@@ -285,6 +285,19 @@ EXPANSION_PROVENANCE: dict[str, Any] = {
                 "the 95% bootstrap CI of the mean per-pair difference lies below 0",
         "outcome": "adopted: 1.88% against 3.79%, CI of the difference below 0",
     },
+    # declared studies that challenged it since, on the same tuning problems and seeds
+    "challenged": [
+        {"study": "benchmarks/exploration_study.py --grid beta_1-expansion",
+         "command": "python -m benchmarks.exploration_study benchmarks/results/"
+                    "exploration_tuning_beta_1_expansion --grid beta_1-expansion --seeds 3",
+         "grid": {"beta_1_scale": [1e-4, 1e-3, 1e-2]},
+         "scores": {"beta_1_scale=0.0001": 0.0247, "beta_1_scale=0.001": 0.0275,
+                    "beta_1_scale=0.01": 0.0578},
+         "outcome": "not adopted: the rule selects beta_1_scale = 1e-4, the default itself "
+                    "(its row repeats the twelfth study's, cell for cell), so nothing went "
+                    "held out; a larger beta_1 raises the star-convex tails at d = 16 "
+                    "(3.4-3.5% to 3.7-3.8% at 1e-3, 10.8-11.2% at 1e-2)"},
+    ],
 }
 
 
