@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 
 from safelsvi.agents.presets import TUNING_SEEDS
 from safelsvi.analysis import statistics
@@ -49,3 +50,18 @@ def test_the_table_reads_the_runs(tmp_path):
                                                  preset="linear-expansion").fingerprint
     assert spec.fingerprint != lb.benchmark_spec("tuning", quick=True, episodes=130,
                                                  seeds=[0, 1], preset="practical").fingerprint
+
+
+def test_a_geometry_selects_its_instances_and_keeps_the_whole_benchmark_apart():
+    local = lb.benchmark_spec("evaluation", geometries=("local-point",))
+    assert {r.env_kwargs["geometry"] for r in local.runs} == {"local-point"}
+    assert len(local.runs) == 3 * 2 * 3 * len(lb.EVALUATION_SEEDS)  # d, H, instance, seed
+    whole = lb.benchmark_spec("evaluation")
+    star = lb.benchmark_spec("evaluation", geometries=("star",))
+    assert len(local.runs) + len(star.runs) == len(whole.runs)
+    assert {r.run_id for r in local.runs} | {r.run_id for r in star.runs} == {
+        r.run_id for r in whole.runs}
+    # a part is another experiment: it cannot resume into the whole benchmark's directory
+    assert local.fingerprint != whole.fingerprint and local.name.endswith("-local-point")
+    with pytest.raises(ValueError, match="geometries must be among"):
+        lb.instances("evaluation", geometries=("convex",))

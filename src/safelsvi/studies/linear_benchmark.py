@@ -1,7 +1,8 @@
 """A benchmark where the theorems apply: a family of exact linear MDPs, split into tuning
 and evaluation instances before any number was seen.
 
-``python -m safelsvi.studies.linear_benchmark --out DIR [--quick] [--split evaluation]``
+``python -m safelsvi.studies.linear_benchmark --out DIR [--quick] [--split evaluation]
+[--geometry local-point|star]``
 
 Every instance is a ``LinearMDP-v0`` (:class:`safelsvi.envs.linear_mdp.LinearMDPEnv`): a
 linear MDP for its features exactly (Assumption 2.1), with a hard linear constraint and a
@@ -20,8 +21,10 @@ known safe action, of one of the two geometries of Section 3 -- ``local-point``
   which the ``practical`` preset's multipliers were checked.
 
 The algorithms run with the library's defaults, nothing set but K' and the update schedule
-(the paper's 2^k schedule), so with the ``linear`` preset, the default of a problem that
-declares itself a linear MDP (``--preset practical`` gives the other one): NCS-LSVI with
+(the paper's 2^k schedule), so with the ``linear-expansion`` preset, the default of a
+problem that declares itself a linear MDP with finite states and sphere steps
+(:func:`safelsvi.agents.presets.default_preset`; ``--preset linear`` or ``--preset
+practical`` gives another one): NCS-LSVI with
 K' = ``K_PRIME`` on both geometries and SLUCB-QVI (K' = 0) on the star-convex one.  The
 learning seeds are ``EVALUATION_SEEDS`` (0..9), the evaluation seeds of the library,
 disjoint from the tuning seeds.
@@ -102,15 +105,20 @@ class Instance:
         return f"{self.geometry} d={self.d} H={self.horizon} seed={self.seed}"
 
 
-def instances(split: str = "evaluation", quick: bool = False) -> list[Instance]:
-    """The instances of a split (``"tuning"`` or ``"evaluation"``); ``quick``: d = 6 and
-    d = 10 with H = 3, the first instance seed of the split."""
+def instances(split: str = "evaluation", quick: bool = False,
+              geometries: tuple[str, ...] = GEOMETRIES) -> list[Instance]:
+    """The instances of a split (``"tuning"`` or ``"evaluation"``) of the given
+    ``geometries``; ``quick``: d = 6 and d = 10 with H = 3, the first instance seed of the
+    split."""
     if split not in ("tuning", "evaluation"):
         raise ValueError(f"split must be 'tuning' or 'evaluation', got {split!r}")
+    unknown = [g for g in geometries if g not in GEOMETRIES]
+    if unknown or not geometries:
+        raise ValueError(f"geometries must be among {GEOMETRIES}, got {tuple(geometries)!r}")
     seeds = TUNING_INSTANCE_SEEDS if split == "tuning" else EVALUATION_INSTANCE_SEEDS
     dims, horizons = ((6, 10), (3,)) if quick else (DIMENSIONS, HORIZONS)
-    return [Instance(g, d, h, s) for g in GEOMETRIES for d in dims for h in horizons
-            for s in (seeds[:1] if quick else seeds)]
+    return [Instance(g, d, h, s) for g in GEOMETRIES if g in geometries for d in dims
+            for h in horizons for s in (seeds[:1] if quick else seeds)]
 
 
 def _algorithms(geometry: str) -> list[tuple[str, dict[str, Any]]]:
@@ -122,19 +130,21 @@ def _algorithms(geometry: str) -> list[tuple[str, dict[str, Any]]]:
 
 def benchmark_spec(split: str = "evaluation", quick: bool = False,
                    episodes: int | None = None, seeds: Any = None,
-                   preset: str | None = None) -> ExperimentSpec:
-    """The runs of the benchmark on one split: every instance, algorithm and seed; with
-    ``preset``, that preset instead of the default (nothing else is set but K' and the
-    schedule)."""
+                   preset: str | None = None,
+                   geometries: tuple[str, ...] = GEOMETRIES) -> ExperimentSpec:
+    """The runs of the benchmark on one split: every instance (of ``geometries``),
+    algorithm and seed; with ``preset``, that preset instead of the default (nothing else
+    is set but K' and the schedule)."""
     episodes = episodes or (QUICK_EPISODES if quick else EPISODES)
     seeds = tuple(seeds) if seeds is not None else (EVALUATION_SEEDS[:3] if quick
                                                     else EVALUATION_SEEDS)
     chosen = {} if preset is None else {"preset": preset}
     runs = [RunSpec(env="LinearMDP-v0", env_kwargs=inst.env_kwargs, algorithm=algorithm,
                     hyperparameters={**hyper, **chosen}, seed=seed, episodes=episodes)
-            for inst in instances(split, quick) for algorithm, hyper in _algorithms(inst.geometry)
-            for seed in seeds]
-    return ExperimentSpec(name=f"linear-benchmark-{split}" + ("-quick" if quick else ""),
+            for inst in instances(split, quick, geometries)
+            for algorithm, hyper in _algorithms(inst.geometry) for seed in seeds]
+    part = "" if tuple(geometries) == GEOMETRIES else "-" + "-".join(geometries)
+    return ExperimentSpec(name=f"linear-benchmark-{split}{part}" + ("-quick" if quick else ""),
                           runs=runs, root_seed=0)
 
 
@@ -274,9 +284,14 @@ def main(argv: list[str] | None = None) -> None:
                           "the first N evaluation seeds (default: 3 with --quick, else 10)")
     parser.add_argument("--split", default="evaluation", choices=("tuning", "evaluation"))
     parser.add_argument("--preset", default=None, help="a preset instead of the default")
+    parser.add_argument("--geometry", action="append", choices=GEOMETRIES, default=None,
+                        dest="geometries",
+                        help="only the instances of this geometry, repeatable (default: both)")
     args = parser.parse_args(argv)
     seeds = None if args.seeds is None else EVALUATION_SEEDS[:args.seeds]
-    spec = benchmark_spec(args.split, args.quick, args.episodes, seeds, args.preset)
+    geometries = tuple(dict.fromkeys(args.geometries or GEOMETRIES))
+    spec = benchmark_spec(args.split, args.quick, args.episodes, seeds, args.preset,
+                          geometries)
     run_experiment(spec, args.out, backend=args.backend, workers=args.workers)
     print(write_benchmark(args.out))
 
