@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -286,3 +287,65 @@ def test_the_design_bounds_bracket_a_brute_force_optimum():
     lo, up = design_lower_bound(c, y, 0.0, lam, k, iterations=50)
     exact = c[0] @ np.linalg.inv(lam * np.eye(2) + k * np.outer(y[0], y[0])) @ c[0]
     assert lo[0] == pytest.approx(exact, rel=1e-9) and up[0] == pytest.approx(exact, rel=1e-9)
+
+
+def test_evaluation_decomposition_keeps_each_task_and_resumes_from_it(tmp_path, monkeypatch):
+    """With a store, every (case, seed) is a file written as it ends; a second call reads
+    them and runs nothing; a task of another length is a new file, run anew."""
+    from safelsvi.studies import diagnostics as dg
+
+    kwargs = {"geometry": "local-point", "d": 6, "horizon": 3, "n_actions": 20, "seed": 201}
+    case = ("local-point d=6 H=3 seed=201", kwargs, "ncs-lsvi", "practical",
+            {"k_prime": 10, "update_schedule": "doubling", "preset": "practical"})
+    store = tmp_path / "store"
+    first = dg.evaluation_decomposition(seeds=2, workers=1, cases=[case], episodes=40,
+                                        checkpoints=(20, 39), store=store)
+    assert len(list(store.glob("*.json"))) == 2 and not list(store.glob("*.part"))
+    # the pool writes the same rows, in task order whatever order they end in
+    assert dg.evaluation_decomposition(seeds=2, workers=2, cases=[case], episodes=40,
+                                       checkpoints=(20, 39), store=tmp_path / "pool") == first
+    ran = []
+    monkeypatch.setattr(dg, "_evaluation_run", lambda task: ran.append(task) or {})
+    again = dg.evaluation_decomposition(seeds=2, workers=1, cases=[case], episodes=40,
+                                        checkpoints=(20, 39), store=store)
+    assert again == first and ran == []
+    # a third seed and a longer run are tasks of their own
+    dg.evaluation_decomposition(seeds=3, workers=1, cases=[case], episodes=40,
+                                checkpoints=(20, 39), store=store)
+    dg.evaluation_decomposition(seeds=1, workers=1, cases=[case], episodes=41,
+                                checkpoints=(20, 39), store=store)
+    assert [(t[1], t[2]) for t in ran] == [(9002, 40), (9000, 41)]
+
+
+def test_evaluation_family_keeps_the_rows_of_presets_it_was_not_asked_for(tmp_path,
+                                                                          monkeypatch):
+    """``--preset P`` into a directory that holds other presets' rows adds P's rows and
+    keeps the others; the page covers them all."""
+    from safelsvi.studies import diagnostics as dg
+
+    def row(preset, seed):
+        return {"instance": "local-point d=6 H=3 seed=201", "algorithm": "ncs-lsvi",
+                "preset": preset, "seed": seed, "episodes": 50, "v_star": 2.0,
+                "episode": [30.0, 49.0], "regret": [0.2, 0.2],
+                "price_of_safe_set": [0.1, 0.1], "cost_of_learning": [0.1, 0.1]}
+
+    out = tmp_path / "out"
+    out.mkdir()
+    old = [row("practical", 9000), row("practical", 9001), row("practical", 9002),
+           row("linear-expansion", 9000)]
+    (out / "decomposition_evaluation.json").write_text(json.dumps(old))
+    asked = []
+    monkeypatch.setattr(dg, "evaluation_decomposition",
+                        lambda seeds, workers, presets, store: asked.append(
+                            (seeds, presets, store)) or [row("linear-expansion", 9000)])
+    assert dg.main(["--out", str(out), "--seeds", "1", "--family", "evaluation",
+                    "--preset", "linear-expansion"]) == 0
+    assert asked == [(1, ("linear-expansion",), out / dg.EVALUATION_STORE)]
+    rows = json.loads((out / "decomposition_evaluation.json").read_text())
+    assert [(r["preset"], r["seed"]) for r in rows] == [
+        ("practical", 9000), ("practical", 9001), ("practical", 9002),
+        ("linear-expansion", 9000)]
+    page = (out / "learning_evaluation.md").read_text()
+    assert "| practical | local-point, ncs-lsvi | 6 | 1 | 10.00 | 5.00 | 5.00 |" in page
+    assert "| linear-expansion | local-point, ncs-lsvi | 6 | 1 |" in page
+    assert "--preset practical --preset linear-expansion" in page

@@ -30,8 +30,10 @@ window of the benchmark's tail) on every *evaluation* instance of the whole spli
 the ``practical``, ``linear`` and ``linear-expansion`` presets (the last the default on a
 linear MDP; ``--preset`` chooses among them) (``DIR/learning_evaluation.md`` and
 ``DIR/decomposition_evaluation.json``): what limits each tail, measured where the
-benchmark's frontier was measured.  A measurement, not a selection: nothing is chosen
-from it.
+benchmark's frontier was measured.  Each (case, seed) is kept in ``DIR/decomposition_runs/``
+as it ends, so a cut-off run resumes where it stopped; rows of presets not asked for are
+kept from the earlier ``decomposition_evaluation.json``.  A measurement, not a selection:
+nothing is chosen from it.
 
 :func:`information_floor` bounds the price of the safe set from below, with no run: the
 price V* - V*_{P_K} of the largest sets P_K that any data of K episodes could let the
@@ -52,11 +54,12 @@ exploration rule that keeps the safe set removes it); a price above it is not.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import warnings
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -371,6 +374,8 @@ EVALUATION_CHECKPOINTS = (4500, 4750, 4999)
 #: ``--family evaluation``'s presets: ``practical``, ``linear`` (the default on a linear MDP
 #: until the twelfth exploration study) and ``linear-expansion`` (the default since)
 EVALUATION_PRESETS = ("practical", "linear", "linear-expansion")
+#: where ``--family evaluation`` keeps one file per (case, seed) as it goes, in DIR
+EVALUATION_STORE = "decomposition_runs"
 
 
 def _evaluation_cases(presets: Sequence[str] = EVALUATION_PRESETS
@@ -399,23 +404,64 @@ def _evaluation_run(task: tuple[Any, ...]) -> dict[str, Any]:
                                                       "cost_of_learning")}}
 
 
+def _task_path(store: Path, task: tuple[Any, ...]) -> Path:
+    """The file of one task in ``store``: readable, and keyed by a hash of the whole task
+    (case, hyperparameters, seed, episodes, checkpoints), so a changed task is run anew."""
+    (label, _, algorithm, preset, _), seed, episodes, _ = task
+    key = hashlib.sha256(json.dumps(task, sort_keys=True, default=str).encode()).hexdigest()
+    slug = "_".join(f"{preset} {label} {algorithm} seed{seed} K{episodes}".replace("=", "")
+                    .split())
+    return store / f"{slug}_{key[:10]}.json"
+
+
+def _store_row(path: Path, row: dict[str, Any]) -> None:
+    """Write one row atomically (a cut-off write leaves no half file behind)."""
+    part = path.with_suffix(".part")
+    part.write_text(json.dumps(row) + "\n")
+    part.replace(path)
+
+
 def evaluation_decomposition(seeds: int = 2, workers: int = 2,
                              cases: Sequence[tuple[Any, ...]] | None = None,
                              presets: Sequence[str] = EVALUATION_PRESETS,
                              episodes: int = EVALUATION_EPISODES,
-                             checkpoints: Sequence[int] = EVALUATION_CHECKPOINTS
-                             ) -> list[dict[str, Any]]:
+                             checkpoints: Sequence[int] = EVALUATION_CHECKPOINTS,
+                             store: Path | None = None) -> list[dict[str, Any]]:
     """:func:`regret_decomposition` at the tail of every evaluation instance under each of
     ``presets`` (or of ``cases``), seeds 9000, 9001, ... (apart from tuning and evaluation
-    seeds), on ``workers`` processes; one row per (case, seed)."""
+    seeds), on ``workers`` processes; one row per (case, seed), in task order.
+
+    With ``store`` (a directory), each row is written there as soon as its task ends and a
+    task whose row is already there is read, not run: a cut-off run resumes and loses only
+    the tasks in flight."""
     cases = _evaluation_cases(presets) if cases is None else cases
     tasks = [(case, 9000 + s, episodes, tuple(checkpoints)) for case in cases
              for s in range(seeds)]
+    rows: list[dict[str, Any] | None] = [None] * len(tasks)
+    paths: list[Path | None] = [None] * len(tasks)
+    if store is not None:
+        store.mkdir(parents=True, exist_ok=True)
+        for i, task in enumerate(tasks):
+            paths[i] = path = _task_path(store, task)
+            if path.exists():
+                rows[i] = json.loads(path.read_text())
+    todo = [i for i, row in enumerate(rows) if row is None]
+
+    def keep(i: int, row: dict[str, Any]) -> None:
+        rows[i] = row
+        if paths[i] is not None:
+            _store_row(paths[i], row)
+
     if workers <= 1:
-        return [_evaluation_run(t) for t in tasks]
-    # the local backend's initializer: one thread per worker, exit with the driver
-    with ProcessPoolExecutor(workers, initializer=init_worker) as pool:
-        return list(pool.map(_evaluation_run, tasks))
+        for i in todo:
+            keep(i, _evaluation_run(tasks[i]))
+    elif todo:
+        # the local backend's initializer: one thread per worker, exit with the driver
+        with ProcessPoolExecutor(workers, initializer=init_worker) as pool:
+            futures = {pool.submit(_evaluation_run, tasks[i]): i for i in todo}
+            for future in as_completed(futures):
+                keep(futures[future], future.result())
+    return [row for row in rows if row is not None]
 
 
 def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
@@ -582,10 +628,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.family == "evaluation":
         presets = tuple(dict.fromkeys(args.presets or EVALUATION_PRESETS))
         rows = evaluation_decomposition(args.seeds, 2 if args.workers is None else args.workers,
-                                        presets=presets)
-        (out / "decomposition_evaluation.json").write_text(json.dumps(rows, indent=1) + "\n")
-        chosen = ("" if presets == EVALUATION_PRESETS
-                  else "".join(f" --preset {p}" for p in presets))
+                                        presets=presets, store=out / EVALUATION_STORE)
+        # the rows of the presets not asked for this time are kept, not lost
+        path = out / "decomposition_evaluation.json"
+        kept = [r for r in (json.loads(path.read_text()) if path.exists() else [])
+                if r["preset"] not in presets]
+        if kept:
+            print(f"kept the rows of {', '.join(dict.fromkeys(r['preset'] for r in kept))} "
+                  f"from {path}")
+        order = {p: i for i, p in enumerate(EVALUATION_PRESETS)}
+        rows = sorted(kept + rows, key=lambda r: order.get(r["preset"], len(order)))
+        path.write_text(json.dumps(rows, indent=1) + "\n")
+        present = tuple(dict.fromkeys(r["preset"] for r in rows))
+        chosen = ("" if present == EVALUATION_PRESETS
+                  else "".join(f" --preset {p}" for p in present))
         command = (f"python -m safelsvi.studies.diagnostics --out {args.out} --seeds "
                    f"{args.seeds} --family evaluation{chosen}")
         (out / "learning_evaluation.md").write_text(
