@@ -826,3 +826,36 @@ def test_reachable_runs_are_safe_and_stop_expanding_once_no_episode_is_left(monk
                                                   "episodes left and needs episodes"):
         NCSLSVI(LinearMDPEnv(), k_prime=1, safe_set_expansion=True,
                 expansion_target="reachable")
+
+
+def test_q_greedy_policy_is_line_13_without_expansion_and_leaves_the_played_policy(monkeypatch):
+    """q_greedy_policy: the table the same agent plays with expansion switched off (the
+    paper's line 13 over the same Q^k and A^k); computing it changes nothing played. It
+    differs from the played policy somewhere while expansion is steering."""
+    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
+    from safelsvi.agents import make_agent
+    env = LinearMDPEnv(n_states=5, seed=2)
+    agent = make_agent(env, "ncs-lsvi", episodes=300, rng=np.random.default_rng(1),
+                       k_prime=30, safe_set_expansion=True, expansion_step="sphere",
+                       update_schedule="doubling", **FAST)
+    env.reset(seed=4)
+    differs = 0
+    for k in range(300):
+        if k >= 30 and k % 15 == 0:
+            agent.plan_if_due()
+            played = agent.greedy_policy().actions.copy()
+            greedy = agent.q_greedy_policy().actions
+            assert np.array_equal(agent.greedy_policy().actions, played)
+            agent._expansion_on = False  # line 13 as the paper writes it
+            agent._parameters_changed()
+            assert np.array_equal(agent.greedy_policy().actions, greedy)
+            agent._expansion_on = True
+            agent._parameters_changed()
+            assert np.array_equal(agent.greedy_policy().actions, played)
+            differs += int(not np.array_equal(greedy, played))
+        agent.run_episode(env)
+    assert differs > 0
+    plain = make_agent(env, "ncs-lsvi", episodes=50, rng=np.random.default_rng(1), k_prime=5,
+                       preset="linear",
+                       **FAST)
+    assert np.array_equal(plain.q_greedy_policy().actions, plain.greedy_policy().actions)

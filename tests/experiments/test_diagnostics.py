@@ -315,6 +315,11 @@ def test_evaluation_decomposition_keeps_each_task_and_resumes_from_it(tmp_path, 
     dg.evaluation_decomposition(seeds=1, workers=1, cases=[case], episodes=41,
                                 checkpoints=(20, 39), store=store)
     assert [(t[1], t[2]) for t in ran] == [(9002, 40), (9000, 41)]
+    # a row of another format is not read back
+    monkeypatch.setattr(dg, "EVALUATION_ROW_FORMAT", dg.EVALUATION_ROW_FORMAT + 1)
+    dg.evaluation_decomposition(seeds=1, workers=1, cases=[case], episodes=40,
+                                checkpoints=(20, 39), store=store)
+    assert [(t[1], t[2]) for t in ran[2:]] == [(9000, 40)]
 
 
 def test_evaluation_family_keeps_the_rows_of_presets_it_was_not_asked_for(tmp_path,
@@ -346,6 +351,28 @@ def test_evaluation_family_keeps_the_rows_of_presets_it_was_not_asked_for(tmp_pa
         ("practical", 9000), ("practical", 9001), ("practical", 9002),
         ("linear-expansion", 9000)]
     page = (out / "learning_evaluation.md").read_text()
-    assert "| practical | local-point, ncs-lsvi | 6 | 1 | 10.00 | 5.00 | 5.00 |" in page
+    assert "| practical | local-point, ncs-lsvi | 6 | 1 | 10.00 | 5.00 | 5.00 | 0.00 |" in page
     assert "| linear-expansion | local-point, ncs-lsvi | 6 | 1 |" in page
     assert "--preset practical --preset linear-expansion" in page
+
+
+def test_the_expansion_share_is_zero_without_expansion_and_leaves_q_a_nonnegative_rest():
+    """cost_of_expansion = V^{Q-greedy} - V^{pi_k}: exactly 0 for a preset without
+    expansion; under linear-expansion the rest of the cost of learning Q,
+    V*_{A^k} - V^{Q-greedy}, is >= 0 (A^k truly safe) and the split adds up."""
+    from safelsvi.envs.linear_mdp import LinearMDPEnv
+
+    kwargs = {"geometry": "local-point", "d": 6, "horizon": 3, "n_actions": 20, "seed": 201}
+    checkpoints = (40, 80, 120, 159)
+    plain = regret_decomposition(LinearMDPEnv(**kwargs), "ncs-lsvi", 160, checkpoints,
+                                 seed=9000, k_prime=30, update_schedule="doubling",
+                                 preset="linear")
+    assert np.array_equal(plain["cost_of_expansion"], np.zeros(len(checkpoints)))
+    split = regret_decomposition(LinearMDPEnv(**kwargs), "ncs-lsvi", 160, checkpoints,
+                                 seed=9000, k_prime=30, update_schedule="doubling",
+                                 preset="linear-expansion")
+    rest = split["cost_of_learning"] - split["cost_of_expansion"]
+    assert np.all(rest >= -1e-12)
+    assert np.allclose(split["price_of_safe_set"] + split["cost_of_learning"], split["regret"],
+                       atol=1e-12)
+    assert np.any(split["cost_of_expansion"] != 0.0)  # the expansion steers on this run

@@ -146,8 +146,9 @@ class OptimisticLSVI:
         # finite states, per h, with expansion_step="sphere": where pi_k steps on D^eps(s)
         # instead, and that action (mask (S,), actions (S, ...)); kept as _greedy_rows
         self._probes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        # ... and the Q^k_h and expansion targets (planner.expansion_targets) they came from
-        self._probe_q: dict[int, tuple[np.ndarray, tuple[np.ndarray, ...]]] = {}
+        # ... and, with expansion, the Q^k_h of every candidate and the expansion targets
+        # (planner.expansion_targets; None without sphere steps) they came from
+        self._probe_q: dict[int, tuple[np.ndarray, tuple[np.ndarray, ...] | None]] = {}
         # expansion_budget: whether this episode may expand, and the episodes that did
         self._expansion_on = True
         self._expansion_for: int | None = None  # the episode k it was decided for
@@ -450,6 +451,7 @@ class OptimisticLSVI:
         if self._sphere_steps:  # _probe_row ranks the same Q, towards the same targets
             target = expansion_targets(q, adm, stack.phi, stack.valid, stack.upper,
                                        stack.lower, params, self._estimated_target, reach)
+        if self._expansion:  # for _probe_row and q_greedy_policy
             self._probe_q[h] = (q, target)
         best = choose(q, adm, stack.phi, stack.valid, stack.upper, stack.lower, params,
                       self._expansion, self._estimated_target, reach, target)
@@ -467,6 +469,7 @@ class OptimisticLSVI:
         params = self._params(h)
         # Q^k_h of every candidate and the expansion targets, as _greedy_row computed them
         q, target = self._probe_q[h]
+        assert target is not None  # computed by _greedy_row with sphere steps
         radius = self._sphere_radius(stack)
         probe, direction = sphere_probe(q, adm, stack.phi, stack.valid, stack.upper,
                                         stack.lower, params, radius, self._estimated_target,
@@ -532,6 +535,22 @@ class OptimisticLSVI:
         if self._n_states is None:
             return self.act
         return TabularPolicy(self._greedy_table()[1])
+
+    def q_greedy_policy(self) -> Any:
+        """pi_k of line 13 as Algorithm 1 writes it, without safe-set expansion: argmax over
+        A^k_h(s) ∪ {a0} of Q^k_h(s, .) at every (h, s) of a finite state space, with the
+        same Q^k and the same sets as :meth:`greedy_policy`.  Without expansion the two are
+        one policy; with it, V of this one less V of that one is what the expansion's
+        choices and D^eps(s) steps cost (below 0: what they gain) at these parameters."""
+        if self._n_states is None:
+            raise ValueError("q_greedy_policy needs a finite state space")
+        if not self._expansion:
+            return self.greedy_policy()
+        index = self._greedy_index()  # fills _probe_q for every h
+        for h in range(self.H):
+            adm = self._greedy_rows[h][1]
+            index[h] = np.argmax(np.where(adm, self._probe_q[h][0], -np.inf), axis=-1)
+        return TabularPolicy(self._table_actions(index))
 
     def _greedy_index(self) -> np.ndarray:
         """The greedy index into the candidate set at every (h, s) of a finite state space."""

@@ -17,7 +17,10 @@
   safe action of the current estimated safe sets A^k_h(s).  The first term shrinks only as
   the safe set grows (data near the lane boundary); the second is what optimism must
   remove.  A regret plateau with a price near 0 is a policy Q cannot leave; a plateau
-  equal to the price is the safe set's conservatism.
+  equal to the price is the safe set's conservatism.  With safe-set expansion, the cost
+  of learning Q splits once more, into V*_{A^k} - V^{Q-greedy} (line 13 without the
+  expansion, over the same Q^k and sets: what the regression leaves) and
+  V^{Q-greedy} - V^{pi_k}, what the expansion's choices and D^eps(s) steps cost.
 
 ``python -m safelsvi.studies.diagnostics --out DIR`` writes both for the paper's
 configurations (``DIR/learning.md`` and ``DIR/decomposition.png``); with ``--family
@@ -98,7 +101,12 @@ def optimism_profile(agent: Any) -> dict[str, Any]:
 def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: Sequence[int],
                          seed: int = 0, **hyperparameters: Any) -> dict[str, np.ndarray]:
     """The exact split of the greedy policy's regret at ``checkpoints`` (0-based episodes,
-    before the episode is played) into the price of the safe set and the cost of learning Q.
+    before the episode is played) into the price of the safe set and the cost of learning Q,
+    and of the latter, ``cost_of_expansion``: V^{Q-greedy} - V^{pi_k}, with the Q-greedy
+    policy of line 13 over the same sets and Q (``q_greedy_policy``; 0 without expansion),
+    so that cost_of_learning - cost_of_expansion = V*_{A^k} - V^{Q-greedy} (>= 0 while
+    A^k holds only truly safe actions) is what the regression of Q leaves inside the safe
+    sets.
 
     Also records :func:`optimism_profile`'s clipped fraction (mean over h) and bonuses.
     """
@@ -115,18 +123,24 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
     v_star = float(problem.optimal_value())
     wanted = sorted({int(c) for c in checkpoints if 0 <= int(c) < episodes})
     rows: dict[str, list[float]] = {k: [] for k in (
-        "episode", "regret", "price_of_safe_set", "cost_of_learning", "clipped_fraction",
-        "q_bonus_median", "safety_bonus_median")}
+        "episode", "regret", "price_of_safe_set", "cost_of_learning", "cost_of_expansion",
+        "clipped_fraction", "q_bonus_median", "safety_bonus_median")}
+    # the Q-greedy policy of line 13 (no expansion), where the agent has one
+    q_greedy = getattr(agent, "q_greedy_policy", None)
     for k in range(episodes):
         if k in wanted and k >= agent.k_prime:
             agent.plan_if_due()  # pi_k as episode k plays it (its schedule's plan)
             v_pi = float(problem.policy_value(agent.greedy_policy()))
             v_safe = float(problem.restricted_optimal_value(agent.estimated_safe_set))
+            v_greedy = (float(problem.policy_value(q_greedy())) if q_greedy is not None
+                        and getattr(agent, "_n_states", None) is not None else v_pi)
             prof = optimism_profile(agent)
             rows["episode"].append(k)
             rows["regret"].append(v_star - v_pi)
             rows["price_of_safe_set"].append(v_star - v_safe)
             rows["cost_of_learning"].append(v_safe - v_pi)
+            # of which the expansion's part, V^{Q-greedy} - V^{pi_k} (0 without expansion)
+            rows["cost_of_expansion"].append(v_greedy - v_pi)
             finite = [c for c in prof["clipped_fraction"] if math.isfinite(c)]
             rows["clipped_fraction"].append(float(np.mean(finite)) if finite else math.nan)
             rows["q_bonus_median"].append(prof.get("q_bonus_median", math.nan))
@@ -376,6 +390,9 @@ EVALUATION_CHECKPOINTS = (4500, 4750, 4999)
 EVALUATION_PRESETS = ("practical", "linear", "linear-expansion")
 #: where ``--family evaluation`` keeps one file per (case, seed) as it goes, in DIR
 EVALUATION_STORE = "decomposition_runs"
+#: the fields of a stored row; a row of another format is not read back but run anew
+#: (2: with cost_of_expansion)
+EVALUATION_ROW_FORMAT = 2
 
 
 def _evaluation_cases(presets: Sequence[str] = EVALUATION_PRESETS
@@ -401,14 +418,16 @@ def _evaluation_run(task: tuple[Any, ...]) -> dict[str, Any]:
             "episodes": episodes, "v_star": float(env.unwrapped.optimal_value()),
             **{k: [float(x) for x in r[k]] for k in ("episode", "regret",
                                                       "price_of_safe_set",
-                                                      "cost_of_learning")}}
+                                                      "cost_of_learning",
+                                                      "cost_of_expansion")}}
 
 
 def _task_path(store: Path, task: tuple[Any, ...]) -> Path:
     """The file of one task in ``store``: readable, and keyed by a hash of the whole task
     (case, hyperparameters, seed, episodes, checkpoints), so a changed task is run anew."""
     (label, _, algorithm, preset, _), seed, episodes, _ = task
-    key = hashlib.sha256(json.dumps(task, sort_keys=True, default=str).encode()).hexdigest()
+    key = hashlib.sha256(json.dumps([EVALUATION_ROW_FORMAT, task], sort_keys=True,
+                                    default=str).encode()).hexdigest()
     slug = "_".join(f"{preset} {label} {algorithm} seed{seed} K{episodes}".replace("=", "")
                     .split())
     return store / f"{slug}_{key[:10]}.json"
@@ -472,7 +491,8 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
         cases.setdefault((r["preset"], r["instance"], r["algorithm"]), []).append(r)
 
     def share(rs: list[dict[str, Any]], key: str) -> float:
-        return 100.0 * float(np.mean([np.mean(r[key]) / r["v_star"] for r in rs]))
+        # rows measured before the expansion's share was: 0, as it is without expansion
+        return 100.0 * float(np.mean([np.mean(r.get(key, 0.0)) / r["v_star"] for r in rs]))
 
     lines = ["# What limits the tails on the evaluation split", "",
              f"`{command}`", "",
@@ -484,28 +504,35 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
              "Every evaluation instance; the benchmark's algorithms, K' and schedule; the "
              f"presets {', '.join(f'`{p}`' for p in presets)}. A measurement: nothing is "
              "selected from it.", ""]
+    lines += ["Of the cost of learning Q, the expansion's part is V^{Q-greedy} - V^{pi_k}: "
+              "pi_k is the policy the episode plays, the Q-greedy policy is line 13 without "
+              "expansion (argmax of the same Q^k over the same A^k ∪ {a0}); it is 0 for a "
+              "preset without expansion. The rest, V*_{A^k} - V^{Q-greedy}, is what the "
+              "regression of Q leaves inside the safe sets."]
     if "linear-expansion" in presets:
-        lines += ["Under `linear-expansion` pi_k is the policy the episode plays, its "
-                  "D^eps(s) steps included (safe by phase 1's Cauchy-Schwarz argument); such "
-                  "a step is not a candidate of A^k, so the cost of learning Q can be below "
-                  "0 where the steps do better than the best policy inside the safe sets.", ""]
-    groups: dict[tuple[str, str, str, int], list[tuple[float, float, float]]] = {}
+        lines += ["Under `linear-expansion` pi_k includes its D^eps(s) steps (safe by phase "
+                  "1's Cauchy-Schwarz argument); such a step is not a candidate of A^k, so the "
+                  "expansion's part, and with it the cost of learning Q, can be below 0 where "
+                  "the steps do better than the best policy inside the safe sets."]
+    lines += [""]
+    keys = ("regret", "price_of_safe_set", "cost_of_learning", "cost_of_expansion")
+    groups: dict[tuple[str, str, str, int], list[tuple[float, ...]]] = {}
     for (preset, label, algorithm), rs in cases.items():
         geometry, d = label.split()[0], int(label.split()[1].removeprefix("d="))
         groups.setdefault((preset, geometry, algorithm, d), []).append(
-            (share(rs, "regret"), share(rs, "price_of_safe_set"),
-             share(rs, "cost_of_learning")))
+            tuple(share(rs, key) for key in keys))
     lines += ["| preset | geometry, algorithm | d | problems | regret | price of the safe "
-              "set | cost of learning Q | price / regret |",
-              "|---|---|---:|---:|---:|---:|---:|---:|"]
+              "set | cost of learning Q | of which the expansion | price / regret |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for (preset, geometry, algorithm, d), vals in sorted(groups.items()):
-        reg, price, cost = (float(np.mean(v)) for v in zip(*vals, strict=True))
+        reg, price, cost, expansion = (float(np.mean(v)) for v in zip(*vals, strict=True))
         ratio = price / reg if reg > 0 else math.nan
         lines.append(f"| {preset} | {geometry}, {algorithm} | {d} | {len(vals)} | {reg:.2f} | "
-                     f"{price:.2f} | {cost:.2f} | {_pct(ratio)} |")
+                     f"{price:.2f} | {cost:.2f} | {expansion:.2f} | {_pct(ratio)} |")
     lines += ["", "Per instance:", "",
               "| preset | instance | algorithm | V* | regret | price of the safe set | "
-              "cost of learning Q |", "|---|---|---|---:|---:|---:|---:|"]
+              "cost of learning Q | of which the expansion |",
+              "|---|---|---|---:|---:|---:|---:|---:|"]
 
     def order(key: tuple[str, str, str]) -> tuple[Any, ...]:
         preset, label, algorithm = key  # "geometry d=D H=H seed=S": numbers as numbers
@@ -515,7 +542,8 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
     for (preset, label, algorithm), rs in sorted(cases.items(), key=lambda kv: order(kv[0])):
         lines.append(f"| {preset} | {label} | {algorithm} | {rs[0]['v_star']:.3f} | "
                      f"{share(rs, 'regret'):.2f} | {share(rs, 'price_of_safe_set'):.2f} | "
-                     f"{share(rs, 'cost_of_learning'):.2f} |")
+                     f"{share(rs, 'cost_of_learning'):.2f} | "
+                     f"{share(rs, 'cost_of_expansion'):.2f} |")
     return lines
 
 
