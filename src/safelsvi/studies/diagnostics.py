@@ -508,13 +508,12 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
               "pi_k is the policy the episode plays, the Q-greedy policy is line 13 without "
               "expansion (argmax of the same Q^k over the same A^k ∪ {a0}); it is 0 for a "
               "preset without expansion. The rest, V*_{A^k} - V^{Q-greedy}, is what the "
-              "regression of Q leaves inside the safe sets."]
+              "regression of Q leaves inside the safe sets.", ""]
     if "linear-expansion" in presets:
         lines += ["Under `linear-expansion` pi_k includes its D^eps(s) steps (safe by phase "
                   "1's Cauchy-Schwarz argument); such a step is not a candidate of A^k, so the "
                   "expansion's part, and with it the cost of learning Q, can be below 0 where "
-                  "the steps do better than the best policy inside the safe sets."]
-    lines += [""]
+                  "the steps do better than the best policy inside the safe sets.", ""]
     keys = ("regret", "price_of_safe_set", "cost_of_learning", "cost_of_expansion")
     groups: dict[tuple[str, str, str, int], list[tuple[float, ...]]] = {}
     for (preset, label, algorithm), rs in cases.items():
