@@ -248,8 +248,13 @@ def _figure(rows: list[dict[str, Any]], fig_dir: Path) -> Path:
         ax.legend(loc="lower left", fontsize=7)
     from matplotlib.lines import Line2D
 
-    handles = [Line2D([], [], color=c, label=g) for g, c in colours.items()]
-    handles += [Line2D([], [], color="grey", ls=s, label=a) for a, s in styles.items()]
+    # the geometries and algorithms drawn, only
+    drawn_geometries = {r["instance"].split()[0] for r in rows}
+    drawn_algorithms = {r["algorithm"] for r in rows}
+    handles = [Line2D([], [], color=c, label=g) for g, c in colours.items()
+               if g in drawn_geometries]
+    handles += [Line2D([], [], color="grey", ls=s, label=a) for a, s in styles.items()
+                if a in drawn_algorithms]
     axes[2].legend(handles=handles, fontsize=7, loc="upper left")
     png, _ = save(fig, fig_dir, "benchmark_regret")
     return png
