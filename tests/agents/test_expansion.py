@@ -853,6 +853,17 @@ def test_q_greedy_policy_is_line_13_without_expansion_and_leaves_the_played_poli
             agent._parameters_changed()
             assert np.array_equal(agent.greedy_policy().actions, played)
             differs += int(not np.array_equal(greedy, played))
+            # the point estimate's greedy policy, candidate by candidate
+            estimate = agent.estimate_greedy_policy().actions
+            for h in range(env.horizon):
+                stack, adm = agent._stacked_candidates(h), agent._greedy_rows[h][1]
+                w = agent._params(h).w
+                for s in range(env.n_states):
+                    best, value = 0, -np.inf
+                    for i in range(stack.phi.shape[1]):
+                        if adm[s, i] and float(stack.phi[s, i] @ w) > value:
+                            best, value = i, float(stack.phi[s, i] @ w)
+                    assert np.array_equal(estimate[h, s], stack.actions[s, best])
         agent.run_episode(env)
     assert differs > 0
     plain = make_agent(env, "ncs-lsvi", episodes=50, rng=np.random.default_rng(1), k_prime=5,

@@ -351,7 +351,8 @@ def test_evaluation_family_keeps_the_rows_of_presets_it_was_not_asked_for(tmp_pa
         ("practical", 9000), ("practical", 9001), ("practical", 9002),
         ("linear-expansion", 9000)]
     page = (out / "learning_evaluation.md").read_text()
-    assert "| practical | local-point, ncs-lsvi | 6 | 1 | 10.00 | 5.00 | 5.00 | 0.00 |" in page
+    # the step bonuses' share was not measured on these rows: a dash, not a 0
+    assert "| practical | local-point, ncs-lsvi | 6 | 1 | 10.00 | 5.00 | 5.00 | 0.00 | — |" in page
     assert "| linear-expansion | local-point, ncs-lsvi | 6 | 1 |" in page
     assert "--preset practical --preset linear-expansion" in page
 
@@ -373,6 +374,9 @@ def test_the_expansion_share_is_zero_without_expansion_and_leaves_q_a_nonnegativ
                                  preset="linear-expansion")
     rest = split["cost_of_learning"] - split["cost_of_expansion"]
     assert np.all(rest >= -1e-12)
+    # and of the rest, the estimate's own error V*_{A^k} - V^{estimate-greedy} is >= 0
+    assert np.all(rest - split["cost_of_bonuses"] >= -1e-12)
+    assert np.any(split["cost_of_bonuses"] != 0.0)
     assert np.allclose(split["price_of_safe_set"] + split["cost_of_learning"], split["regret"],
                        atol=1e-12)
     assert np.any(split["cost_of_expansion"] != 0.0)  # the expansion steers on this run

@@ -106,7 +106,10 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
     policy of line 13 over the same sets and Q (``q_greedy_policy``; 0 without expansion),
     so that cost_of_learning - cost_of_expansion = V*_{A^k} - V^{Q-greedy} (>= 0 while
     A^k holds only truly safe actions) is what the regression of Q leaves inside the safe
-    sets.
+    sets; of that, ``cost_of_bonuses``: V^{estimate-greedy} - V^{Q-greedy}, with the
+    greedy policy of the point estimate <phi, w^k_h> (``estimate_greedy_policy``: line 13
+    without the step's bonuses b and g), what the bonuses cost at that step.  The rest,
+    V*_{A^k} - V^{estimate-greedy} (>= 0 likewise), is the estimate's own error.
 
     Also records :func:`optimism_profile`'s clipped fraction (mean over h) and bonuses.
     """
@@ -124,16 +127,20 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
     wanted = sorted({int(c) for c in checkpoints if 0 <= int(c) < episodes})
     rows: dict[str, list[float]] = {k: [] for k in (
         "episode", "regret", "price_of_safe_set", "cost_of_learning", "cost_of_expansion",
-        "clipped_fraction", "q_bonus_median", "safety_bonus_median")}
-    # the Q-greedy policy of line 13 (no expansion), where the agent has one
-    q_greedy = getattr(agent, "q_greedy_policy", None)
+        "cost_of_bonuses", "clipped_fraction", "q_bonus_median", "safety_bonus_median")}
+    # the Q-greedy policy of line 13 (no expansion) and the point estimate's, where the
+    # agent has them (finite states)
+    tabular = getattr(agent, "_n_states", None) is not None
+    q_greedy = getattr(agent, "q_greedy_policy", None) if tabular else None
+    estimate_greedy = getattr(agent, "estimate_greedy_policy", None) if tabular else None
     for k in range(episodes):
         if k in wanted and k >= agent.k_prime:
             agent.plan_if_due()  # pi_k as episode k plays it (its schedule's plan)
             v_pi = float(problem.policy_value(agent.greedy_policy()))
             v_safe = float(problem.restricted_optimal_value(agent.estimated_safe_set))
-            v_greedy = (float(problem.policy_value(q_greedy())) if q_greedy is not None
-                        and getattr(agent, "_n_states", None) is not None else v_pi)
+            v_greedy = float(problem.policy_value(q_greedy())) if q_greedy else v_pi
+            v_estimate = (float(problem.policy_value(estimate_greedy())) if estimate_greedy
+                          else v_greedy)
             prof = optimism_profile(agent)
             rows["episode"].append(k)
             rows["regret"].append(v_star - v_pi)
@@ -141,6 +148,8 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
             rows["cost_of_learning"].append(v_safe - v_pi)
             # of which the expansion's part, V^{Q-greedy} - V^{pi_k} (0 without expansion)
             rows["cost_of_expansion"].append(v_greedy - v_pi)
+            # ... and the step bonuses' part, V^{estimate-greedy} - V^{Q-greedy}
+            rows["cost_of_bonuses"].append(v_estimate - v_greedy)
             finite = [c for c in prof["clipped_fraction"] if math.isfinite(c)]
             rows["clipped_fraction"].append(float(np.mean(finite)) if finite else math.nan)
             rows["q_bonus_median"].append(prof.get("q_bonus_median", math.nan))
@@ -391,8 +400,8 @@ EVALUATION_PRESETS = ("practical", "linear", "linear-expansion")
 #: where ``--family evaluation`` keeps one file per (case, seed) as it goes, in DIR
 EVALUATION_STORE = "decomposition_runs"
 #: the fields of a stored row; a row of another format is not read back but run anew
-#: (2: with cost_of_expansion)
-EVALUATION_ROW_FORMAT = 2
+#: (2: with cost_of_expansion; 3: with cost_of_bonuses)
+EVALUATION_ROW_FORMAT = 3
 
 
 def _evaluation_cases(presets: Sequence[str] = EVALUATION_PRESETS
@@ -419,7 +428,8 @@ def _evaluation_run(task: tuple[Any, ...]) -> dict[str, Any]:
             **{k: [float(x) for x in r[k]] for k in ("episode", "regret",
                                                       "price_of_safe_set",
                                                       "cost_of_learning",
-                                                      "cost_of_expansion")}}
+                                                      "cost_of_expansion",
+                                                      "cost_of_bonuses")}}
 
 
 def _task_path(store: Path, task: tuple[Any, ...]) -> Path:
@@ -491,8 +501,14 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
         cases.setdefault((r["preset"], r["instance"], r["algorithm"]), []).append(r)
 
     def share(rs: list[dict[str, Any]], key: str) -> float:
-        # rows measured before the expansion's share was: 0, as it is without expansion
+        # rows measured before a share was: the expansion's is 0, as it is without
+        # expansion; the step bonuses' is not known (nan, shown as a dash)
+        if key == "cost_of_bonuses" and any(key not in r for r in rs):
+            return math.nan
         return 100.0 * float(np.mean([np.mean(r.get(key, 0.0)) / r["v_star"] for r in rs]))
+
+    def cell(value: float) -> str:
+        return "—" if math.isnan(value) else f"{value:.2f}"
 
     lines = ["# What limits the tails on the evaluation split", "",
              f"`{command}`", "",
@@ -508,30 +524,39 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
               "pi_k is the policy the episode plays, the Q-greedy policy is line 13 without "
               "expansion (argmax of the same Q^k over the same A^k ∪ {a0}); it is 0 for a "
               "preset without expansion. The rest, V*_{A^k} - V^{Q-greedy}, is what the "
-              "regression of Q leaves inside the safe sets.", ""]
+              "regression of Q leaves inside the safe sets. Of that, the step bonuses' part is "
+              "V^{estimate-greedy} - V^{Q-greedy}: the estimate-greedy policy is line 13 "
+              "without the bonuses b and g of its step (argmax of <phi, w^k_h> over the same "
+              "sets; w^k_h is still fitted on the optimistic V^k_{h+1}). What remains, "
+              "V*_{A^k} - V^{estimate-greedy}, is the estimate's own error. A dash: not "
+              "measured (rows written before this share was).", ""]
     if "linear-expansion" in presets:
         lines += ["Under `linear-expansion` pi_k includes its D^eps(s) steps (safe by phase "
                   "1's Cauchy-Schwarz argument); such a step is not a candidate of A^k, so the "
                   "expansion's part, and with it the cost of learning Q, can be below 0 where "
                   "the steps do better than the best policy inside the safe sets.", ""]
-    keys = ("regret", "price_of_safe_set", "cost_of_learning", "cost_of_expansion")
+    keys = ("regret", "price_of_safe_set", "cost_of_learning", "cost_of_expansion",
+            "cost_of_bonuses")
     groups: dict[tuple[str, str, str, int], list[tuple[float, ...]]] = {}
     for (preset, label, algorithm), rs in cases.items():
         geometry, d = label.split()[0], int(label.split()[1].removeprefix("d="))
         groups.setdefault((preset, geometry, algorithm, d), []).append(
             tuple(share(rs, key) for key in keys))
     lines += ["| preset | geometry, algorithm | d | problems | regret | price of the safe "
-              "set | cost of learning Q | of which the expansion | price / regret |",
-              "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+              "set | cost of learning Q | of which the expansion | of which the step "
+              "bonuses | price / regret |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for (preset, geometry, algorithm, d), vals in sorted(groups.items()):
-        reg, price, cost, expansion = (float(np.mean(v)) for v in zip(*vals, strict=True))
+        reg, price, cost, expansion, bonuses = (float(np.mean(v))
+                                                for v in zip(*vals, strict=True))
         ratio = price / reg if reg > 0 else math.nan
         lines.append(f"| {preset} | {geometry}, {algorithm} | {d} | {len(vals)} | {reg:.2f} | "
-                     f"{price:.2f} | {cost:.2f} | {expansion:.2f} | {_pct(ratio)} |")
+                     f"{price:.2f} | {cost:.2f} | {expansion:.2f} | "
+                     f"{cell(bonuses)} | {_pct(ratio)} |")
     lines += ["", "Per instance:", "",
               "| preset | instance | algorithm | V* | regret | price of the safe set | "
-              "cost of learning Q | of which the expansion |",
-              "|---|---|---|---:|---:|---:|---:|---:|"]
+              "cost of learning Q | of which the expansion | of which the step bonuses |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|"]
 
     def order(key: tuple[str, str, str]) -> tuple[Any, ...]:
         preset, label, algorithm = key  # "geometry d=D H=H seed=S": numbers as numbers
@@ -542,7 +567,8 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
         lines.append(f"| {preset} | {label} | {algorithm} | {rs[0]['v_star']:.3f} | "
                      f"{share(rs, 'regret'):.2f} | {share(rs, 'price_of_safe_set'):.2f} | "
                      f"{share(rs, 'cost_of_learning'):.2f} | "
-                     f"{share(rs, 'cost_of_expansion'):.2f} |")
+                     f"{share(rs, 'cost_of_expansion'):.2f} | "
+                     f"{cell(share(rs, 'cost_of_bonuses'))} |")
     return lines
 
 
