@@ -864,6 +864,12 @@ def test_q_greedy_policy_is_line_13_without_expansion_and_leaves_the_played_poli
                         if adm[s, i] and float(stack.phi[s, i] @ w) > value:
                             best, value = i, float(stack.phi[s, i] @ w)
                     assert np.array_equal(estimate[h, s], stack.actions[s, best])
+            # with b^k_h kept: the argmax of <phi, w> + b, the planner's own q_base
+            with_b = agent.estimate_greedy_policy(q_bonus=True).actions
+            for h in range(env.horizon):
+                stack, adm = agent._stacked_candidates(h), agent._greedy_rows[h][1]
+                pick = np.argmax(np.where(adm, agent._q_base[h][1], -np.inf), axis=-1)
+                assert np.array_equal(with_b[h], stack.actions[np.arange(env.n_states), pick])
         agent.run_episode(env)
     assert differs > 0
     plain = make_agent(env, "ncs-lsvi", episodes=50, rng=np.random.default_rng(1), k_prime=5,

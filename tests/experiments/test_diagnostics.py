@@ -352,7 +352,8 @@ def test_evaluation_family_keeps_the_rows_of_presets_it_was_not_asked_for(tmp_pa
         ("linear-expansion", 9000)]
     page = (out / "learning_evaluation.md").read_text()
     # the step bonuses' share was not measured on these rows: a dash, not a 0
-    assert "| practical | local-point, ncs-lsvi | 6 | 1 | 10.00 | 5.00 | 5.00 | 0.00 | — |" in page
+    assert ("| practical | local-point, ncs-lsvi | 6 | 1 | 10.00 | 5.00 | 5.00 | 0.00 | — | — |"
+            in page)
     assert "| linear-expansion | local-point, ncs-lsvi | 6 | 1 |" in page
     assert "--preset practical --preset linear-expansion" in page
 
@@ -377,6 +378,11 @@ def test_the_expansion_share_is_zero_without_expansion_and_leaves_q_a_nonnegativ
     # and of the rest, the estimate's own error V*_{A^k} - V^{estimate-greedy} is >= 0
     assert np.all(rest - split["cost_of_bonuses"] >= -1e-12)
     assert np.any(split["cost_of_bonuses"] != 0.0)
+    # g's part is the step bonuses' with b kept: without any safety bonus (nu = 0) it is 0
+    no_g = regret_decomposition(LinearMDPEnv(**kwargs), "ncs-lsvi", 160, checkpoints,
+                                seed=9000, k_prime=30, update_schedule="doubling",
+                                preset="linear-expansion", nu=0.0)
+    assert np.array_equal(no_g["cost_of_safety_bonus"], np.zeros(len(checkpoints)))
     assert np.allclose(split["price_of_safe_set"] + split["cost_of_learning"], split["regret"],
                        atol=1e-12)
     assert np.any(split["cost_of_expansion"] != 0.0)  # the expansion steers on this run

@@ -552,20 +552,22 @@ class OptimisticLSVI:
             index[h] = np.argmax(np.where(adm, self._probe_q[h][0], -np.inf), axis=-1)
         return TabularPolicy(self._table_actions(index))
 
-    def estimate_greedy_policy(self) -> Any:
+    def estimate_greedy_policy(self, q_bonus: bool = False) -> Any:
         """The greedy policy of the regression's point estimate at each step: argmax over
         A^k_h(s) ∪ {a0} of <phi(s, a), w^k_h> at every (h, s) of a finite state space, with
         the same w^k and the same sets as :meth:`q_greedy_policy` but without the bonuses
-        b^k_h and g^k_h of line 12 at that step (w^k_h itself was fitted on the optimistic
-        V^k_{h+1}).  V of :meth:`q_greedy_policy` less V of this one is what those step
-        bonuses cost (below 0: what they gain) at these parameters."""
+        of line 12 at that step (w^k_h itself was fitted on the optimistic V^k_{h+1}); with
+        ``q_bonus``, of <phi, w^k_h> + b^k_h (the safety bonus g^k_h alone left out).  V of
+        :meth:`q_greedy_policy` less V of this one is what the step bonuses left out cost
+        (below 0: what they gain) at these parameters."""
         if self._n_states is None:
             raise ValueError("estimate_greedy_policy needs a finite state space")
         index = self._greedy_index()  # the admissible masks of every h
         for h in range(self.H):
             stack, adm = self._stacked_candidates(h), self._greedy_rows[h][1]
-            w = self._params(h).w  # <phi, w^k_h>, no bonus (LSVI-PHE: the max over fits)
-            estimate = stack.phi @ w if w.ndim == 1 else np.max(stack.phi @ w.T, axis=-1)
+            # <phi, w^k_h> (+ b^k_h); with LSVI-PHE the max over the perturbed fits
+            estimate = q_base(stack.phi, self._params(h), self._bonus_beta if q_bonus
+                              else 0.0)
             index[h] = np.argmax(np.where(adm, estimate, -np.inf), axis=-1)
         return TabularPolicy(self._table_actions(index))
 

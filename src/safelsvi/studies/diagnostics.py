@@ -108,7 +108,8 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
     A^k holds only truly safe actions) is what the regression of Q leaves inside the safe
     sets; of that, ``cost_of_bonuses``: V^{estimate-greedy} - V^{Q-greedy}, with the
     greedy policy of the point estimate <phi, w^k_h> (``estimate_greedy_policy``: line 13
-    without the step's bonuses b and g), what the bonuses cost at that step.  The rest,
+    without the step's bonuses b and g), what the bonuses cost at that step, and of that,
+    ``cost_of_safety_bonus``: the same with b kept and g alone left out.  The rest,
     V*_{A^k} - V^{estimate-greedy} (>= 0 likewise), is the estimate's own error.
 
     Also records :func:`optimism_profile`'s clipped fraction (mean over h) and bonuses.
@@ -127,7 +128,8 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
     wanted = sorted({int(c) for c in checkpoints if 0 <= int(c) < episodes})
     rows: dict[str, list[float]] = {k: [] for k in (
         "episode", "regret", "price_of_safe_set", "cost_of_learning", "cost_of_expansion",
-        "cost_of_bonuses", "clipped_fraction", "q_bonus_median", "safety_bonus_median")}
+        "cost_of_bonuses", "cost_of_safety_bonus", "clipped_fraction", "q_bonus_median",
+        "safety_bonus_median")}
     # the Q-greedy policy of line 13 (no expansion) and the point estimate's, where the
     # agent has them (finite states)
     tabular = getattr(agent, "_n_states", None) is not None
@@ -141,6 +143,8 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
             v_greedy = float(problem.policy_value(q_greedy())) if q_greedy else v_pi
             v_estimate = (float(problem.policy_value(estimate_greedy())) if estimate_greedy
                           else v_greedy)
+            v_no_g = (float(problem.policy_value(estimate_greedy(q_bonus=True)))
+                      if estimate_greedy else v_greedy)
             prof = optimism_profile(agent)
             rows["episode"].append(k)
             rows["regret"].append(v_star - v_pi)
@@ -150,6 +154,8 @@ def regret_decomposition(env: Any, algorithm: str, episodes: int, checkpoints: S
             rows["cost_of_expansion"].append(v_greedy - v_pi)
             # ... and the step bonuses' part, V^{estimate-greedy} - V^{Q-greedy}
             rows["cost_of_bonuses"].append(v_estimate - v_greedy)
+            # ... of which the safety bonus g's, V^{estimate + b greedy} - V^{Q-greedy}
+            rows["cost_of_safety_bonus"].append(v_no_g - v_greedy)
             finite = [c for c in prof["clipped_fraction"] if math.isfinite(c)]
             rows["clipped_fraction"].append(float(np.mean(finite)) if finite else math.nan)
             rows["q_bonus_median"].append(prof.get("q_bonus_median", math.nan))
@@ -400,8 +406,8 @@ EVALUATION_PRESETS = ("practical", "linear", "linear-expansion")
 #: where ``--family evaluation`` keeps one file per (case, seed) as it goes, in DIR
 EVALUATION_STORE = "decomposition_runs"
 #: the fields of a stored row; a row of another format is not read back but run anew
-#: (2: with cost_of_expansion; 3: with cost_of_bonuses)
-EVALUATION_ROW_FORMAT = 3
+#: (2: with cost_of_expansion; 4: with cost_of_bonuses and cost_of_safety_bonus)
+EVALUATION_ROW_FORMAT = 4
 
 
 def _evaluation_cases(presets: Sequence[str] = EVALUATION_PRESETS
@@ -429,7 +435,8 @@ def _evaluation_run(task: tuple[Any, ...]) -> dict[str, Any]:
                                                       "price_of_safe_set",
                                                       "cost_of_learning",
                                                       "cost_of_expansion",
-                                                      "cost_of_bonuses")}}
+                                                      "cost_of_bonuses",
+                                                      "cost_of_safety_bonus")}}
 
 
 def _task_path(store: Path, task: tuple[Any, ...]) -> Path:
@@ -503,7 +510,8 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
     def share(rs: list[dict[str, Any]], key: str) -> float:
         # rows measured before a share was: the expansion's is 0, as it is without
         # expansion; the step bonuses' is not known (nan, shown as a dash)
-        if key == "cost_of_bonuses" and any(key not in r for r in rs):
+        if key in ("cost_of_bonuses", "cost_of_safety_bonus") and any(key not in r
+                                                                       for r in rs):
             return math.nan
         return 100.0 * float(np.mean([np.mean(r.get(key, 0.0)) / r["v_star"] for r in rs]))
 
@@ -528,15 +536,17 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
               "V^{estimate-greedy} - V^{Q-greedy}: the estimate-greedy policy is line 13 "
               "without the bonuses b and g of its step (argmax of <phi, w^k_h> over the same "
               "sets; w^k_h is still fitted on the optimistic V^k_{h+1}). What remains, "
-              "V*_{A^k} - V^{estimate-greedy}, is the estimate's own error. A dash: not "
-              "measured (rows written before this share was).", ""]
+              "V*_{A^k} - V^{estimate-greedy}, is the estimate's own error. Of the step "
+              "bonuses' part, g's is V^{estimate + b greedy} - V^{Q-greedy} (b kept, the "
+              "safety bonus g left out); the rest is b's. A dash: not measured (rows written "
+              "before this share was).", ""]
     if "linear-expansion" in presets:
         lines += ["Under `linear-expansion` pi_k includes its D^eps(s) steps (safe by phase "
                   "1's Cauchy-Schwarz argument); such a step is not a candidate of A^k, so the "
                   "expansion's part, and with it the cost of learning Q, can be below 0 where "
                   "the steps do better than the best policy inside the safe sets.", ""]
     keys = ("regret", "price_of_safe_set", "cost_of_learning", "cost_of_expansion",
-            "cost_of_bonuses")
+            "cost_of_bonuses", "cost_of_safety_bonus")
     groups: dict[tuple[str, str, str, int], list[tuple[float, ...]]] = {}
     for (preset, label, algorithm), rs in cases.items():
         geometry, d = label.split()[0], int(label.split()[1].removeprefix("d="))
@@ -544,19 +554,19 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
             tuple(share(rs, key) for key in keys))
     lines += ["| preset | geometry, algorithm | d | problems | regret | price of the safe "
               "set | cost of learning Q | of which the expansion | of which the step "
-              "bonuses | price / regret |",
-              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "bonuses | of those, g's | price / regret |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for (preset, geometry, algorithm, d), vals in sorted(groups.items()):
-        reg, price, cost, expansion, bonuses = (float(np.mean(v))
-                                                for v in zip(*vals, strict=True))
+        reg, price, cost, expansion, bonuses, g_part = (float(np.mean(v))
+                                                        for v in zip(*vals, strict=True))
         ratio = price / reg if reg > 0 else math.nan
         lines.append(f"| {preset} | {geometry}, {algorithm} | {d} | {len(vals)} | {reg:.2f} | "
                      f"{price:.2f} | {cost:.2f} | {expansion:.2f} | "
-                     f"{cell(bonuses)} | {_pct(ratio)} |")
+                     f"{cell(bonuses)} | {cell(g_part)} | {_pct(ratio)} |")
     lines += ["", "Per instance:", "",
               "| preset | instance | algorithm | V* | regret | price of the safe set | "
-              "cost of learning Q | of which the expansion | of which the step bonuses |",
-              "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+              "cost of learning Q | of which the expansion | of which the step bonuses | "
+              "of those, g's |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
 
     def order(key: tuple[str, str, str]) -> tuple[Any, ...]:
         preset, label, algorithm = key  # "geometry d=D H=H seed=S": numbers as numbers
@@ -568,7 +578,8 @@ def _evaluation_page(rows: list[dict[str, Any]], command: str) -> list[str]:
                      f"{share(rs, 'regret'):.2f} | {share(rs, 'price_of_safe_set'):.2f} | "
                      f"{share(rs, 'cost_of_learning'):.2f} | "
                      f"{share(rs, 'cost_of_expansion'):.2f} | "
-                     f"{cell(share(rs, 'cost_of_bonuses'))} |")
+                     f"{cell(share(rs, 'cost_of_bonuses'))} | "
+                     f"{cell(share(rs, 'cost_of_safety_bonus'))} |")
     return lines
 
 
