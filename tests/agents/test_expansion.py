@@ -159,14 +159,20 @@ def test_sphere_probe_matches_the_per_state_loop_and_its_direction_is_the_best(e
     assert fired > 20  # the rule does step on the sphere on these batches
 
 
-def test_sphere_steps_keep_every_run_safe_and_the_regret_is_the_played_policy(monkeypatch):
-    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
+def _sphere_run(episodes):
+    """A small LinearMDP-v0 and an NCS-LSVI with sphere expansion (K' = 30, 2^k), reset."""
     from safelsvi.agents import make_agent
     env = LinearMDPEnv(n_states=5, seed=2)
-    agent = make_agent(env, "ncs-lsvi", episodes=400, rng=np.random.default_rng(1),
+    agent = make_agent(env, "ncs-lsvi", episodes=episodes, rng=np.random.default_rng(1),
                        k_prime=30, safe_set_expansion=True, expansion_step="sphere",
                        update_schedule="doubling", **FAST)
     env.reset(seed=4)
+    return env, agent
+
+
+def test_sphere_steps_keep_every_run_safe_and_the_regret_is_the_played_policy(monkeypatch):
+    monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
+    env, agent = _sphere_run(400)
     probes = 0
     for _ in range(400):
         played = None
@@ -834,11 +840,7 @@ def test_q_greedy_policy_is_line_13_without_expansion_and_leaves_the_played_poli
     differs from the played policy somewhere while expansion is steering."""
     monkeypatch.setenv("SAFELSVI_DEBUG_SAFETY", "1")
     from safelsvi.agents import make_agent
-    env = LinearMDPEnv(n_states=5, seed=2)
-    agent = make_agent(env, "ncs-lsvi", episodes=300, rng=np.random.default_rng(1),
-                       k_prime=30, safe_set_expansion=True, expansion_step="sphere",
-                       update_schedule="doubling", **FAST)
-    env.reset(seed=4)
+    env, agent = _sphere_run(300)
     differs = 0
     for k in range(300):
         if k >= 30 and k % 15 == 0:

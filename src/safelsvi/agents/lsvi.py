@@ -546,11 +546,7 @@ class OptimisticLSVI:
             raise ValueError("q_greedy_policy needs a finite state space")
         if not self._expansion:
             return self.greedy_policy()
-        index = self._greedy_index()  # fills _probe_q for every h
-        for h in range(self.H):
-            adm = self._greedy_rows[h][1]
-            index[h] = np.argmax(np.where(adm, self._probe_q[h][0], -np.inf), axis=-1)
-        return TabularPolicy(self._table_actions(index))
+        return self._argmax_policy(lambda h: self._probe_q[h][0])
 
     def estimate_greedy_policy(self, q_bonus: bool = False) -> Any:
         """The greedy policy of the regression's point estimate at each step: argmax over
@@ -562,13 +558,18 @@ class OptimisticLSVI:
         (below 0: what they gain) at these parameters."""
         if self._n_states is None:
             raise ValueError("estimate_greedy_policy needs a finite state space")
-        index = self._greedy_index()  # the admissible masks of every h
+        # <phi, w^k_h> (+ b^k_h); with LSVI-PHE the max over the perturbed fits
+        beta = self._bonus_beta if q_bonus else 0.0
+        return self._argmax_policy(
+            lambda h: q_base(self._stacked_candidates(h).phi, self._params(h), beta))
+
+    def _argmax_policy(self, values: Callable[[int], np.ndarray]) -> Any:
+        """The table of argmax over A^k_h(s) ∪ {a0} of ``values(h)`` (S, N) at every (h, s),
+        with the admissible masks of :meth:`_greedy_row` (computed first, for every h)."""
+        index = self._greedy_index()
         for h in range(self.H):
-            stack, adm = self._stacked_candidates(h), self._greedy_rows[h][1]
-            # <phi, w^k_h> (+ b^k_h); with LSVI-PHE the max over the perturbed fits
-            estimate = q_base(stack.phi, self._params(h), self._bonus_beta if q_bonus
-                              else 0.0)
-            index[h] = np.argmax(np.where(adm, estimate, -np.inf), axis=-1)
+            adm = self._greedy_rows[h][1]
+            index[h] = np.argmax(np.where(adm, values(h), -np.inf), axis=-1)
         return TabularPolicy(self._table_actions(index))
 
     def _greedy_index(self) -> np.ndarray:
